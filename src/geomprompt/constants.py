@@ -1,0 +1,19 @@
+"""The one place for normalisation constants and value conventions.
+
+Conventions used across the package:
+
+* RGB tensors handed to any public API are ImageNet-normalised, in RGB channel order.
+* Depth handed to any public API is on the 8-bit scale: 0..255, near = 0, ``(B,1,H,W)`` or
+  ``(B,3,H,W)``.
+* A *normalised prompt* is in DFormer's depth space: ``(d/255 - 0.48) / 0.28`` with 3 channels.
+"""
+
+IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
+IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+#: DFormer's depth statistics, used by the prompt modules for every segmenter (the paper).
+DEPTH_MEAN: float = 0.48
+DEPTH_STD: float = 0.28
+
+#: Label value that every loss and metric ignores.
+IGNORE_INDEX: int = 255

@@ -1,0 +1,1 @@
+"""Evaluation: metrics, the official inference protocols, depth sources, sweeps."""

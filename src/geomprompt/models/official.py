@@ -1,0 +1,213 @@
+"""Official DFormer / GeminiFusion checkpoints: where they come from, and one strict loader.
+
+The loader reads ``.pth`` / ``.pth.tar`` with ``weights_only=True``, unwraps ``model`` /
+``state_dict`` / ``segmenter``, strips ``module.``, drops exactly the documented unused keys
+(DFormer v1 ``backbone.norm0..3.*``; GeminiFusion ``score_predictor.*``) and loads strictly. Any
+other mismatch raises one :class:`~geomprompt.models.io.CheckpointError` listing missing,
+unexpected and mis-shaped keys, and naming the variant and class count the file looks like.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from geomprompt.models.io import CheckpointError, from_pretrained, is_geomprompt_checkpoint
+from geomprompt.models.registry import create_model, list_models, model_family
+
+#: Keys the official files carry that the official models never use (REFERENCE.md 5 and 6).
+_DROP = {
+    "dformer": re.compile(r"^backbone\.norm[0-3]\.(weight|bias)$"),
+    "geminifusion": re.compile(r"^score_predictor\."),
+}
+_WRAPPERS = ("model", "state_dict", "segmenter")
+
+
+@dataclass(frozen=True)
+class OfficialCheckpoint:
+    """A released segmenter checkpoint (manual download only; nothing is fetched)."""
+
+    model: str
+    dataset: str
+    num_classes: int
+    filename: str
+    source: str
+    licence: str
+    reported_miou: float
+    protocol: str
+    input_convention: str
+
+
+_DFORMER_SRC = (
+    "DFormer README (github.com/VCIP-RGBD/DFormer): Google Drive / OneDrive / Baidu links"
+)
+_GF_SRC = "GeminiFusion GitHub release SUN_v2 (github.com/JiaDingCN/GeminiFusion/releases)"
+_DF_CONV = "BGR order, x/255 ImageNet-normalised by position; depth (d/255-0.48)/0.28 on 3 channels"
+_GF_CONV = "RGB order, ImageNet-normalised; depth d/255 on 3 channels"
+
+OFFICIAL_CHECKPOINTS: dict[str, OfficialCheckpoint] = {
+    f"{m}.{ds}": OfficialCheckpoint(
+        m, ds, k, f"{prefix}_DFormer_{size}.pth", _DFORMER_SRC, "MIT", miou, "dformer", _DF_CONV
+    )
+    for ds, prefix, k, mious in (
+        ("sunrgbd", "SUNRGBD", 37, (48.8, 50.0, 51.2, 52.5)),
+        ("nyuv2", "NYUv2", 40, (51.8, 53.6, 55.6, 57.2)),
+    )
+    for (m, size), miou in zip(
+        (
+            ("dformer_tiny", "Tiny"),
+            ("dformer_small", "Small"),
+            ("dformer_base", "Base"),
+            ("dformer_large", "Large"),
+        ),
+        mious,
+    )
+}
+OFFICIAL_CHECKPOINTS.update(
+    {
+        "geminifusion_mit_b3.sunrgbd": OfficialCheckpoint(
+            "geminifusion_mit_b3",
+            "sunrgbd",
+            37,
+            "mit-b3.pth.tar",
+            _GF_SRC,
+            "MIT",
+            52.7,
+            "geminifusion",
+            _GF_CONV,
+        ),
+        "geminifusion_mit_b5.sunrgbd": OfficialCheckpoint(
+            "geminifusion_mit_b5",
+            "sunrgbd",
+            37,
+            "mit_b5.pth.tar",
+            _GF_SRC,
+            "MIT",
+            53.3,
+            "geminifusion",
+            _GF_CONV,
+        ),
+    }
+)
+
+
+def read_official_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """Read an official file and return its state dict, unwrapped and without ``module.``."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated zip, pickle with code, not a torch file...
+        raise CheckpointError(
+            f"cannot read {path} as a PyTorch checkpoint ({type(err).__name__}: {err}). Is the "
+            "download complete? Official files are .pth / .pth.tar saved by torch.save."
+        ) from None
+    for key in _WRAPPERS:
+        if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
+            obj = obj[key]
+            break
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise CheckpointError(
+            f"{path} holds no state dict (looked for a bare dict of tensors or one under "
+            f"{', '.join(_WRAPPERS)})"
+        )
+    return {k.removeprefix("module."): v for k, v in obj.items()}
+
+
+def clean_state_dict(state: dict[str, torch.Tensor], family: str) -> dict[str, torch.Tensor]:
+    """Drop exactly the documented unused keys of ``family``."""
+    drop = _DROP[family]
+    return {k: v for k, v in state.items() if not drop.search(k)}
+
+
+def _meta_state(name: str, num_classes: int) -> dict[str, torch.Size]:
+    with torch.device("meta"):
+        model = create_model(name, num_classes=num_classes)
+    return {k: v.shape for k, v in model.state_dict().items()}
+
+
+def _class_count(state: dict[str, torch.Tensor], family: str) -> int | None:
+    """Infer the class count from the classifier's shape (the keys whose first dimension
+    follows ``num_classes``)."""
+    name = next(n for n in list_models(family))
+    a, b = _meta_state(name, 3), _meta_state(name, 5)
+    keys = [k for k in a if a[k] != b[k] and len(a[k]) > 0 and a[k][0] == 3]
+    for key in keys:
+        if key in state:
+            return int(state[key].shape[0])
+    return None
+
+
+def describe_state_dict(state: dict[str, torch.Tensor], family: str) -> str:
+    """Which registered variant and class count a cleaned state dict looks like."""
+    k = _class_count(state, family)
+    if k is None:
+        return "it does not look like any registered variant"
+    best, best_score = None, -1.0
+    for name in list_models(family):
+        ref = _meta_state(name, k)
+        same = sum(1 for n, s in ref.items() if n in state and state[n].shape == s)
+        score = same / max(len(ref), len(state))
+        if score > best_score:
+            best, best_score = name, score
+    exact = " exactly" if best_score == 1.0 else f" most closely ({best_score:.0%} of keys agree)"
+    return f"it looks{exact} like {best} with num_classes={k}"
+
+
+def load_official_checkpoint(model: nn.Module, path: str | os.PathLike) -> nn.Module:
+    """Load an official DFormer / GeminiFusion file into ``model``, strictly."""
+    family = getattr(model, "family", None)
+    if family not in _DROP:
+        raise CheckpointError("official checkpoints exist only for DFormer/GeminiFusion models")
+    return _strict_load(model, clean_state_dict(read_official_state_dict(path), family), path)
+
+
+def _strict_load(model: nn.Module, state: dict[str, torch.Tensor], path: str | os.PathLike):
+    family = model.family
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shaped = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(state)
+        if own[k].shape != state[k].shape
+    )
+    if missing or unexpected or shaped:
+        name = getattr(model, "model_name", type(model).__name__)
+        lines = [
+            f"{path} does not fit {name} (num_classes={getattr(model, 'num_classes', '?')}); "
+            f"{describe_state_dict(state, family)}.",
+            f"  missing ({len(missing)}): {missing[:10]}{' ...' if len(missing) > 10 else ''}",
+            f"  unexpected ({len(unexpected)}): {unexpected[:10]}"
+            f"{' ...' if len(unexpected) > 10 else ''}",
+            f"  mis-shaped ({len(shaped)}): {shaped[:10]}{' ...' if len(shaped) > 10 else ''}",
+            "Pick the matching --segmenter variant and class count.",
+        ]
+        raise CheckpointError("\n".join(lines))
+    model.load_state_dict(state, strict=True)
+    return model
+
+
+def load_segmenter(name: str, checkpoint: str | os.PathLike | None, **kwargs) -> nn.Module:
+    """Build segmenter ``name`` and load ``checkpoint``: one of ours (folder, weights file or run
+    folder) or an official ``.pth`` / ``.pth.tar`` (class count read from the file unless
+    ``num_classes`` is given). ``checkpoint=None`` gives random weights."""
+    family = model_family(name)
+    if family not in _DROP:
+        raise ValueError(
+            f"{name} is not a segmenter; choose one of {list_models('dformer')} or "
+            f"{list_models('geminifusion')}"
+        )
+    if checkpoint is None:
+        return create_model(name, **kwargs)
+    if is_geomprompt_checkpoint(checkpoint):
+        return from_pretrained(checkpoint, expected_model=name, **kwargs)
+    state = clean_state_dict(read_official_state_dict(checkpoint), family)
+    kwargs.setdefault("num_classes", _class_count(state, family) or 37)
+    return _strict_load(create_model(name, **kwargs), state, checkpoint)

@@ -1,0 +1,68 @@
+"""A plain-dict model registry (timm's ``@register_model`` idea without the framework).
+
+Every builder is ``fn(pretrained: bool = False, **kwargs) -> nn.Module``. ``create_model`` records
+the name and keyword arguments on the module (``model.model_name``, ``model.model_kwargs``) so that
+our own checkpoints can rebuild it (see :mod:`geomprompt.models.io`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from torch import nn
+
+_MODELS: dict[str, Callable[..., nn.Module]] = {}
+
+
+def register_model(fn: Callable[..., nn.Module]) -> Callable[..., nn.Module]:
+    """Register ``fn`` under its own name."""
+    name = fn.__name__
+    if name in _MODELS:
+        raise ValueError(f"model {name!r} is registered twice")
+    _MODELS[name] = fn
+    return fn
+
+
+def _ensure_builtin_models() -> None:
+    # Imported lazily so that ``import geomprompt.models.registry`` stays light.
+    from geomprompt.models import dformer, geminifusion, geomprompt  # noqa: F401
+
+
+def list_models(pattern: str = "") -> list[str]:
+    """Names of the registered models containing ``pattern``, sorted."""
+    _ensure_builtin_models()
+    return sorted(n for n in _MODELS if pattern in n)
+
+
+def create_model(name: str, pretrained: bool = False, **kwargs: Any) -> nn.Module:
+    """Build a registered model.
+
+    Args:
+        name: a name from :func:`list_models`, e.g. ``"dformer_base"``.
+        pretrained: load released weights. Nothing is ever downloaded: segmenters need an official
+            file (see :func:`geomprompt.models.official.load_official_checkpoint`), prompt modules
+            take timm weights only when they are already in the local cache.
+        **kwargs: the builder's options, e.g. ``num_classes=37``.
+    """
+    _ensure_builtin_models()
+    if name not in _MODELS:
+        import difflib
+
+        close = difflib.get_close_matches(name, _MODELS, n=3)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise ValueError(
+            f"unknown model {name!r}.{hint} Registered models: {', '.join(sorted(_MODELS))}"
+        )
+    model = _MODELS[name](pretrained=pretrained, **kwargs)
+    model.model_name = name
+    model.model_kwargs = dict(kwargs)
+    return model
+
+
+def model_family(name: str) -> str:
+    """``"dformer"``, ``"geminifusion"`` or ``"geomprompt"`` for a registered name."""
+    for family in ("dformer", "geminifusion", "geomprompt"):
+        if name.startswith(family):
+            return family
+    raise ValueError(f"model {name!r} belongs to no known family")

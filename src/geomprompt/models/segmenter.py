@@ -1,0 +1,132 @@
+"""The frozen-segmenter wrapper: one input convention for every RGB-D segmenter family.
+
+Callers pass ImageNet-normalised RGB in RGB order and depth on the 8-bit scale (0..255, near = 0),
+or a normalised GeomPrompt prompt; the wrapper converts to what each family was trained on
+(REFERENCE.md sections 5 and 6):
+
+* DFormer v1: BGR channel order, each channel ``x/255`` normalised with the ImageNet statistics
+  *by position*; depth ``(d/255 - 0.48)/0.28`` on 3 channels. A normalised prompt is already in
+  that space.
+* GeminiFusion: RGB order, ImageNet-normalised; depth ``d/255`` on 3 channels (no mean/std), so a
+  prompt is un-normalised first (``p*0.28 + 0.48``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from geomprompt.constants import DEPTH_MEAN, DEPTH_STD, IMAGENET_MEAN, IMAGENET_STD
+
+
+def _stats(device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    mean = torch.tensor(IMAGENET_MEAN, device=device, dtype=dtype).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, device=device, dtype=dtype).view(1, 3, 1, 1)
+    return mean, std
+
+
+def _three_channels(depth: Tensor) -> Tensor:
+    if depth.ndim != 4 or depth.shape[1] not in (1, 3):
+        raise ValueError(f"depth must be (B,1,H,W) or (B,3,H,W), got {tuple(depth.shape)}")
+    return depth.expand(-1, 3, -1, -1) if depth.shape[1] == 1 else depth
+
+
+class FrozenSegmenter(nn.Module):
+    """A DFormer or GeminiFusion model behind one convention, frozen by default.
+
+    Freezing sets ``requires_grad_(False)`` and keeps the wrapped model in eval mode even when an
+    enclosing module calls ``.train()`` (so BatchNorm statistics never move).
+
+    Args:
+        model: a model from ``create_model("dformer_*" | "geminifusion_*")``.
+        freeze: freeze it (the method's setting). ``False`` is for ``train-segmenter``.
+    """
+
+    def __init__(self, model: nn.Module, freeze: bool = True) -> None:
+        super().__init__()
+        family = getattr(model, "family", None)
+        if family not in ("dformer", "geminifusion"):
+            raise ValueError(
+                f"FrozenSegmenter wraps DFormer or GeminiFusion models, got {type(model).__name__} "
+                f"(family {family!r})"
+            )
+        self.model = model
+        self.family: str = family
+        self.num_classes: int = int(model.num_classes)
+        self.frozen = freeze
+        if freeze:
+            self.model.requires_grad_(False)
+            self.model.eval()
+
+    @property
+    def model_name(self) -> str:
+        return getattr(self.model, "model_name", type(self.model).__name__)
+
+    def train(self, mode: bool = True) -> FrozenSegmenter:
+        super().train(mode)
+        if self.frozen:
+            self.model.eval()
+        return self
+
+    # ----------------------------------------------------------------- input conventions
+    def rgb_input(self, rgb: Tensor) -> Tensor:
+        """ImageNet-normalised RGB ``(B,3,H,W)`` -> this family's RGB input ``(B,3,H,W)``."""
+        if self.family == "geminifusion":
+            return rgb
+        mean, std = _stats(rgb.device, rgb.dtype)
+        unit = rgb * std + mean  # 0..1, RGB order
+        bgr = unit.flip(1)
+        return (bgr - mean) / std  # RGB-order statistics applied by position, as DFormer v1
+
+    def depth_input_from_u8(self, depth: Tensor) -> Tensor:
+        """8-bit-scale depth ``(B,1|3,H,W)`` in 0..255 -> this family's depth input ``(B,3,H,W)``."""
+        d = _three_channels(depth).float() / 255.0
+        if self.family == "geminifusion":
+            return d
+        return (d - DEPTH_MEAN) / DEPTH_STD
+
+    def depth_input_from_prompt(self, prompt: Tensor) -> Tensor:
+        """Normalised prompt ``(B,3,H,W)`` (DFormer depth space) -> this family's depth input."""
+        if self.family == "geminifusion":
+            return prompt * DEPTH_STD + DEPTH_MEAN
+        return prompt
+
+    # ------------------------------------------------------------------------ forward
+    def forward_native(self, rgb_in: Tensor, depth_in: Tensor) -> Tensor:
+        """Inputs already in this family's convention -> logits at the model's own resolution
+        (DFormer: full; GeminiFusion: the ensemble at 1/4)."""
+        return self.model(rgb_in, depth_in)
+
+    def forward(
+        self,
+        rgb: Tensor,
+        depth: Tensor | None = None,
+        prompt: Tensor | None = None,
+        all_outputs: bool = False,
+    ) -> Tensor | list[Tensor]:
+        """Segment. Exactly one of ``depth`` (0..255) and ``prompt`` (normalised) is given.
+
+        Args:
+            rgb: ``(B,3,H,W)`` ImageNet-normalised, RGB order.
+            depth: ``(B,1|3,H,W)`` on the 8-bit scale.
+            prompt: ``(B,3,H,W)`` normalised prompt from a GeomPrompt module.
+            all_outputs: return every supervised output (GeminiFusion: RGB, depth and ensemble
+                logits; DFormer: its one output) as a list, for training.
+
+        Returns:
+            Logits ``(B,K,H,W)`` at the input resolution (bilinear, align_corners=False).
+        """
+        if (depth is None) == (prompt is None):
+            raise ValueError("pass exactly one of depth= (0..255) or prompt= (normalised)")
+        depth_in = (
+            self.depth_input_from_u8(depth)
+            if depth is not None
+            else self.depth_input_from_prompt(prompt)
+        )
+        logits = self.forward_native(self.rgb_input(rgb), depth_in)
+        if logits.shape[-2:] != rgb.shape[-2:]:
+            logits = F.interpolate(
+                logits, size=rgb.shape[-2:], mode="bilinear", align_corners=False
+            )
+        return logits

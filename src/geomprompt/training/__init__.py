@@ -1,0 +1,1 @@
+"""Training: the shared loop, the paper recipe, schedules, losses."""

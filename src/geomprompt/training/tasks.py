@@ -1,0 +1,306 @@
+"""What is trained: a prompt module against a frozen segmenter, or a segmenter itself.
+
+A task builds the datasets and the trainable module, names the parameter groups, computes the
+training loss of a batch and the validation confusion matrix; :func:`geomprompt.training.loop.fit`
+does the rest.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.utils.data import Dataset
+
+from geomprompt.constants import IGNORE_INDEX
+from geomprompt.training import distributed as D
+from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig, TrainConfig
+from geomprompt.training.losses import ohem_cross_entropy, prompt_loss
+from geomprompt.training.schedule import residual_scale
+from geomprompt.utils import parse_hw
+
+
+# ----------------------------------------------------------------------------- data
+class TrainView(Dataset):
+    """Training samples of one epoch: augmentation (and, for Recovery, corruption) seeded by
+    ``(seed, epoch, index)``, so the same index in the same epoch always gives the same sample."""
+
+    def __init__(self, base: Dataset, transform, seed: int, epoch: int, corrupter=None) -> None:
+        self.base, self.transform, self.seed, self.epoch = base, transform, seed, epoch
+        self.corrupter = corrupter
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        item = self.transform(self.base[i], rng)
+        if self.corrupter is not None:
+            d = item["depth_u8"]
+            d = d.numpy() if isinstance(d, Tensor) else np.asarray(d)
+            broken, _ = self.corrupter(d, rng)
+            item["depth_broken"] = torch.from_numpy(np.ascontiguousarray(broken)).float()[None]
+        return item
+
+
+def split_train_val(cfg: TrainConfig):
+    """``(train, val)`` datasets as ``cfg.val_split`` asks (raw samples, no transform)."""
+    from geomprompt.data import RGBDDataset, Subset
+
+    full = RGBDDataset(cfg.data, "train")
+    if cfg.val_split == "test":
+        warnings.warn(
+            "validating on the test split (the authors' choice): the best checkpoint is then "
+            "picked on test data; use --val-split auto for a held-out split",
+            stacklevel=2,
+        )
+        return full, RGBDDataset(cfg.data, "test")
+    if cfg.val_split != "auto":
+        return full, RGBDDataset(cfg.data, cfg.val_split)
+    n = len(full)
+    n_val = max(1, int(round(cfg.val_fraction * n)))
+    if n_val >= n:
+        raise ValueError(
+            f"{cfg.data}: train split has {n} images, too few to carve a validation set"
+        )
+    perm = np.random.default_rng(cfg.seed).permutation(n)
+    return Subset(full, sorted(perm[n_val:].tolist())), Subset(full, sorted(perm[:n_val].tolist()))
+
+
+def _train_transform(cfg: TrainConfig):
+    from geomprompt.data import TrainTransform
+
+    return TrainTransform(crop=parse_hw(cfg.crop), scales=tuple(cfg.scales), flip=cfg.flip)
+
+
+@torch.no_grad()
+def validate_confusion(predict, val_set, device, info, num_classes: int) -> Tensor:
+    """Sum over this process's share of ``val_set`` (every ``world``-th image, none twice) of the
+    confusion matrix of ``predict(rgb, depth_u8, index) -> logits`` at native size."""
+    from geomprompt.data import EvalTransform
+    from geomprompt.evaluation.metrics import confusion_matrix
+
+    transform = EvalTransform("single")
+    cm = torch.zeros(num_classes, num_classes, dtype=torch.long)
+    for i in range(info.rank, len(val_set), info.world_size):
+        item = transform(val_set[i])
+        rgb = item["rgb"][None].to(device)
+        depth = item["depth"][None].to(device)
+        logits = predict(rgb, depth, i)
+        cm += confusion_matrix(logits.argmax(1)[0].cpu(), item["label"], num_classes)
+    return D.all_reduce_sum(cm.to(device), info).cpu()
+
+
+def pad_to_multiple(x: Tensor, multiple: int = 32, value: float = 0.0) -> Tensor:
+    """Zero-pad ``(B,C,H,W)`` at the bottom/right to multiples of ``multiple``."""
+    h, w = x.shape[-2:]
+    ph, pw = (-h) % multiple, (-w) % multiple
+    return F.pad(x, (0, pw, 0, ph), value=value) if ph or pw else x
+
+
+# --------------------------------------------------------------------------- tasks
+class _Task:
+    module: nn.Module
+
+    def scalars(self) -> dict[str, float]:
+        return {}
+
+    def on_epoch(self, epoch: int, cfg: TrainConfig, modules: list[nn.Module]) -> None:
+        pass
+
+    def saveable(self, module: nn.Module) -> nn.Module:
+        return module
+
+    def validate(self, model, val_set, device, info, cfg) -> dict[str, Any]:
+        from geomprompt.evaluation.metrics import metrics_from_confusion
+
+        model.eval()
+        cm = validate_confusion(
+            lambda rgb, depth, i: self.predict(model, rgb, depth, i),
+            val_set,
+            device,
+            info,
+            self.num_classes,
+        )
+        return metrics_from_confusion(cm)
+
+    def _seg_loss(self, logits: Tensor, label: Tensor, cfg: TrainConfig) -> Tensor:
+        if cfg.loss == "ohem":
+            return ohem_cross_entropy(logits, label, cfg.ohem_thresh, cfg.ohem_min_kept)
+        return F.cross_entropy(logits, label, ignore_index=IGNORE_INDEX)
+
+
+class SegmenterTask(_Task):
+    """Train a DFormer / GeminiFusion on RGB + GT depth (``train-segmenter``)."""
+
+    def build(self, cfg: SegmenterTrainConfig, device, info):
+        from geomprompt.models import create_model
+        from geomprompt.models.segmenter import FrozenSegmenter
+
+        train, val = split_train_val(cfg)
+        self.num_classes = train.num_classes
+        self.class_names = train.class_names
+        kwargs: dict[str, Any] = {"num_classes": self.num_classes}
+        if cfg.drop_path_rate >= 0:
+            kwargs["drop_path_rate"] = cfg.drop_path_rate
+        model = create_model(cfg.segmenter, **kwargs)
+        self.module = FrozenSegmenter(model, freeze=False).to(device)
+        self.transform = _train_transform(cfg)
+        self.seed = cfg.seed
+        return train, val
+
+    def train_view(self, train, epoch):
+        return TrainView(train, self.transform, self.seed, epoch)
+
+    def param_groups(self, cfg: SegmenterTrainConfig):
+        return [{"params": [p for p in self.module.parameters() if p.requires_grad], "lr": cfg.lr}]
+
+    def saveable(self, module: nn.Module) -> nn.Module:
+        return module.model
+
+    def metadata(self, cfg) -> dict[str, Any]:
+        return {"task": "segmenter", "class_names": list(self.class_names)}
+
+    def loss(self, net, batch, device, cfg):
+        rgb, depth = batch["rgb"].to(device), batch["depth"].to(device)
+        label = batch["label"].to(device)
+        outputs = net(rgb, depth=depth, all_outputs=True)
+        loss = sum(self._seg_loss(o.float(), label, cfg) for o in outputs) / len(outputs)
+        return loss, {"loss": loss.detach()}
+
+    def predict(self, model, rgb, depth, index):
+        h, w = rgb.shape[-2:]
+        logits = model(pad_to_multiple(rgb), depth=pad_to_multiple(depth))
+        return logits[..., :h, :w]
+
+
+class PromptTask(_Task):
+    """Train GeomPrompt / GeomPrompt-Recovery against a frozen segmenter (``train``)."""
+
+    def build(self, cfg: PromptTrainConfig, device, info):
+        from geomprompt.models import create_model
+        from geomprompt.models.official import load_segmenter
+        from geomprompt.models.segmenter import FrozenSegmenter
+
+        if not cfg.segmenter_checkpoint:
+            raise ValueError(
+                "--segmenter-checkpoint is required: the frozen segmenter's weights (an official "
+                "file, one of our checkpoints, or a `train-segmenter` run folder)"
+            )
+        train, val = split_train_val(cfg)
+        self.num_classes, self.class_names = train.num_classes, train.class_names
+        seg = load_segmenter(cfg.segmenter, cfg.segmenter_checkpoint)
+        if seg.num_classes != self.num_classes:
+            raise ValueError(
+                f"{cfg.segmenter_checkpoint} predicts {seg.num_classes} classes but {cfg.data} "
+                f"has {self.num_classes}: train the prompt on the segmenter's dataset"
+            )
+        self.segmenter = FrozenSegmenter(seg, freeze=True).to(device)
+        recovery = cfg.method == "recovery"
+        name = "geomprompt_recovery_vits16" if recovery else "geomprompt_vits16"
+        self.module = create_model(
+            name,
+            pretrained=cfg.pretrained_encoder,
+            encoder=cfg.encoder,
+            image_size=cfg.image_size,
+            residual_scale=cfg.scale_start,
+            use_adapter=cfg.use_adapter,
+            use_lowpass=cfg.use_lowpass,
+            freeze_encoder=cfg.freeze_encoder,
+        ).to(device)
+        self.recovery = recovery
+        self.transform = _train_transform(cfg)
+        self.corrupter = None
+        if recovery:
+            from geomprompt.corruptions import CorruptionSampler
+
+            sampler = CorruptionSampler(
+                p_clean=cfg.p_clean, severity_range=(cfg.severity_min, cfg.severity_max)
+            )
+            self.corrupter = sampler
+        self.seed = cfg.seed
+        self._scale = cfg.scale_start
+        return train, val
+
+    def train_view(self, train, epoch):
+        return TrainView(train, self.transform, self.seed, epoch, self.corrupter)
+
+    def param_groups(self, cfg: PromptTrainConfig):
+        enc, rest = [], []
+        for name, p in self.module.named_parameters():
+            if p.requires_grad:
+                (enc if name.startswith("encoder.") else rest).append(p)
+        groups = [{"params": rest, "lr": cfg.lr_decoder}]
+        if enc:
+            groups.insert(0, {"params": enc, "lr": cfg.lr_encoder})
+        return groups
+
+    def on_epoch(self, epoch, cfg: PromptTrainConfig, modules):
+        s = (
+            cfg.scale_end
+            if cfg.constant_scale
+            else residual_scale(epoch, cfg.epochs, cfg.scale_start, cfg.scale_end)
+        )
+        self._scale = s
+        for m in modules:
+            m.set_residual_scale(s)
+
+    def scalars(self) -> dict[str, float]:
+        return {"residual_scale": self._scale}
+
+    def metadata(self, cfg: PromptTrainConfig) -> dict[str, Any]:
+        return {
+            "task": cfg.method,
+            "segmenter": cfg.segmenter,
+            "segmenter_checkpoint": str(cfg.segmenter_checkpoint),
+            "class_names": list(self.class_names),
+        }
+
+    def _prompt(self, net, rgb: Tensor, depth_u8: Tensor | None):
+        if not self.recovery:
+            return net(rgb)
+        return net(rgb, self.segmenter_depth_norm(depth_u8))
+
+    @staticmethod
+    def segmenter_depth_norm(depth_u8: Tensor) -> Tensor:
+        from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+
+        d = depth_u8.float().expand(-1, 3, -1, -1) / 255.0
+        return (d - DEPTH_MEAN) / DEPTH_STD
+
+    def loss(self, net, batch, device, cfg: PromptTrainConfig):
+        rgb, label = batch["rgb"].to(device), batch["label"].to(device)
+        depth = batch["depth_broken"].to(device) if self.recovery else None
+        prompt, delta, raw = self._prompt(net, rgb, depth)
+        logits = self.segmenter(rgb, prompt=prompt)
+        total, parts = prompt_loss(
+            logits.float(),
+            label,
+            raw.float(),
+            delta.float(),
+            tv_weight=cfg.tv_weight,
+            l1_weight=cfg.l1_weight,
+            ohem=cfg.loss == "ohem",
+            thresh=cfg.ohem_thresh,
+            min_kept=cfg.ohem_min_kept,
+        )
+        return total, {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}}
+
+    def predict(self, model, rgb, depth, index):
+        h, w = rgb.shape[-2:]
+        rgb_p = pad_to_multiple(rgb)
+        if self.recovery:
+            from geomprompt.corruptions import corrupt, eval_rng, list_corruptions
+
+            names = list_corruptions()
+            d = depth[0, 0].round().clamp(0, 255).to(torch.uint8).cpu().numpy()
+            broken = corrupt(d, names[index % len(names)], 0.5, eval_rng(index))
+            depth = torch.from_numpy(broken).float()[None, None].to(rgb.device)
+            prompt = self._prompt(model, rgb_p, pad_to_multiple(depth))[0]
+        else:
+            prompt = self._prompt(model, rgb_p, None)[0]
+        return self.segmenter(rgb_p, prompt=prompt)[..., :h, :w]
