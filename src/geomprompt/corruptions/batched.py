@@ -3,9 +3,10 @@
 Reimplements the seven depth corruptions of "GeomPrompt" (paper in ``paper/geomprompt.tex``) as
 released in the authors' repository kja7/geomprompt (MIT licence); REFERENCE.md section 4.
 
-Same definitions as :mod:`geomprompt.corruptions.exact` (the parameter formulas are imported
-from there), vectorised over the batch: one pass per corruption kind present in the batch, never a
-loop over pixels or rectangles. Each image may get its own corruption and severity.
+Same definitions as :mod:`geomprompt.corruptions.exact` (its parameter formulas, written on
+float64 tensors so that rounding matches Python's), vectorised over the batch: one pass per
+corruption kind present in the batch, never a loop over pixels, rectangles or bands. Each image may
+get its own corruption and severity.
 
 Agreement with the exact path:
 
@@ -14,7 +15,8 @@ Agreement with the exact path:
   mean rounded to float32. The exact path accumulates its integral image in float32 like the
   original; that is exact while every prefix sum stays below 2**24 (about 250x250 pixels), so both
   paths agree bit for bit there. On larger maps the original's float32 sums drift, by up to 2 LSB
-  on a few percent of pixels at 480x640.
+  on a few percent of pixels at 480x640 (measured
+  on uniform-noise maps).
 * random corruptions: the same distributions, drawn from a ``torch.Generator`` (not numpy's
   stream), so they agree in distribution, not bit for bit.
 """

@@ -258,7 +258,7 @@ class DFormerEncoder(nn.Module):
         for i in range(len(dims) - 1):
             self.downsample_layers.append(_downsample(dims[i], dims[i + 1]))
             self.downsample_layers_e.append(_downsample(dims[i] // 2, dims[i + 1] // 2))
-        rates = torch.linspace(0, drop_path_rate, sum(depths)).tolist()
+        rates = torch.linspace(0, drop_path_rate, sum(depths), device="cpu").tolist()
         self.stages = nn.ModuleList()
         cur = 0
         for i, (dim, depth) in enumerate(zip(dims, depths, strict=True)):

@@ -16,6 +16,7 @@ State-dict names follow the official modules exactly, so released checkpoints lo
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import timm
 import torch
@@ -222,7 +223,7 @@ class GeomPrompt(_PromptModule):
 
     gray_mean: Tensor
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         self.register_buffer("gray_mean", torch.tensor(127.5))
 
@@ -247,7 +248,7 @@ class GeomPromptRecovery(_PromptModule):
 
     is_recovery = True
 
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, **kwargs: Any) -> None:
         super().__init__(**kwargs)
         embed_dim = int(self.encoder.embed_dim)
         self.depth_encoder = DepthConditionEncoder(in_channels=3, hidden=32, out_channels=64)
@@ -302,7 +303,7 @@ class GeomPromptRecovery(_PromptModule):
         return self(rgb, self.normalise_depth(depth_u8))
 
 
-def _options(kwargs: dict) -> dict:
+def _options(kwargs: dict[str, Any]) -> dict[str, Any]:
     allowed = {
         "encoder",
         "image_size",
@@ -321,7 +322,7 @@ def _options(kwargs: dict) -> dict:
 
 
 @register_model
-def geomprompt_vits16(pretrained: bool = False, **kwargs) -> GeomPrompt:
+def geomprompt_vits16(pretrained: bool = False, **kwargs: Any) -> GeomPrompt:
     """GeomPrompt with a ViT-S/16 encoder (23.41 M parameters at ``image_size=480``).
 
     ``pretrained`` loads only the ViT's timm ImageNet weights, from the local cache.
@@ -330,7 +331,7 @@ def geomprompt_vits16(pretrained: bool = False, **kwargs) -> GeomPrompt:
 
 
 @register_model
-def geomprompt_recovery_vits16(pretrained: bool = False, **kwargs) -> GeomPromptRecovery:
+def geomprompt_recovery_vits16(pretrained: bool = False, **kwargs: Any) -> GeomPromptRecovery:
     """GeomPrompt-Recovery with a ViT-S/16 encoder (23.68 M parameters at ``image_size=480``).
 
     ``pretrained`` loads only the ViT's timm ImageNet weights, from the local cache.

@@ -124,9 +124,16 @@ class FrozenSegmenter(nn.Module):
             if depth is not None
             else self.depth_input_from_prompt(prompt)
         )
-        logits = self.forward_native(self.rgb_input(rgb), depth_in)
-        if logits.shape[-2:] != rgb.shape[-2:]:
-            logits = F.interpolate(
-                logits, size=rgb.shape[-2:], mode="bilinear", align_corners=False
-            )
-        return logits
+        rgb_in = self.rgb_input(rgb)
+        if all_outputs and self.family == "geminifusion":
+            outputs = list(self.model.forward_all(rgb_in, depth_in))
+        else:
+            outputs = [self.forward_native(rgb_in, depth_in)]
+        size = rgb.shape[-2:]
+        outputs = [
+            o
+            if o.shape[-2:] == size
+            else F.interpolate(o, size=size, mode="bilinear", align_corners=False)
+            for o in outputs
+        ]
+        return outputs if all_outputs else outputs[0]

@@ -214,7 +214,10 @@ def _fit(task, cfg, info, resume, force, stop_after_steps, t_start):  # noqa: C9
                 k: float(D.all_reduce_sum(torch.tensor([v], device=device), info)) / world
                 for k, v in logs_acc.items()
             }
-            history.append({"step": step, **reduced})
+            history.append(
+                {"step": step, "lr": [g["lr"] for g in optimizer.param_groups], **reduced,
+                 **task.scalars()}
+            )
             logs_acc = {}
             dt = time.time() - t0
             bar.set_postfix(

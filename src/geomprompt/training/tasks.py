@@ -47,9 +47,27 @@ class TrainView(Dataset):
         return item
 
 
+class Subset(Dataset):
+    """Some samples of an :class:`~geomprompt.data.RGBDDataset`, keeping its class names."""
+
+    def __init__(self, base, indices: list[int]) -> None:
+        self.base, self.indices = base, list(indices)
+        self.classes = base.classes
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.base[self.indices[i]]
+
+
 def split_train_val(cfg: TrainConfig):
     """``(train, val)`` datasets as ``cfg.val_split`` asks (raw samples, no transform)."""
-    from geomprompt.data import RGBDDataset, Subset
+    from geomprompt.data import RGBDDataset
 
     full = RGBDDataset(cfg.data, "train")
     if cfg.val_split == "test":
@@ -143,7 +161,7 @@ class SegmenterTask(_Task):
 
         train, val = split_train_val(cfg)
         self.num_classes = train.num_classes
-        self.class_names = train.class_names
+        self.class_names = train.classes
         kwargs: dict[str, Any] = {"num_classes": self.num_classes}
         if cfg.drop_path_rate >= 0:
             kwargs["drop_path_rate"] = cfg.drop_path_rate
@@ -192,7 +210,7 @@ class PromptTask(_Task):
                 "file, one of our checkpoints, or a `train-segmenter` run folder)"
             )
         train, val = split_train_val(cfg)
-        self.num_classes, self.class_names = train.num_classes, train.class_names
+        self.num_classes, self.class_names = train.num_classes, train.classes
         seg = load_segmenter(cfg.segmenter, cfg.segmenter_checkpoint)
         if seg.num_classes != self.num_classes:
             raise ValueError(

@@ -39,7 +39,7 @@ def paint(rng: np.random.Generator) -> Material:
             tx.PLAIN, a, a, rng.uniform(0.5, 3), 0.0, rng.uniform(0.05, 0.2), _offset(rng)
         )
     b = np.clip(a * rng.uniform(0.55, 0.85), 0, 1)
-    angle = np.pi / 2 if rng.random() < 0.8 else 0.0  # vertical stripes mostly
+    angle = 0.0 if rng.random() < 0.8 else np.pi / 2  # vertical stripes mostly
     return Material(tx.STRIPES, a, b, rng.uniform(3, 9), angle, 0.2, _offset(rng))
 
 
@@ -71,9 +71,7 @@ def fabric(rng: np.random.Generator) -> Material:
     """Upholstery or carpet: any hue, soft mottling between two nearby colours."""
     a = _hsv(rng, (0, 1), (0.1, 0.75), (0.2, 0.9))
     b = np.clip(a * rng.uniform(0.6, 1.3, 3), 0, 1).astype(np.float32)
-    return Material(
-        tx.FABRIC, a, b, rng.uniform(2, 8), 0.0, rng.uniform(0.2, 0.6), _offset(rng)
-    )
+    return Material(tx.FABRIC, a, b, rng.uniform(2, 8), 0.0, rng.uniform(0.2, 0.6), _offset(rng))
 
 
 def art(rng: np.random.Generator) -> Material:
@@ -100,6 +98,12 @@ def lampshade(rng: np.random.Generator) -> Material:
     """A glowing lamp shade: warm white, emissive."""
     a = _hsv(rng, (0.08, 0.16), (0.05, 0.35), (0.75, 1.0))
     return Material(tx.FABRIC, a, a * 0.9, 4.0, 0.0, 0.2, _offset(rng), emissive=True)
+
+
+def sky(rng: np.random.Generator) -> Material:
+    """Window glass seen against daylight: bright, bluish, emissive."""
+    a = _hsv(rng, (0.5, 0.62), (0.05, 0.35), (0.8, 1.0))
+    return Material(tx.PLAIN, a, a, 1.0, 0.0, 0.04, _offset(rng), emissive=True)
 
 
 def any_material(rng: np.random.Generator) -> Material:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geomprompt.data.synth.scene import LABEL, SceneBuilder, yaw_matrix
+from geomprompt.data.synth.scene import LABEL, Footprint, SceneBuilder, yaw_matrix
 
 
 @dataclass
@@ -169,6 +169,26 @@ def picture(rng: np.random.Generator) -> Furniture:
     return f
 
 
+def window(rng: np.random.Generator) -> Furniture:
+    """A window (unlabelled, like SUN RGB-D classes outside the list): frame, glass, mullion."""
+    w, h = u(rng, 0.7, 1.6), u(rng, 0.8, 1.4)
+    f = Furniture("window", w / 2 + 0.05, 0.03, h + 0.1)
+    f.box((0, h / 2 + 0.05, 0.01), (w / 2 + 0.05, h / 2 + 0.05, 0.02), "frame")
+    f.box((0, h / 2 + 0.05, 0.005), (w / 2, h / 2, 0.02), "glass")
+    f.box((0, h / 2 + 0.05, 0.0), (0.02, h / 2, 0.03), "frame")
+    return f
+
+
+def door(rng: np.random.Generator) -> Furniture:
+    """A door in a wall (unlabelled): leaf, frame and handle."""
+    w, h = u(rng, 0.8, 0.95), u(rng, 1.95, 2.1)
+    f = Furniture("door", w / 2 + 0.06, 0.03, h + 0.04)
+    f.box((0, (h + 0.04) / 2, 0.01), (w / 2 + 0.06, (h + 0.04) / 2, 0.02), "frame")
+    f.box((0, h / 2, 0.0), (w / 2, h / 2, 0.025), "body")
+    f.box((w / 2 - 0.08, 1.0, -0.04), (0.05, 0.012, 0.015), "metal")
+    return f
+
+
 def lamp(rng: np.random.Generator, table_top: bool = False) -> Furniture:
     if table_top:
         pole, sr, shh = u(rng, 0.2, 0.35), u(rng, 0.1, 0.15), u(rng, 0.14, 0.2)
@@ -212,8 +232,6 @@ def add_furniture(
     Returns:
         The new object id.
     """
-    from geomprompt.data.synth.scene import Footprint
-
     obj = builder.new_object()
     rot = yaw_matrix(yaw)
     base = np.array([x, y_base, z])
@@ -221,13 +239,19 @@ def add_furniture(
         c = base + rot @ np.asarray(p.center)
         mat = materials[p.role]
         if p.cyl:
-            builder.cylinder(c[[0, 2]], p.half[0], c[1] - p.half[1], c[1] + p.half[1], p.label, mat, obj)
+            builder.cylinder(
+                c[[0, 2]], p.half[0], c[1] - p.half[1], c[1] + p.half[1], p.label, mat, obj
+            )
         else:
             builder.box(c, p.half, yaw, p.label, mat, obj)
     if footprint:
         builder.footprints.append(
             Footprint(
-                np.array([x, z]), np.array([furn.half_x, furn.half_z]), yaw, y_base + furn.height, obj
+                np.array([x, z]),
+                np.array([furn.half_x, furn.half_z]),
+                yaw,
+                y_base + furn.height,
+                obj,
             )
         )
     return obj

@@ -46,55 +46,75 @@ def _safe(d: np.ndarray) -> np.ndarray:
 
 
 def intersect_room(
-    origin: np.ndarray, dirs: np.ndarray, room: np.ndarray
+    origin: np.ndarray, dirs: tuple[np.ndarray, ...], room: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exit point of every ray from inside the axis-aligned room box.
 
     Args:
         origin: camera position ``(3,)``, inside the room.
-        dirs: ray directions ``(N, 3)``.
+        dirs: ray direction components ``(dx, dy, dz)``, each ``(N,)``.
         room: room size ``(3,)``.
 
     Returns:
         t ``(N,)``, surface id ``(N,)`` (0..5), normal ``(N, 3)``, uv ``(N, 2)``.
     """
-    d = _safe(dirs)
-    bound = np.where(d > 0, room[None, :].astype(np.float32), np.float32(0))
-    ts = (bound - origin[None, :].astype(np.float32)) / d  # (N, 3), all > 0
-    axis = np.argmin(ts, axis=1)
-    t = np.take_along_axis(ts, axis[:, None], axis=1)[:, 0]
-    positive = np.take_along_axis(d, axis[:, None], axis=1)[:, 0] > 0
-    # axis y: floor (0) when going down, ceiling (1) up; x: walls 2/3; z: walls 4/5
+    f32 = np.float32
+    ts = []
+    for a in range(3):
+        d = _safe(dirs[a])
+        ts.append((np.where(d > 0, f32(room[a]), f32(0)) - f32(origin[a])) / d)
+    t = np.minimum(np.minimum(ts[0], ts[1]), ts[2])
+    axis = np.where(ts[0] == t, 0, np.where(ts[1] == t, 1, 2))
+    d_axis = np.where(axis == 0, dirs[0], np.where(axis == 1, dirs[1], dirs[2]))
+    positive = (d_axis > 0).astype(np.int64)
+    # axis y: floor (0) going down, ceiling (1) up; axis x: walls 2/3; axis z: walls 4/5
     surf = np.where(axis == 1, positive, np.where(axis == 0, 2 + positive, 4 + positive))
-    normal = np.zeros_like(dirs)
-    normal[np.arange(len(t)), axis] = np.where(positive, -1.0, 1.0)
-    p = origin[None, :] + t[:, None] * dirs
+    sign = np.where(positive == 1, f32(-1), f32(1))
+    normal = np.stack([np.where(axis == a, sign, f32(0)) for a in range(3)], axis=1)
+    px, py, pz = (f32(origin[a]) + t * dirs[a] for a in range(3))
     # u, v: the two coordinates orthogonal to the normal (the vertical one second on walls)
-    uv = np.where(
-        (axis == 1)[:, None],
-        p[:, [0, 2]],
-        np.where((axis == 0)[:, None], p[:, [2, 1]], p[:, [0, 1]]),
-    )
-    return t.astype(np.float32), surf.astype(np.int64), normal, uv.astype(np.float32)
+    u = np.where(axis == 0, pz, px)
+    v = np.where(axis == 1, pz, py)
+    return t, surf, normal, np.stack([u, v], axis=1)
+
+
+_EDGES = np.array(
+    [(i, i ^ bit) for i in range(8) for bit in (1, 2, 4) if i < i ^ bit], dtype=np.int64
+)  # the 12 edges of a box whose 8 corners are indexed by 3 sign bits
 
 
 def screen_rects(camera: Camera, corners: np.ndarray) -> np.ndarray:
     """Pixel rectangles covering each primitive: ``corners (M, 8, 3) -> (M, 4)`` as
-    ``(row0, row1, col0, col1)``, half-open and clipped; empty where off-screen."""
+    ``(row0, row1, col0, col1)``, half-open and clipped; empty where off-screen.
+
+    Boxes that cross the camera's near plane are clipped against it first (the points where
+    their edges cross the plane join the corners in front), so a box reaching behind the camera
+    covers only the part of the screen it can reach.
+    """
     m = corners.shape[0]
     rects = np.zeros((m, 4), np.int64)
     if m == 0:
         return rects
-    col, row, z = camera.project(corners)
+    z = (corners - camera.position) @ camera.forward  # (M, 8)
+    zi, zj = z[:, _EDGES[:, 0]], z[:, _EDGES[:, 1]]  # (M, 12)
+    cross = (zi - _NEAR) * (zj - _NEAR) < 0
+    frac = np.where(cross, (_NEAR - zi) / np.where(cross, zj - zi, 1.0), 0.0)
+    pi, pj = corners[:, _EDGES[:, 0]], corners[:, _EDGES[:, 1]]
+    cut = pi + frac[..., None] * (pj - pi)  # (M, 12, 3), on the near plane where ``cross``
+    pts = np.concatenate([corners, cut], axis=1)
+    valid = np.concatenate([z >= _NEAR, cross], axis=1)
+    col, row, _ = camera.project(pts)
     h, w = camera.height, camera.width
-    near = z.min(axis=1) < _NEAR
-    rects[:, 0] = np.clip(np.floor(row.min(axis=1)) - 1, 0, h)
-    rects[:, 1] = np.clip(np.ceil(row.max(axis=1)) + 2, 0, h)
-    rects[:, 2] = np.clip(np.floor(col.min(axis=1)) - 1, 0, w)
-    rects[:, 3] = np.clip(np.ceil(col.max(axis=1)) + 2, 0, w)
-    rects[near] = (0, h, 0, w)
-    behind = z.max(axis=1) <= _NEAR
-    rects[behind] = 0
+    big = 1e9
+    r0 = np.where(valid, row, big).min(axis=1)
+    r1 = np.where(valid, row, -big).max(axis=1)
+    c0 = np.where(valid, col, big).min(axis=1)
+    c1 = np.where(valid, col, -big).max(axis=1)
+    rects[:, 0] = np.clip(np.floor(r0) - 1, 0, h)
+    rects[:, 1] = np.clip(np.ceil(r1) + 2, 0, h)
+    rects[:, 2] = np.clip(np.floor(c0) - 1, 0, w)
+    rects[:, 3] = np.clip(np.ceil(c1) + 2, 0, w)
+    rects[~valid.any(axis=1)] = 0
     return rects
 
 
@@ -105,14 +125,14 @@ def expand_pairs(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]
     sizes = rh * rw
     total = int(sizes.sum())
     if total == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    prim = np.repeat(np.arange(len(rects)), sizes)
-    starts = np.cumsum(sizes) - sizes
-    local = np.arange(total) - starts[prim]
-    rw_p = rw[prim]
-    rows = rects[prim, 0] + local // rw_p
-    cols = rects[prim, 2] + local % rw_p
-    return prim, rows * width + cols
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    prim = np.repeat(np.arange(len(rects), dtype=np.int32), sizes)
+    starts = (np.cumsum(sizes) - sizes).astype(np.int32)
+    local = np.arange(total, dtype=np.int32) - starts[prim]
+    rw_p = rw.astype(np.int32)[prim]
+    rows = rects[:, 0].astype(np.int32)[prim] + local // rw_p
+    cols = rects[:, 2].astype(np.int32)[prim] + local % rw_p
+    return prim, rows * np.int32(width) + cols
 
 
 def box_corners(center: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -125,8 +145,12 @@ def box_corners(center: np.ndarray, half: np.ndarray, yaw: np.ndarray) -> np.nda
     return center[:, None, :] + np.stack([wx, local[..., 1], wz], axis=-1)
 
 
-def intersect_boxes(scene: Scene, dirs: np.ndarray) -> tuple[np.ndarray, ...]:
+def intersect_boxes(scene: Scene, dirs: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
     """Packed slab test of every box on its screen rectangle.
+
+    Args:
+        scene: the scene.
+        dirs: per-pixel ray direction components ``(dx, dy, dz)``, each ``(N,)`` float32.
 
     Returns:
         pix, t, surface id, normal ``(P, 3)``, uv ``(P, 2)`` of the pairs that hit.
@@ -136,47 +160,50 @@ def intersect_boxes(scene: Scene, dirs: np.ndarray) -> tuple[np.ndarray, ...]:
     prim, pix = expand_pairs(rects, cam.width)
     if len(prim) == 0:
         return _empty()
-    cos = np.cos(scene.box_yaw).astype(np.float32)
-    sin = np.sin(scene.box_yaw).astype(np.float32)
-    rel = (cam.position[None, :] - scene.box_center).astype(np.float32)  # (M, 3)
-    o_local = np.stack(
-        [cos * rel[:, 0] - sin * rel[:, 2], rel[:, 1], sin * rel[:, 0] + cos * rel[:, 2]], axis=1
-    )
-    d = dirs[pix]
+    f32 = np.float32
+    cos = np.cos(scene.box_yaw).astype(f32)
+    sin = np.sin(scene.box_yaw).astype(f32)
+    rel = (cam.position[None, :] - scene.box_center).astype(f32)  # (M, 3)
+    half = scene.box_half.astype(f32)
+    o_loc = (cos * rel[:, 0] - sin * rel[:, 2], rel[:, 1], sin * rel[:, 0] + cos * rel[:, 2])
+    # per-primitive slab planes relative to the origin: t = (plane - o) / d
+    lo = [(-half[:, a] - o_loc[a]) for a in range(3)]
+    hi = [(half[:, a] - o_loc[a]) for a in range(3)]
+    dx, dy, dz = dirs[0][pix], dirs[1][pix], dirs[2][pix]
     cp, sp = cos[prim], sin[prim]
-    dl = np.stack([cp * d[:, 0] - sp * d[:, 2], d[:, 1], sp * d[:, 0] + cp * d[:, 2]], axis=1)
-    ol = o_local[prim]
-    hl = scene.box_half[prim]
-    inv = 1.0 / _safe(dl)
-    t1 = (-hl - ol) * inv
-    t2 = (hl - ol) * inv
-    tn = np.minimum(t1, t2)
-    tf = np.maximum(t1, t2)
-    axis = np.argmax(tn, axis=1)
-    t_in = np.take_along_axis(tn, axis[:, None], axis=1)[:, 0]
-    t_out = tf.min(axis=1)
-    hit = (t_in <= t_out) & (t_in > _EPS_T)
-    pix, prim, axis, t_in, dl, ol = pix[hit], prim[hit], axis[hit], t_in[hit], dl[hit], ol[hit]
-    n = len(pix)
-    d_axis = dl[np.arange(n), axis]
-    n_local = np.zeros((n, 3), np.float32)
-    n_local[np.arange(n), axis] = np.where(d_axis > 0, -1.0, 1.0)
+    dl = (cp * dx - sp * dz, dy, sp * dx + cp * dz)
+    tn, tf = [], []
+    for a in range(3):
+        inv = 1.0 / _safe(dl[a])
+        t1 = lo[a][prim] * inv
+        t2 = hi[a][prim] * inv
+        tn.append(np.minimum(t1, t2))
+        tf.append(np.maximum(t1, t2))
+    t_in = np.maximum(np.maximum(tn[0], tn[1]), tn[2])
+    t_out = np.minimum(np.minimum(tf[0], tf[1]), tf[2])
+    hit = np.flatnonzero((t_in <= t_out) & (t_in > _EPS_T))
+    pix, prim, t_in = pix[hit], prim[hit], t_in[hit]
+    axis = np.where(tn[0][hit] == t_in, 0, np.where(tn[1][hit] == t_in, 1, 2))
+    dl = [c[hit] for c in dl]
+    d_axis = np.where(axis == 0, dl[0], np.where(axis == 1, dl[1], dl[2]))
+    sign = np.where(d_axis > 0, f32(-1), f32(1))
+    nx = np.where(axis == 0, sign, f32(0))
+    ny = np.where(axis == 1, sign, f32(0))
+    nz = np.where(axis == 2, sign, f32(0))
     cp, sp = cos[prim], sin[prim]
-    normal = np.stack(
-        [cp * n_local[:, 0] + sp * n_local[:, 2], n_local[:, 1], -sp * n_local[:, 0] + cp * n_local[:, 2]],
-        axis=1,
-    )
-    p_local = ol + t_in[:, None] * dl + scene.box_half[prim]  # corner-anchored local coordinates
-    uv = np.where(
-        (axis == 1)[:, None],
-        p_local[:, [0, 2]],
-        np.where((axis == 0)[:, None], p_local[:, [2, 1]], p_local[:, [0, 1]]),
-    )
-    return pix, t_in, prim + 6, normal, uv
+    normal = np.stack([cp * nx + sp * nz, ny, -sp * nx + cp * nz], axis=1)
+    # corner-anchored local hit coordinates, for textures
+    px, py, pz = (o_loc[a][prim] + t_in * dl[a] + half[prim, a] for a in range(3))
+    u = np.where(axis == 0, pz, px)
+    v = np.where(axis == 1, pz, py)
+    return pix, t_in, prim + 6, normal, np.stack([u, v], axis=1)
 
 
-def intersect_cylinders(scene: Scene, dirs: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Packed ray test of vertical cylinders (side and both caps) on their screen rectangles."""
+def intersect_cylinders(scene: Scene, dirs: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Packed ray test of vertical cylinders (side and both caps) on their screen rectangles.
+
+    Same arguments and results as :func:`intersect_boxes`.
+    """
     cam = scene.camera
     k = len(scene.cyl_radius)
     if k == 0:
@@ -191,7 +218,7 @@ def intersect_cylinders(scene: Scene, dirs: np.ndarray) -> tuple[np.ndarray, ...
     if len(prim) == 0:
         return _empty()
     o = cam.position.astype(np.float32)
-    d = dirs[pix]
+    d = np.stack([c[pix] for c in dirs], axis=1)
     ox = o[0] - scene.cyl_center[prim, 0]
     oz = o[2] - scene.cyl_center[prim, 1]
     rp = r[prim]
@@ -247,10 +274,10 @@ def _empty() -> tuple[np.ndarray, ...]:
 def raycast(scene: Scene) -> Hits:
     """Cast one ray per pixel and keep the nearest hit of room, boxes and cylinders."""
     cam = scene.camera
-    dirs = cam.rays()
+    comps = cam.rays()
     origin = cam.position.astype(np.float32)
-    t, surf, normal, uv = intersect_room(origin, dirs, scene.room)
-    parts = [intersect_boxes(scene, dirs), intersect_cylinders(scene, dirs)]
+    t, surf, normal, uv = intersect_room(origin, comps, scene.room)
+    parts = [intersect_boxes(scene, comps), intersect_cylinders(scene, comps)]
     pix = np.concatenate([p[0] for p in parts])
     if len(pix):
         tp = np.concatenate([p[1] for p in parts])
@@ -262,5 +289,5 @@ def raycast(scene: Scene) -> Hits:
         surf[wp] = np.concatenate([p[2] for p in parts])[win]
         normal[wp] = np.concatenate([p[3] for p in parts])[win]
         uv[wp] = np.concatenate([p[4] for p in parts])[win]
-    point = origin[None, :] + t[:, None] * dirs
+    point = np.stack([origin[a] + t * comps[a] for a in range(3)], axis=1)
     return Hits(depth=t, surf=surf, normal=normal, uv=uv, point=point)

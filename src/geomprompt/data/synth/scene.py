@@ -58,17 +58,14 @@ class Camera:
     height: int
     width: int
 
-    def rays(self) -> np.ndarray:
-        """Per-pixel ray directions ``(H*W, 3)`` float32, row-major."""
-        j = (np.arange(self.width, dtype=np.float32) + 0.5 - self.cx) / self.fx
-        i = (np.arange(self.height, dtype=np.float32) + 0.5 - self.cy) / self.fy
-        a, b = np.meshgrid(j, i)
-        d = (
-            self.forward[None, None, :]
-            + a[..., None] * self.right[None, None, :]
-            - b[..., None] * self.up[None, None, :]
-        )
-        return d.reshape(-1, 3).astype(np.float32)
+    def rays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-pixel ray direction components ``(dx, dy, dz)``, each ``(H*W,)`` float32,
+        row-major."""
+        f32 = np.float32
+        a = ((np.arange(self.width, dtype=f32) + f32(0.5 - self.cx)) / f32(self.fx))[None, :]
+        b = ((np.arange(self.height, dtype=f32) + f32(0.5 - self.cy)) / f32(self.fy))[:, None]
+        f, r, u = (v.astype(f32) for v in (self.forward, self.right, self.up))
+        return tuple((f[k] + a * r[k] - b * u[k]).ravel() for k in range(3))
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """World points ``(..., 3)`` -> (column, row, camera z), continuous pixel coordinates."""
@@ -193,7 +190,9 @@ class SceneBuilder:
         obj: int,
     ) -> None:
         """Add a box (world centre, half sizes along its local axes, rotation about y)."""
-        self._boxes.append((np.asarray(center, float), np.asarray(half, float), yaw, label, material, obj))
+        self._boxes.append(
+            (np.asarray(center, float), np.asarray(half, float), yaw, label, material, obj)
+        )
 
     def cylinder(
         self,

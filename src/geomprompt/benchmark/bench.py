@@ -1,0 +1,471 @@
+"""``run_bench``: GeomPrompt against the depth estimators it replaces, in one run on one device.
+
+Reproduces the efficiency comparison of "GeomPrompt" (paper in ``paper/geomprompt.tex``, Table 5;
+authors' code kja7/geomprompt, MIT licence) and extends it: GeomPrompt, GeomPrompt-Recovery,
+Depth Anything V2 ViT-S/ViT-B (``transformers``), Metric3Dv2 ViT-S (its ONNX file, when given),
+and the frozen segmenters DFormer-Base and GeminiFusion MiT-B3, each at its own input size for
+the same camera frame (REFERENCE.md sections 1, 6, 8, 9):
+
+* GeomPrompt, Recovery, DFormer: the frame zero-padded to a multiple of 32 (480x640 stays).
+* Depth Anything V2: keep-ratio resize, side closest to 518, multiples of 14 (480x640 -> 518x686).
+* GeminiFusion: short side 480, each side up to a multiple of 32 (530x730 -> 480x672).
+* Metric3Dv2: the fixed 616x1064 canvas of its ONNX export (keep-ratio resize, padded).
+
+Latency is batch 1 after warm-up, timed round-robin over all models (robust ratios on a shared
+machine), with CUDA events and synchronisation on GPU. Weights are random unless checkpoints are
+given: latency and operation counts do not depend on the weight values.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import platform
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torch import nn
+
+from geomprompt.benchmark.fast import (
+    cpu_bf16_support,
+    evaluate_fast_paths,
+    finish_fast_paths,
+    latency_stats,
+    list_fast_paths,
+    time_interleaved,
+)
+from geomprompt.benchmark.flops import count_ops, peak_memory
+
+__all__ = ["DEFAULT_MODELS", "DEFAULT_SPECS", "input_sizes", "run_bench"]
+
+DEFAULT_MODELS: tuple[str, ...] = (
+    "geomprompt",
+    "geomprompt_fastest",
+    "geomprompt_recovery",
+    "da2_vits",
+    "da2_vitb",
+    "metric3d_vits",
+    "dformer_base",
+    "geminifusion_mit_b3",
+)
+
+#: What each key builds; ``overrides`` in :func:`run_bench` merge into these (tests use tiny ones).
+#: DA2 entries mirror the Hugging Face configs of depth-anything/Depth-Anything-V2-{Small,Base}-hf.
+DEFAULT_SPECS: dict[str, dict[str, Any]] = {
+    "geomprompt": {"model": "geomprompt_vits16", "kwargs": {"residual_scale": 80.0}},
+    "geomprompt_recovery": {"model": "geomprompt_recovery_vits16", "kwargs": {"residual_scale": 80.0}},
+    "da2_vits": {
+        "hf_id": "depth-anything/Depth-Anything-V2-Small-hf",
+        "hidden_size": 384,
+        "heads": 6,
+        "neck": [48, 96, 192, 384],
+        "fusion": 64,
+        "input_side": 518,
+    },
+    "da2_vitb": {
+        "hf_id": "depth-anything/Depth-Anything-V2-Base-hf",
+        "hidden_size": 768,
+        "heads": 12,
+        "neck": [96, 192, 384, 768],
+        "fusion": 128,
+        "input_side": 518,
+    },
+    "metric3d_vits": {"canvas": [616, 1064]},
+    "dformer_base": {"model": "dformer_base", "kwargs": {"num_classes": 37}},
+    "geminifusion_mit_b3": {"model": "geminifusion_mit_b3", "kwargs": {"num_classes": 37}},
+}
+
+_LABELS = {
+    "geomprompt": "GeomPrompt (ViT-S/16)",
+    "geomprompt_recovery": "GeomPrompt-Recovery",
+    "da2_vits": "Depth Anything V2 ViT-S",
+    "da2_vitb": "Depth Anything V2 ViT-B",
+    "metric3d_vits": "Metric3Dv2 ViT-S (onnxruntime)",
+    "dformer_base": "DFormer-Base (segmenter)",
+    "geminifusion_mit_b3": "GeminiFusion MiT-B3 (segmenter)",
+}
+
+
+def _up(v: int, m: int) -> int:
+    return int(math.ceil(v / m) * m)
+
+
+def input_sizes(
+    height: int, width: int, da2_side: int = 518, canvas: tuple[int, int] = (616, 1064)
+) -> dict[str, tuple[int, int]]:
+    """Each model's own input size for one ``height x width`` camera frame."""
+    from geomprompt.baselines.depth_anything import da2_input_size
+
+    pad = (_up(height, 32), _up(width, 32))
+    scale = 480 / min(height, width)
+    gf = (_up(int(round(height * scale)), 32), _up(int(round(width * scale)), 32))
+    da2 = da2_input_size(height, width, da2_side)
+    return {
+        "geomprompt": pad,
+        "geomprompt_recovery": pad,
+        "da2_vits": da2,
+        "da2_vitb": da2,
+        "metric3d_vits": tuple(canvas),
+        "dformer_base": pad,
+        "geminifusion_mit_b3": gf,
+    }
+
+
+# ------------------------------------------------------------------------------ model builders
+def _prompt_module(spec: dict, checkpoint: str | None, device: torch.device) -> tuple[nn.Module, str]:
+    from geomprompt.models import create_model
+    from geomprompt.models.io import from_pretrained
+
+    if checkpoint:
+        return from_pretrained(checkpoint, expected_model=spec["model"]).to(device).eval(), checkpoint
+    return create_model(spec["model"], **spec.get("kwargs", {})).to(device).eval(), "random"
+
+
+def _da2(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module, str]:
+    """Depth Anything V2 from a local folder / the HF cache, else random weights from its config."""
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
+    from transformers.utils import logging as hf_logging
+
+    from geomprompt.baselines.depth_anything import load_depth_anything
+
+    for source in [local] if local else [spec.get("hf_id")]:
+        try:
+            return load_depth_anything(source).to(device).eval(), str(source)
+        except (FileNotFoundError, OSError, ValueError):
+            if local:
+                raise
+    hf_logging.set_verbosity_error()
+    backbone = {
+        "model_type": "dinov2",
+        "image_size": 518,
+        "hidden_size": spec["hidden_size"],
+        "num_attention_heads": spec["heads"],
+        "out_indices": [3, 6, 9, 12],
+        "reshape_hidden_states": False,
+    }
+    config = DepthAnythingConfig(
+        backbone_config=backbone,
+        reassemble_hidden_size=spec["hidden_size"],
+        neck_hidden_sizes=list(spec["neck"]),
+        fusion_hidden_size=spec["fusion"],
+        depth_estimation_type="relative",
+    )
+    return DepthAnythingForDepthEstimation(config).to(device).eval(), "random (config of " + str(
+        spec.get("hf_id")
+    ) + ")"
+
+
+def _segmenter(spec: dict, checkpoint: str | None, device: torch.device) -> tuple[nn.Module, str]:
+    from geomprompt.models.official import load_segmenter
+
+    model = load_segmenter(spec["model"], checkpoint, **({} if checkpoint else spec["kwargs"]))
+    return model.to(device).eval(), checkpoint or "random"
+
+
+def _onnx_params(path: str) -> int:
+    import onnx
+    import onnx.numpy_helper
+
+    graph = onnx.load(path, load_external_data=False).graph
+    return int(sum(math.prod(t.dims) for t in graph.initializer))
+
+
+class _Entry:
+    """One benchmarked model: a no-argument call, its inputs, its counts."""
+
+    def __init__(self, key, fn, inputs, module=None, weights="random", counted=None):
+        self.key, self.fn, self.inputs, self.module = key, fn, inputs, module
+        self.weights, self.counted = weights, counted
+
+    def call(self) -> Any:
+        return self.fn(*self.inputs)
+
+
+def _autocast(device: torch.device, dtype: str):
+    if dtype == "fp32":
+        return contextlib.nullcontext
+    low = torch.float16 if dtype == "fp16" else torch.bfloat16
+    return lambda: torch.autocast(device.type, dtype=low)
+
+
+# ----------------------------------------------------------------------------------- run_bench
+def run_bench(
+    models: list[str] | tuple[str, ...] = DEFAULT_MODELS,
+    size: tuple[int, int] = (480, 640),
+    device: str | None = "cpu",
+    dtype: str = "fp32",
+    runs: int = 20,
+    warmup: int = 3,
+    fast_paths: list[str] | None = None,
+    compile: bool = True,
+    checkpoints: dict[str, str] | None = None,
+    metric3d_onnx: str | None = None,
+    overrides: dict[str, dict[str, Any]] | None = None,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Benchmark the models of :data:`DEFAULT_MODELS` (or a subset) on one device.
+
+    Args:
+        models: keys to run; ``geomprompt_fastest`` also runs every fast path of the prompt.
+        size: the camera frame ``(H, W)``; each model gets its own input size for it.
+        device: ``"cpu"``, ``"cuda"`` or None/``"auto"``.
+        dtype: ``"fp32"`` (eager, the must-show), ``"fp16"`` or ``"bf16"`` autocast for every
+            PyTorch model (the paper's GPU table uses fp16 autocast).
+        runs: timed calls per model (median and p90 reported).
+        warmup: untimed calls per model first.
+        fast_paths: prompt paths to try (default: all for the device, see ``fast.FAST_PATHS``).
+        compile: include the ``torch.compile`` paths (each takes a minute to build on a CPU).
+        checkpoints: optional weights per key: ``geomprompt`` / ``geomprompt_recovery`` (our
+            checkpoints), ``dformer_base`` / ``geminifusion_mit_b3`` (official or ours),
+            ``da2_vits`` / ``da2_vitb`` (local transformers folders).
+        metric3d_onnx: Metric3Dv2 ViT-S ONNX file; ``metric3d_vits`` is skipped without it.
+        overrides: per-key changes merged into :data:`DEFAULT_SPECS` (tiny models in tests).
+        seed: seed of the random inputs and weights.
+        progress: called with short status lines.
+
+    Returns:
+        The JSON-ready report (``device``, ``models``, ``fast_paths``, ``ratios``, ``checks``,
+        ``markdown``).
+    """
+    from geomprompt.utils import resolve_device
+
+    dev = resolve_device(device)
+    unknown = sorted(set(models) - set(DEFAULT_MODELS))
+    if unknown:
+        raise ValueError(f"unknown bench model(s) {unknown}; choose from {list(DEFAULT_MODELS)}")
+    if dtype not in ("fp32", "fp16", "bf16"):
+        raise ValueError(f"--dtype must be fp32, fp16 or bf16, got {dtype!r}")
+    say = progress or (lambda _msg: None)
+    checkpoints = dict(checkpoints or {})
+    specs = copy.deepcopy(DEFAULT_SPECS)
+    for key, change in (overrides or {}).items():
+        specs[key] = {**specs[key], **change}
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    sizes = input_sizes(
+        *size, da2_side=specs["da2_vits"]["input_side"], canvas=tuple(specs["metric3d_vits"]["canvas"])
+    )
+    wanted = list(dict.fromkeys(models))
+    if "geomprompt_fastest" in wanted and "geomprompt" not in wanted:
+        wanted.insert(0, "geomprompt")
+    skipped: dict[str, str] = {}
+    entries: dict[str, _Entry] = {}
+
+    def rand(*shape, scale=1.0):
+        return (torch.randn(shape, generator=gen) * scale).to(dev)
+
+    for key in wanted:
+        if key == "geomprompt_fastest":
+            continue
+        h, w = sizes[key]
+        say(f"building {key} at {h}x{w}")
+        if key == "geomprompt":
+            m, src = _prompt_module(specs[key], checkpoints.get(key), dev)
+            entries[key] = _Entry(key, m, [rand(1, 3, h, w)], m, src)
+        elif key == "geomprompt_recovery":
+            m, src = _prompt_module(specs[key], checkpoints.get(key), dev)
+            depth = m.normalise_depth(torch.rand((1, 1, h, w), generator=gen).to(dev) * 255)
+            entries[key] = _Entry(key, m, [rand(1, 3, h, w), depth], m, src)
+        elif key.startswith("da2"):
+            m, src = _da2(specs[key], checkpoints.get(key), dev)
+            entries[key] = _Entry(
+                key, lambda x, m=m: m(pixel_values=x).predicted_depth, [rand(1, 3, h, w)], m, src
+            )
+        elif key == "metric3d_vits":
+            if not metric3d_onnx:
+                skipped[key] = "no --metric3d-onnx file given (onnx-community/metric3d-vit-small)"
+                continue
+            entries[key] = _metric3d_entry(metric3d_onnx, (h, w))
+        else:
+            m, src = _segmenter(specs[key], checkpoints.get(key), dev)
+            depth = torch.rand((1, 3, h, w), generator=gen).to(dev)
+            entries[key] = _Entry(key, m, [rand(1, 3, h, w), depth], m, src)
+
+    autocast = _autocast(dev, dtype)
+    report_models: dict[str, dict[str, Any]] = {}
+    for key, e in entries.items():
+        say(f"counting {key}")
+        info: dict[str, Any] = {"label": _LABELS[key], "input_hw": list(sizes[key]), "weights": e.weights}
+        if e.module is not None:
+            info["params_m"] = sum(p.numel() for p in e.module.parameters()) / 1e6
+            try:
+                info.update(count_ops(e.fn, *[t.cpu() for t in e.inputs]).summary())
+            except Exception as err:  # a model the fake-tensor pass cannot follow
+                info["flops_error"] = f"{type(err).__name__}: {str(err)[:200]}"
+            with autocast():
+                info.update(peak_memory(e.fn, *e.inputs, module=e.module))
+        else:
+            info.update(e.counted or {})
+        report_models[key] = info
+
+    timed: dict[str, Callable[[], Any]] = {}
+    for key, e in entries.items():
+        timed[key] = (lambda e=e: _with(autocast, e.call)) if e.module is not None else e.call
+    fast_report: dict[str, dict[str, Any]] = {}
+    if "geomprompt_fastest" in wanted:
+        names = fast_paths or list_fast_paths(dev.type, compile=compile)
+        seg = _agreement_segmenter(specs, checkpoints, dev, entries)
+        gp = entries["geomprompt"]
+        fast_fns = evaluate_fast_paths(gp.module, gp.inputs[0], names, seg, say)
+        for name, (fn, info) in fast_fns.items():
+            fast_report[name] = info
+            if fn is not None:
+                timed[f"fast:{name}"] = lambda fn=fn, x=entries["geomprompt"].inputs[0]: fn(x)
+
+    say(f"timing {len(timed)} callables, {runs} rounds")
+    times = time_interleaved(timed, runs, warmup, dev, progress=say)
+    for key in entries:
+        report_models[key]["latency_ms"] = latency_stats(times[key])
+    fastest = finish_fast_paths(fast_report, times) if fast_report else None
+    if fastest is not None:
+        gp = report_models["geomprompt"]
+        report_models["geomprompt_fastest"] = {
+            "label": f"GeomPrompt, fastest path ({fastest['path']})",
+            **{k: gp[k] for k in ("input_hw", "weights", "params_m") if k in gp},
+            **fastest,
+        }
+
+    report = {
+        "device": _describe(dev),
+        "device_type": dev.type,
+        "torch": torch.__version__,
+        "frame_hw": list(size),
+        "dtype": dtype,
+        "runs": runs,
+        "warmup": warmup,
+        "weights_note": "random weights unless a checkpoint is named: latency, MACs and memory "
+        "do not depend on the weight values; prompt differences and segmentation agreement do",
+        "models": report_models,
+        "fast_paths": fast_report,
+        "skipped": skipped,
+    }
+    report["ratios"] = _ratios(report_models)
+    report["checks"] = _checks(report)
+    report["markdown"] = markdown_table(report)
+    return report
+
+
+def _with(ctx: Callable[[], Any], fn: Callable[[], Any]) -> Any:
+    with ctx():
+        return fn()
+
+
+def _describe(dev: torch.device) -> str:
+    if dev.type == "cuda":
+        return f"cuda: {torch.cuda.get_device_name(dev)}"
+    flags = cpu_bf16_support()
+    names = ",".join(k for k, v in flags.items() if v) or "no bf16 flags"
+    cpu = platform.processor() or platform.machine()
+    return f"cpu: {cpu}, {torch.get_num_threads()} threads ({names})"
+
+
+def _metric3d_entry(path: str, hw: tuple[int, int]) -> _Entry:
+    from pathlib import Path
+
+    import numpy as np
+
+    from geomprompt.export.onnx import onnx_session
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"--metric3d-onnx {path} does not exist")
+    sess = onnx_session(path)
+    inp = sess.get_inputs()[0]
+    shape = [d if isinstance(d, int) else s for d, s in zip(inp.shape, (1, 3, *hw))]
+    x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+    counted = {
+        "params_m": _onnx_params(path) / 1e6,
+        "input_hw": list(shape[-2:]),
+        "flops_note": "not counted (ONNX graph, not a PyTorch module)",
+    }
+    return _Entry("metric3d_vits", lambda: sess.run(None, {inp.name: x}), [], None, path, counted)
+
+
+def _agreement_segmenter(specs, checkpoints, dev, entries) -> nn.Module:
+    """The frozen segmenter that judges the fast paths' segmentation agreement (DFormer-Base,
+    the paper's, or its ``overrides`` replacement)."""
+    from geomprompt.models.segmenter import FrozenSegmenter
+
+    if "dformer_base" in entries:
+        model = entries["dformer_base"].module
+    else:
+        model, _ = _segmenter(specs["dformer_base"], checkpoints.get("dformer_base"), dev)
+    return FrozenSegmenter(model).to(dev)
+
+
+def _ratios(models: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """``<key>_over_geomprompt``: how many times slower each model is than GeomPrompt (medians);
+    ``eager_over_fastest``: the fastest path's speedup."""
+    out: dict[str, float] = {}
+    gp = models.get("geomprompt", {}).get("latency_ms", {}).get("median")
+    if gp:
+        for key, info in models.items():
+            med = info.get("latency_ms", {}).get("median")
+            if key not in ("geomprompt", "geomprompt_fastest") and med:
+                out[f"{key}_over_geomprompt"] = med / gp
+    fastest = models.get("geomprompt_fastest")
+    if fastest:
+        out["eager_fp32_over_fastest"] = fastest["speedup_vs_eager_fp32"]
+    return out
+
+
+def _checks(report: dict[str, Any]) -> dict[str, Any]:
+    """The issue's must-show conditions, evaluated on this run."""
+    r, models = report["ratios"], report["models"]
+    checks: dict[str, Any] = {}
+    if "da2_vitb_over_geomprompt" in r and report["dtype"] == "fp32":
+        checks["geomprompt_8x_faster_than_da2_vitb"] = r["da2_vitb_over_geomprompt"] >= 8.0
+    fastest = models.get("geomprompt_fastest")
+    if fastest:
+        checks["fastest_2_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 2.5
+        checks["fastest_seg_agreement_99"] = (fastest.get("seg_agreement") or 0.0) >= 0.99
+    return checks
+
+
+def _fmt(v: Any, spec: str = ".1f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    """The paper-style table (and the fast-path table) as Markdown."""
+    lines = [
+        f"Device: {report['device']}; frame {report['frame_hw'][0]}x{report['frame_hw'][1]}; "
+        f"{report['dtype']}; batch 1; {report['runs']} runs after {report['warmup']} warm-up.",
+        "",
+        "| model | input | params (M) | GMACs (fvcore, no attn) | GMACs (with attn) | "
+        "torch GFLOPs | latency median (ms) | p90 (ms) | peak mem (MB) | x GeomPrompt |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    gp = report["models"].get("geomprompt", {}).get("latency_ms", {}).get("median")
+    for key, m in report["models"].items():
+        lat = m.get("latency_ms", {})
+        ratio = lat["median"] / gp if gp and lat.get("median") else None
+        lines.append(
+            f"| {m.get('label', key)} | {m['input_hw'][0]}x{m['input_hw'][1]} | "
+            f"{_fmt(m.get('params_m'), '.2f')} | {_fmt(m.get('macs_g'))} | "
+            f"{_fmt(m.get('macs_with_attention_g'))} | {_fmt(m.get('torch_flops_g'))} | "
+            f"{_fmt(lat.get('median'))} | {_fmt(lat.get('p90'))} | "
+            f"{_fmt(m.get('peak_mem_mb'), '.0f')} | {_fmt(ratio, '.2f')} |"
+        )
+    if report["fast_paths"]:
+        lines += [
+            "",
+            "| prompt path | median (ms) | p90 (ms) | speedup vs eager fp32 | max abs prompt diff | "
+            "seg agreement | kept |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, p in report["fast_paths"].items():
+            lat = p.get("latency_ms", {})
+            agree = p.get("seg_agreement")
+            lines.append(
+                f"| {name} | {_fmt(lat.get('median'))} | {_fmt(lat.get('p90'))} | "
+                f"{_fmt(p.get('speedup_vs_eager_fp32'), '.2f')} | "
+                f"{_fmt(p.get('max_abs_prompt_diff'), '.2e')} | "
+                f"{_fmt(None if agree is None else 100 * agree, '.2f')}% | "
+                f"{'yes' if p.get('kept') else ('error: ' + p['error'] if 'error' in p else 'no')} |"
+            )
+    for key, why in report.get("skipped", {}).items():
+        lines.append(f"\n{key} skipped: {why}")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,311 @@
+"""RGB-D segmentation datasets in the SUN RGB-D / NYUv2 layout (and any folder laid out alike).
+
+Layout (REFERENCE.md section 5), as used by DFormer (VCIP-RGBD/DFormer, MIT licence) and
+GeminiFusion (JiaDingCN/GeminiFusion, MIT licence), for the paper "GeomPrompt"::
+
+    root/RGB/<name>.jpg       colour image
+    root/Depth/<name>.png     depth: 8-bit grey (near = 0), grey stored as RGB/RGBA, or 16-bit
+    root/labels/<name>.png    labels, 0 = unlabelled, k = class k-1   (NYUv2: root/Label/)
+    root/train.txt, test.txt  one image per line
+    root/classes.txt          optional: class names, one per line, in label order
+
+Split-file lines are either DFormer's ``RGB/<name>.jpg`` (the depth and label paths follow from
+the name) or GeminiFusion's tab-separated ``rgb<TAB>label<TAB>depth`` (paths relative to the
+root; whitespace-separated triples are accepted too).
+
+Class names: the ``classes`` argument if given, else ``root/classes.txt``, else the NYUv2 40
+names when the folder has ``Label/`` and no ``labels/`` (NYU layout), else the SUN RGB-D 37.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+from torch.utils.data import Dataset
+
+from geomprompt.constants import IGNORE_INDEX
+from geomprompt.data.classes import NYUV2_CLASSES, SUNRGBD_CLASSES
+
+
+class DatasetError(ValueError):
+    """A dataset folder, split file or image is missing, unreadable or inconsistent."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """The three files of one sample."""
+
+    name: str
+    rgb: Path
+    depth: Path
+    label: Path
+
+
+def resolve_classes(
+    root: Path, classes: Sequence[str] | str | os.PathLike | None = None
+) -> tuple[tuple[str, ...], str]:
+    """Class names and where they came from (see the module docstring for the rule).
+
+    Args:
+        root: dataset folder.
+        classes: explicit names, or a path to a names file (one per line).
+
+    Returns:
+        (names, source) where source is a short description used in error messages.
+    """
+    if classes is not None and not isinstance(classes, (str, os.PathLike)):
+        names = tuple(str(c) for c in classes)
+        source = "the classes argument"
+    else:
+        path = Path(classes) if classes is not None else root / "classes.txt"
+        if classes is None and not path.is_file():
+            if (root / "Label").is_dir() and not (root / "labels").is_dir():
+                return NYUV2_CLASSES, "the NYUv2 default (the folder has Label/)"
+            return SUNRGBD_CLASSES, "the SUN RGB-D default (no classes.txt)"
+        if not path.is_file():
+            raise DatasetError(f"class-names file {path} does not exist")
+        names = tuple(line.strip() for line in path.read_text().splitlines() if line.strip())
+        source = str(path)
+    if not names:
+        raise DatasetError(f"{source} lists no class names (expected one name per line)")
+    if len(names) > 254:
+        raise DatasetError(f"{source} lists {len(names)} classes; uint8 labels allow at most 254")
+    return names, source
+
+
+def _label_dir(root: Path) -> Path:
+    for sub in ("labels", "Label"):
+        if (root / sub).is_dir():
+            return root / sub
+    raise DatasetError(
+        f"{root} has no labels/ (SUN RGB-D layout) or Label/ (NYUv2 layout) folder; expected "
+        "root/labels/<name>.png next to root/RGB/<name>.jpg and root/Depth/<name>.png"
+    )
+
+
+def _split_file(root: Path, split: str | os.PathLike) -> Path:
+    if isinstance(split, str) and "/" not in split and not split.endswith(".txt"):
+        path = root / f"{split}.txt"
+        if path.is_file():
+            return path
+        raise DatasetError(
+            f"split file {path} does not exist; expected root/{split}.txt with one line per "
+            "image (RGB/<name>.jpg), or pass split= a path to a list file"
+        )
+    path = Path(split)
+    if not path.is_absolute() and not path.is_file():
+        path = root / path
+    if not path.is_file():
+        raise DatasetError(f"split list {split} does not exist (looked at {path})")
+    return path
+
+
+def read_split(root: Path, split: str | os.PathLike) -> list[Entry]:
+    """Parse a split file into entries; every listed file must exist.
+
+    Raises:
+        DatasetError: missing folder or split file, malformed line, missing files, empty split.
+    """
+    if not root.is_dir():
+        raise DatasetError(f"dataset folder {root} does not exist")
+    path = _split_file(root, split)
+    entries: list[Entry] = []
+    label_dir: Path | None = None
+    for number, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split("\t") if "\t" in line else line.split()
+        parts = [p.strip() for p in parts if p.strip()]
+        if len(parts) == 3:  # GeminiFusion order: rgb, label, depth
+            rgb, label, depth = (_resolve(root, p) for p in parts)
+            name = Path(parts[0]).stem
+        elif len(parts) == 1:  # DFormer: RGB/<name>.jpg
+            name = Path(parts[0]).stem
+            label_dir = label_dir or _label_dir(root)
+            rgb = _resolve(root, parts[0] if "/" in parts[0] else f"RGB/{name}.jpg")
+            depth = root / "Depth" / f"{name}.png"
+            label = label_dir / f"{name}.png"
+        else:
+            raise DatasetError(
+                f"{path}:{number}: expected 'RGB/<name>.jpg' or 'rgb<TAB>label<TAB>depth', "
+                f"got {len(parts)} fields: {raw!r}"
+            )
+        entries.append(Entry(name, rgb, depth, label))
+    if not entries:
+        raise DatasetError(f"split file {path} lists no images")
+    missing = [str(p) for e in entries for p in (e.rgb, e.depth, e.label) if not p.is_file()]
+    if missing:
+        shown = "\n  ".join(missing[:5])
+        more = f"\n  ... and {len(missing) - 5} more" if len(missing) > 5 else ""
+        raise DatasetError(
+            f"{len(missing)} file(s) listed in {path} do not exist:\n  {shown}{more}"
+        )
+    return entries
+
+
+def _resolve(root: Path, rel: str) -> Path:
+    p = Path(rel)
+    return p if p.is_absolute() else root / p
+
+
+def _open(path: Path, what: str) -> Image.Image:
+    try:
+        img = Image.open(path)
+        img.load()
+    except Exception as err:  # PIL raises many types for broken files
+        raise DatasetError(f"cannot read {what} {path}: {err}") from err
+    return img
+
+
+def load_rgb(path: Path) -> np.ndarray:
+    """An image file as ``(H, W, 3)`` uint8 in RGB order."""
+    img = _open(path, "RGB image")
+    return np.array(img.convert("RGB"))
+
+
+def load_depth(path: Path) -> np.ndarray:
+    """A depth PNG as ``(H, W)`` uint8 (near = 0 as stored).
+
+    8-bit grey is returned as is; RGB/RGBA/LA with equal colour channels give channel 0;
+    16-bit (or 32-bit integer) depth is mapped with ``clip(d/256, 0, 255)``
+    (:func:`geomprompt.corruptions.exact.to_uint8_depth`).
+    """
+    img = _open(path, "depth map")
+    arr = np.array(img)
+    if img.mode in ("RGB", "RGBA", "LA"):
+        colour = arr[..., :3] if img.mode != "LA" else arr[..., :1]
+        if img.mode != "LA" and not (
+            np.array_equal(colour[..., 0], colour[..., 1])
+            and np.array_equal(colour[..., 0], colour[..., 2])
+        ):
+            raise DatasetError(
+                f"depth map {path} is a colour image whose channels differ; expected a grey "
+                "depth PNG (8-bit, or 16-bit, or RGB/RGBA with R=G=B)"
+            )
+        return np.ascontiguousarray(colour[..., 0])
+    if img.mode == "L":
+        return arr
+    if img.mode.startswith("I"):
+        from geomprompt.corruptions.exact import to_uint8_depth
+
+        return to_uint8_depth(arr)
+    raise DatasetError(
+        f"depth map {path} has PIL mode {img.mode!r}; expected 8-bit grey (L), 16-bit (I;16) "
+        "or RGB/RGBA with equal channels"
+    )
+
+
+def load_label(path: Path, num_classes: int, source: str = "") -> np.ndarray:
+    """A label PNG as ``(H, W)`` int64 class indices: stored ``k`` -> ``k - 1``, 0 and 255 ->
+    255 (ignore).
+
+    Raises:
+        DatasetError: colour labels or a value above ``num_classes``.
+    """
+    img = _open(path, "label map")
+    if img.mode not in ("L", "P") and not img.mode.startswith("I"):
+        raise DatasetError(
+            f"label map {path} has PIL mode {img.mode!r}; expected single-channel uint8 "
+            "labels (0 = unlabelled, k = class k-1), not a colour-coded image"
+        )
+    raw = np.asarray(img).astype(np.int64)
+    bad = (raw > num_classes) & (raw != 255)
+    if bad.any():
+        value = int(raw[bad].max())
+        raise DatasetError(
+            f"label map {path} holds value {value}, but there are {num_classes} classes "
+            f"(from {source or 'the class list'}), so stored labels must be 0..{num_classes} "
+            "(or 255); add a classes.txt listing all classes or pass classes="
+        )
+    return np.where((raw == 0) | (raw == 255), IGNORE_INDEX, raw - 1)
+
+
+class RGBDDataset(Dataset):
+    """RGB-D semantic segmentation samples from a SUN RGB-D/NYUv2-style folder.
+
+    Each item is a dict. Without a transform: ``rgb`` ``(H, W, 3)`` uint8 (RGB order),
+    ``depth_u8`` ``(H, W)`` uint8, ``label`` ``(H, W)`` int64 (255 = ignore), ``index``,
+    ``name``. With :class:`~geomprompt.data.transforms.TrainTransform` or ``EvalTransform``:
+    ``rgb`` ``(3, H, W)`` float ImageNet-normalised, ``depth`` ``(1, H, W)`` float on the 0..255
+    scale, ``depth_u8`` ``(H, W)`` uint8 tensor, ``label`` ``(H, W)`` int64 tensor.
+
+    Args:
+        root: dataset folder.
+        split: ``"train"``, ``"test"`` (``root/<split>.txt``) or a path to a list file.
+        transform: called as ``transform(sample)`` on the raw dict.
+        classes: class names, or a path to a names file; default: see the module docstring.
+        depth_fn: optional ``depth_fn(depth_u8, index) -> depth_u8`` applied to the raw depth
+            before the transform (e.g. a corruption at the stored resolution).
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        split: str | os.PathLike = "train",
+        transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+        classes: Sequence[str] | str | os.PathLike | None = None,
+        depth_fn: Callable[[np.ndarray, int], np.ndarray] | None = None,
+    ) -> None:
+        self.root = Path(root)
+        self.entries = read_split(self.root, split)
+        self.classes, self._class_source = resolve_classes(self.root, classes)
+        self.transform = transform
+        self.depth_fn = depth_fn
+        self.split = split
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    @property
+    def names(self) -> list[str]:
+        return [e.name for e in self.entries]
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Forward the epoch to the transform (random augmentation depends on it)."""
+        if hasattr(self.transform, "set_epoch"):
+            self.transform.set_epoch(epoch)
+
+    def load(self, index: int) -> dict[str, Any]:
+        """The raw sample ``index`` (numpy arrays, no transform), with size checks."""
+        e = self.entries[index]
+        rgb = load_rgb(e.rgb)
+        depth = load_depth(e.depth)
+        label = load_label(e.label, self.num_classes, self._class_source)
+        if not (rgb.shape[:2] == depth.shape == label.shape):
+            raise DatasetError(
+                f"sizes of sample {e.name!r} disagree: RGB {e.rgb} is {rgb.shape[0]}x"
+                f"{rgb.shape[1]}, depth {e.depth} is {depth.shape[0]}x{depth.shape[1]}, "
+                f"label {e.label} is {label.shape[0]}x{label.shape[1]}; all three must match"
+            )
+        if self.depth_fn is not None:
+            depth = np.asarray(self.depth_fn(depth, index))
+            if depth.dtype != np.uint8 or depth.shape != label.shape:
+                raise DatasetError(
+                    f"depth_fn must return uint8 {label.shape}, got {depth.dtype} {depth.shape}"
+                )
+        return {"rgb": rgb, "depth_u8": depth, "label": label, "index": index, "name": e.name}
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        sample = self.load(index)
+        return self.transform(sample) if self.transform is not None else sample
+
+    def __repr__(self) -> str:
+        return (
+            f"RGBDDataset(root={str(self.root)!r}, split={str(self.split)!r}, "
+            f"n={len(self)}, classes={self.num_classes})"
+        )

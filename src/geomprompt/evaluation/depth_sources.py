@@ -1,0 +1,348 @@
+"""What goes into the frozen segmenter's depth input: every depth source of the paper.
+
+For "GeomPrompt" (paper in ``paper/geomprompt.tex``; authors' code kja7/geomprompt, MIT;
+REFERENCE.md sections 5-9). A source does two things per test image:
+
+1. :meth:`DepthSource.depth_map` makes the 8-bit depth ``(H,W)`` at the image's native size from
+   the raw sample (GT depth, zeros, the corrupted GT depth, a depth estimator's output, a
+   handcrafted control), or ``None`` for GeomPrompt, which needs none. The data transform then
+   resizes it like the dataset's own depth (``geminifusion`` protocol).
+2. :meth:`DepthSource.forward` is the ``forward(rgb, depth)`` that the protocols call once per
+   scale and flip; prompt sources recompute the prompt there from the (resized, flipped) RGB.
+
+Sources: ``gt``; ``zeros`` (RGB only: depth 0 before normalisation, as the paper); ``broken``
+(the corrupted depth itself); ``geomprompt``; ``recovery`` (GeomPrompt-Recovery on the corrupted
+depth); ``da2``, ``da2-metric-indoor`` (Depth Anything V2); ``metric3d`` (Metric3Dv2 ViT-S, ONNX);
+``luminance``, ``canny``, ``laplacian``, ``scharr`` (handcrafted controls).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from geomprompt.baselines.handcrafted import HANDCRAFTED, HandcraftedParams, handcrafted_depth
+from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+
+__all__ = [
+    "CORRUPTED_SOURCES",
+    "DEPTH_SOURCES",
+    "PROMPT_SOURCES",
+    "DepthSource",
+    "build_depth_source",
+    "load_prompt_module",
+]
+
+#: Every ``--depth-source``, with a one-line description.
+DEPTH_SOURCES: dict[str, str] = {
+    "gt": "the dataset's depth (upper bound)",
+    "zeros": "RGB only: depth 0 before normalisation",
+    "geomprompt": "GeomPrompt prompt from RGB (needs --prompt-checkpoint)",
+    "recovery": "GeomPrompt-Recovery on the corrupted depth (needs --prompt-checkpoint, "
+    "--corruption, --severity)",
+    "broken": "the corrupted depth itself (needs --corruption, --severity)",
+    "da2": "Depth Anything V2 (relative; the paper uses ViT-B)",
+    "da2-metric-indoor": "Depth Anything V2 metric indoor (Hypersim)",
+    "metric3d": "Metric3Dv2 ViT-S from its ONNX export",
+    "luminance": "handcrafted: luminance grey",
+    "canny": "handcrafted: Canny edge distance blended with zero depth",
+    "laplacian": "handcrafted: |Laplacian| normalised",
+    "scharr": "handcrafted: thresholded Scharr distance, smoothed, blended with zero depth",
+}
+PROMPT_SOURCES = ("geomprompt", "recovery")
+CORRUPTED_SOURCES = ("broken", "recovery")
+_PROMPT_MODEL = {"geomprompt": "geomprompt_vits16", "recovery": "geomprompt_recovery_vits16"}
+_PROMPT_TASK = {"geomprompt": "prompt", "recovery": "recovery"}
+_VARIANT_NAMES = {
+    "constant_scale": "constant s=80",
+    "no_adapter": "no PromptAdapter",
+    "no_lowpass": "no low-pass",
+    "no_regularisers": "no TV/magnitude reg.",
+    "frozen_vit": "frozen ViT",
+}
+
+
+def _prompt_variant(directory: Path, kwargs: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """The paper ablation a prompt checkpoint stands for, from its model options and (when the
+    checkpoint sits in a training run folder) the run's ``config.yaml``."""
+    options: dict[str, Any] = {
+        k: kwargs[k] for k in ("use_adapter", "use_lowpass", "freeze_encoder") if k in kwargs
+    }
+    run_cfg: dict[str, Any] = {}
+    for candidate in (directory / "config.yaml", directory.parent / "config.yaml"):
+        if candidate.is_file():
+            import yaml
+
+            try:
+                run_cfg = yaml.safe_load(candidate.read_text()) or {}
+            except yaml.YAMLError:
+                run_cfg = {}
+            break
+    for key in ("ablation", "constant_scale", "tv_weight", "l1_weight", "epochs"):
+        if key in run_cfg:
+            options[key] = run_cfg[key]
+    if options.get("ablation"):
+        return _VARIANT_NAMES.get(options["ablation"], str(options["ablation"])), options
+    if options.get("freeze_encoder"):
+        return _VARIANT_NAMES["frozen_vit"], options
+    if options.get("use_adapter") is False:
+        return _VARIANT_NAMES["no_adapter"], options
+    if options.get("use_lowpass") is False:
+        return _VARIANT_NAMES["no_lowpass"], options
+    if options.get("constant_scale"):
+        return _VARIANT_NAMES["constant_scale"], options
+    if options.get("tv_weight") == 0 and options.get("l1_weight") == 0:
+        return _VARIANT_NAMES["no_regularisers"], options
+    return "full", options
+
+
+def load_prompt_module(
+    prompt: str | os.PathLike | nn.Module, source: str, segmenter_name: str | None
+) -> tuple[nn.Module, dict[str, Any]]:
+    """Load (or check) the prompt module of ``source`` (``geomprompt`` / ``recovery``).
+
+    Args:
+        prompt: a checkpoint folder / run folder / weights file, or a built module.
+        source: ``"geomprompt"`` or ``"recovery"``.
+        segmenter_name: the frozen segmenter's registered name; a checkpoint trained for another
+            segmenter is refused.
+
+    Returns:
+        ``(module in eval mode, info)`` where ``info`` has ``prompt_checkpoint``,
+        ``prompt_variant`` and ``prompt_options``.
+    """
+    want_recovery = source == "recovery"
+    if isinstance(prompt, nn.Module):
+        if getattr(prompt, "family", None) != "geomprompt":
+            raise ValueError(f"{type(prompt).__name__} is not a GeomPrompt module")
+        if bool(getattr(prompt, "is_recovery", False)) != want_recovery:
+            raise ValueError(
+                f"--depth-source {source} needs a {_PROMPT_MODEL[source]} module, got "
+                f"{getattr(prompt, 'model_name', type(prompt).__name__)}"
+            )
+        kwargs = dict(getattr(prompt, "model_kwargs", {}))
+        return prompt.eval(), {
+            "prompt_checkpoint": None,
+            "prompt_variant": _prompt_variant(Path("."), kwargs)[0],
+            "prompt_options": _prompt_variant(Path("."), kwargs)[1],
+        }
+    from geomprompt.models.io import from_pretrained, read_config, resolve_checkpoint_dir
+
+    directory = resolve_checkpoint_dir(prompt)
+    config = read_config(directory)
+    name = config.get("model")
+    task = config.get("task")
+    if name != _PROMPT_MODEL[source] or (task is not None and task != _PROMPT_TASK[source]):
+        other = "geomprompt" if want_recovery else "recovery"
+        raise ValueError(
+            f"{directory} holds a {name} checkpoint (task {task!r}), but --depth-source {source} "
+            f"needs {_PROMPT_MODEL[source]}; use --depth-source {other} with it, or pass a "
+            f"checkpoint trained with `geomprompt train --method {_PROMPT_TASK[source]}`"
+        )
+    trained_for = config.get("segmenter")
+    if trained_for and segmenter_name and trained_for != segmenter_name:
+        raise ValueError(
+            f"{directory} was trained for the frozen segmenter {trained_for}, but --segmenter is "
+            f"{segmenter_name}: a prompt only fits the segmenter it was trained against; pass "
+            f"--segmenter {trained_for} (and its checkpoint) or a prompt trained for "
+            f"{segmenter_name}"
+        )
+    module = from_pretrained(directory, expected_model=_PROMPT_MODEL[source]).eval()
+    variant, options = _prompt_variant(directory, config.get("kwargs", {}))
+    return module, {
+        "prompt_checkpoint": str(directory),
+        "prompt_variant": variant,
+        "prompt_options": options,
+    }
+
+
+class DepthSource:
+    """One depth source bound to a frozen segmenter (see the module docstring).
+
+    Build it with :func:`build_depth_source`.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        segmenter: nn.Module,
+        *,
+        prompt: nn.Module | None = None,
+        estimator: Any = None,
+        corruption: str | None = None,
+        severity: float | None = None,
+        seed: int = 12345,
+        handcrafted: HandcraftedParams | None = None,
+        info: dict[str, Any] | None = None,
+    ) -> None:
+        self.name = name
+        self.segmenter = segmenter
+        self.prompt = prompt
+        self.estimator = estimator
+        self.corruption = corruption
+        self.severity = severity
+        self.seed = seed
+        self.handcrafted = handcrafted
+        self.info = dict(info or {})
+
+    # --------------------------------------------------------------- per-image depth
+    def depth_map(self, raw: dict[str, Any]) -> np.ndarray | None:
+        """8-bit depth ``(H,W)`` uint8 for a raw sample (``rgb`` (H,W,3) uint8, ``depth_u8``,
+        ``index``), or ``None`` when the source needs no depth (``geomprompt``)."""
+        name = self.name
+        if name == "geomprompt":
+            return None
+        if name in ("gt", "broken", "recovery"):
+            depth = np.asarray(raw["depth_u8"])
+            if depth.dtype != np.uint8:
+                raise ValueError(f"sample {raw.get('name')}: depth_u8 must be uint8")
+            if name == "gt":
+                return depth
+            from geomprompt.corruptions import corrupt, eval_rng
+
+            rng = eval_rng(int(raw["index"]), self.seed)
+            return corrupt(depth, self.corruption, float(self.severity), rng)
+        rgb = np.asarray(raw["rgb"])
+        if name == "zeros":
+            return np.zeros(rgb.shape[:2], np.uint8)
+        if name in HANDCRAFTED:
+            return handcrafted_depth(rgb, name, self.handcrafted)
+        return self.estimator.depth_u8(rgb)
+
+    # ------------------------------------------------------------------- the model
+    def _prompt(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        if self.name == "recovery":
+            return self.prompt.forward_u8(rgb, depth)[0]
+        return self.prompt(rgb)[0]
+
+    def forward(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        """``(B,3,h,w)``, ``(B,1,h,w)`` 0..255 or None -> native logits (DFormer: ``(B,K,h,w)``;
+        GeminiFusion: the ensemble at ``h/4 x w/4``). ``h, w`` multiples of 32."""
+        seg = self.segmenter
+        if self.prompt is not None:
+            depth_in = seg.depth_input_from_prompt(self._prompt(rgb, depth))
+        else:
+            if depth is None:
+                raise ValueError(f"depth source {self.name} produced no depth")
+            depth_in = seg.depth_input_from_u8(depth)
+        return seg.forward_native(seg.rgb_input(rgb), depth_in)
+
+    __call__ = forward
+
+    @torch.no_grad()
+    def depth_view(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        """What the segmenter receives at scale 1, on the 8-bit scale, for figures:
+        ``(B,3,H,W), (B,1,H,W)|None -> (B,1,H,W)`` (a prompt is un-normalised,
+        ``(p*0.28 + 0.48)*255``, channel 0)."""
+        if self.prompt is None:
+            return depth.float()
+        from geomprompt.training.tasks import pad_to_multiple
+
+        h, w = rgb.shape[-2:]
+        d = pad_to_multiple(depth) if depth is not None else None
+        prompt = self._prompt(pad_to_multiple(rgb), d)
+        return ((prompt[:, :1] * DEPTH_STD + DEPTH_MEAN) * 255.0)[..., :h, :w].float()
+
+    def metadata(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"depth_source": self.name}
+        out.update(self.info)
+        if self.estimator is not None and hasattr(self.estimator, "describe"):
+            out["depth_model"] = self.estimator.describe()
+        if self.name in HANDCRAFTED:
+            from dataclasses import asdict
+
+            out["handcrafted_params"] = asdict(self.handcrafted or HandcraftedParams())
+        return out
+
+
+def build_depth_source(
+    name: str,
+    segmenter: nn.Module,
+    *,
+    prompt_checkpoint: str | os.PathLike | nn.Module | None = None,
+    corruption: str | None = None,
+    severity: float | None = None,
+    depth_model: Any = None,
+    device: str | torch.device = "cpu",
+    seed: int = 12345,
+    handcrafted: HandcraftedParams | None = None,
+    da2_input_size: int = 518,
+    focal: float | None = None,
+    amp: bool = True,
+) -> DepthSource:
+    """Build the depth source ``name`` (one of :data:`DEPTH_SOURCES`) for a frozen segmenter.
+
+    Args:
+        name: the source.
+        segmenter: a :class:`~geomprompt.models.segmenter.FrozenSegmenter`.
+        prompt_checkpoint: ``geomprompt`` / ``recovery``: checkpoint path or built module.
+        corruption, severity: ``broken`` / ``recovery``: which corruption, how strong.
+        depth_model: ``da2*``: a local folder, cached HF id or built ``transformers`` model;
+            ``metric3d``: the ONNX file (or folder); ``None`` looks in the HF cache.
+        device: where the prompt module / estimator runs.
+        seed: evaluation seed of the corruptions (image ``i`` uses ``seed + i*10007``).
+        handcrafted: operator settings of the handcrafted controls.
+        da2_input_size: Depth Anything V2's resize target (518).
+        focal: Metric3D focal length in pixels (default: the Kinect's 518.86).
+        amp: float16 autocast for Depth Anything on CUDA.
+    """
+    if name not in DEPTH_SOURCES:
+        raise ValueError(f"unknown depth source {name!r}; choose one of {', '.join(DEPTH_SOURCES)}")
+    if name in CORRUPTED_SOURCES:
+        from geomprompt.corruptions import list_corruptions
+
+        if corruption is None or severity is None:
+            raise ValueError(
+                f"--depth-source {name} needs --corruption and --severity (corruptions: "
+                f"{', '.join(list_corruptions())}; severity in [0, 1])"
+            )
+        if corruption not in list_corruptions():
+            raise ValueError(
+                f"unknown corruption {corruption!r}; choose one of {', '.join(list_corruptions())}"
+            )
+    elif corruption is not None:
+        raise ValueError(
+            f"--corruption applies to the broken and recovery sources only, not {name}; use "
+            "--depth-source broken to evaluate the corrupted depth itself"
+        )
+    if name not in PROMPT_SOURCES and prompt_checkpoint is not None:
+        raise ValueError(f"--prompt-checkpoint is only used by geomprompt/recovery, not {name}")
+    prompt, estimator, info = None, None, {}
+    if name in PROMPT_SOURCES:
+        if prompt_checkpoint is None:
+            raise ValueError(
+                f"--depth-source {name} needs --prompt-checkpoint (a folder written by "
+                f"`geomprompt train --method {_PROMPT_TASK[name]}`, or its run folder)"
+            )
+        seg_name = getattr(getattr(segmenter, "model", segmenter), "model_name", None)
+        prompt, info = load_prompt_module(prompt_checkpoint, name, seg_name)
+        prompt = prompt.to(device)
+    elif name in ("da2", "da2-metric-indoor"):
+        from geomprompt.baselines.depth_anything import DepthAnythingV2
+
+        kind = "metric" if name == "da2-metric-indoor" else "relative"
+        estimator = DepthAnythingV2(
+            depth_model, name=name, kind=kind, device=device, input_size=da2_input_size, fp16=amp
+        )
+    elif name == "metric3d":
+        from geomprompt.baselines.metric3d import DEFAULT_FOCAL, Metric3DOnnx
+
+        estimator = Metric3DOnnx(
+            depth_model, device=str(device), focal=DEFAULT_FOCAL if focal is None else focal
+        )
+    return DepthSource(
+        name,
+        segmenter,
+        prompt=prompt,
+        estimator=estimator,
+        corruption=corruption,
+        severity=None if severity is None else float(severity),
+        seed=seed,
+        handcrafted=handcrafted,
+        info=info,
+    )

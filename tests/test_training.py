@@ -1,0 +1,189 @@
+"""The training loop: frozen segmenter, schedules, exact resume, DDP equivalence, configs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from geomprompt.models import create_model
+from geomprompt.models.io import save_pretrained
+from geomprompt.training.cli import train_prompt, train_segmenter
+from geomprompt.training.config import (
+    PromptTrainConfig,
+    SegmenterTrainConfig,
+    add_config_arguments,
+    config_from_args,
+    config_from_yaml_text,
+    dump_yaml,
+)
+from geomprompt.training.loop import TrainingError, fit
+from geomprompt.training.schedule import lr_factor, residual_scale
+from geomprompt.training.tasks import PromptTask
+
+from helpers import write_tiny_dataset
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return write_tiny_dataset(tmp_path_factory.mktemp("data"), n_train=10, n_test=2)
+
+
+@pytest.fixture(scope="module")
+def seg_ckpt(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    model = create_model("dformer_tiny", num_classes=4, decoder_channels=32)
+    return save_pretrained(model, tmp_path_factory.mktemp("seg") / "ckpt")
+
+
+def _cfg(data, out, seg_ckpt, **kw) -> PromptTrainConfig:
+    base = dict(
+        data=str(data), out=str(out), segmenter="dformer_tiny", segmenter_checkpoint=str(seg_ckpt),
+        encoder="vit_tiny_patch16_224", image_size=64, epochs=3, batch_size=2, effective_batch=4,
+        crop="64x64", scales=[0.75, 1.0], warmup_epochs=1, workers=0, val_fraction=0.2,
+        ema_rate=0.1, checkpoint_every=1, lr_encoder=1e-3, lr_decoder=1e-3,
+    )
+    base.update(kw)
+    return PromptTrainConfig(**base)
+
+
+def test_schedule_formulas():
+    assert lr_factor(0, 10, 100) == pytest.approx(0.1)
+    assert lr_factor(9, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(10, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(55, 10, 100) == pytest.approx(0.5**0.9)
+    assert residual_scale(0, 300) == 15.0 and residual_scale(299, 300) == 80.0
+    assert residual_scale(1, 3) == pytest.approx(47.5)
+
+
+def test_training_changes_only_prompt_and_follows_schedules(data, seg_ckpt, tmp_path):
+    cfg = _cfg(data, tmp_path / "run", seg_ckpt)
+    seg_before = load_file(str(seg_ckpt / "model.safetensors"))
+    task = PromptTask()
+    summary = fit(task, cfg)
+    after = task.segmenter.model.state_dict()
+    for k, v in seg_before.items():
+        assert torch.equal(after[k], v), f"segmenter entry {k} changed"
+    # 8 train images / global batch 4 -> 2 steps per epoch, 3 epochs, 2 warm-up steps.
+    hist = [h for h in summary["history"] if "loss" in h]
+    assert [h["step"] for h in hist] == [1, 2, 3, 4, 5, 6]
+    for h in hist:
+        expected = lr_factor(h["step"] - 1, 2, 6) * 1e-3
+        assert h["lr"] == pytest.approx([expected, expected])
+        assert h["residual_scale"] == residual_scale((h["step"] - 1) // 2, 3)
+    run = Path(cfg.out)
+    assert (run / "config.yaml").is_file() and (run / "best" / "config.json").is_file()
+    meta = json.loads((run / "best" / "config.json").read_text())
+    assert meta["segmenter"] == "dformer_tiny" and meta["task"] == "prompt"
+    # The prompt module's weights moved.
+    init = create_model("geomprompt_vits16", encoder="vit_tiny_patch16_224", image_size=64)
+    trained = load_file(str(run / "last" / "model.safetensors"))
+    assert not torch.equal(trained["decoder.conv1.weight"], init.state_dict()["decoder.conv1.weight"])
+
+
+def test_resume_mid_epoch_is_exact(data, seg_ckpt, tmp_path):
+    full = _cfg(data, tmp_path / "full", seg_ckpt, method="recovery")
+    fit(PromptTask(), full)
+    part = _cfg(data, tmp_path / "part", seg_ckpt, method="recovery")
+    with pytest.raises(TrainingError, match="stopped after 3"):
+        fit(PromptTask(), part, stop_after_steps=3)  # mid-epoch 2
+    fit(PromptTask(), part, resume=True)
+    a = load_file(str(tmp_path / "full" / "last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "last" / "model.safetensors"))
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    ea = load_file(str(tmp_path / "full" / "last" / "ema.safetensors"))
+    eb = load_file(str(tmp_path / "part" / "last" / "ema.safetensors"))
+    assert all(torch.equal(ea[k], eb[k]) for k in ea)
+
+
+def test_existing_run_needs_resume_or_force(data, seg_ckpt, tmp_path):
+    cfg = _cfg(data, tmp_path / "run", seg_ckpt, epochs=1)
+    train_prompt(cfg)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_prompt(cfg)
+    train_prompt(cfg, force=True)
+    with pytest.raises(FileNotFoundError, match="no last"):
+        train_prompt(_cfg(data, tmp_path / "fresh", seg_ckpt), resume=True)
+
+
+def test_non_finite_loss_stops_with_step_and_batch(data, seg_ckpt, tmp_path, monkeypatch):
+    task = PromptTask()
+    real = task.loss
+    calls = {"n": 0}
+
+    def poisoned(net, batch, device, cfg):
+        loss, logs = real(net, batch, device, cfg)
+        calls["n"] += 1
+        return (loss * float("nan") if calls["n"] == 3 else loss), logs
+
+    monkeypatch.setattr(task, "loss", poisoned)
+    with pytest.raises(TrainingError, match="non-finite loss at optimizer step 1") as err:
+        fit(task, _cfg(data, tmp_path / "run", seg_ckpt))
+    assert "images [" in str(err.value)
+    assert (tmp_path / "run" / "last" / "model.safetensors").is_file()  # step 1 was kept
+
+
+def test_config_round_trip_and_flag_override(tmp_path):
+    cfg = PromptTrainConfig(data="d", out="o", epochs=7, scales=[1.0, 1.5], flip=False)
+    again = config_from_yaml_text(dump_yaml(cfg), PromptTrainConfig)
+    assert again == cfg
+    path = tmp_path / "c.yaml"
+    path.write_text(dump_yaml(cfg))
+    p = argparse.ArgumentParser()
+    add_config_arguments(p, PromptTrainConfig)
+    args = p.parse_args(["--config", str(path), "--epochs", "9", "--method", "recovery"])
+    got = config_from_args(args, PromptTrainConfig)
+    assert got.epochs == 9 and got.method == "recovery" and got.flip is False
+    path.write_text("epochz: 3\n")
+    with pytest.raises(ValueError, match="unknown settings \\['epochz'\\]"):
+        config_from_args(p.parse_args(["--config", str(path)]), PromptTrainConfig)
+
+
+def test_train_segmenter_then_prompt_from_run_folder(data, tmp_path):
+    seg_cfg = SegmenterTrainConfig(
+        data=str(data), out=str(tmp_path / "seg"), segmenter="geminifusion_mit_b0", epochs=1,
+        batch_size=2, effective_batch=4, crop="64x64", scales=[1.0], warmup_epochs=0,
+        workers=0, lr=1e-3,
+    )
+    summary = train_segmenter(seg_cfg)
+    assert summary["steps"] == 2 and (tmp_path / "seg" / "best" / "model.safetensors").is_file()
+    cfg = _cfg(data, tmp_path / "gp", tmp_path / "seg", segmenter="geminifusion_mit_b0", epochs=1)
+    assert train_prompt(cfg)["steps"] == 2
+
+
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
+def test_torchrun_two_processes_match_one(data, seg_ckpt, tmp_path):
+    common = [
+        "--data", str(data), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
+        str(seg_ckpt), "--encoder", "vit_tiny_patch16_224", "--image-size", "64", "--epochs",
+        "2", "--batch-size", "2", "--effective-batch", "4", "--crop", "64x64", "--workers", "0",
+        "--warmup-epochs", "1", "--val-fraction", "0.2", "--lr-encoder", "1e-3",
+        "--lr-decoder", "1e-3", "--device", "cpu",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    one = subprocess.run(
+        [sys.executable, "-m", "geomprompt", "train", *common, "--out", str(tmp_path / "one")],
+        env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert one.returncode == 0, one.stderr[-3000:]
+    two = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port",
+         "29517", "-m", "geomprompt", "train", *common, "--out", str(tmp_path / "two")],
+        env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert two.returncode == 0, two.stderr[-3000:]
+    h1 = json.loads((tmp_path / "one" / "summary.json").read_text())["history"]
+    h2 = json.loads((tmp_path / "two" / "summary.json").read_text())["history"]
+    l1 = [h["loss"] for h in h1 if "loss" in h]
+    l2 = [h["loss"] for h in h2 if "loss" in h]
+    assert len(l1) == len(l2) == 4
+    assert l1 == pytest.approx(l2, rel=1e-4, abs=1e-5)
+    assert h2[0]["residual_scale"] == h1[0]["residual_scale"]
