@@ -9,8 +9,12 @@ from PIL import Image
 
 
 def write_tiny_dataset(
-    root: Path, n_train: int = 8, n_test: int = 4, size: tuple[int, int] = (64, 64),
-    num_classes: int = 4, seed: int = 0,
+    root: Path,
+    n_train: int = 8,
+    n_test: int = 4,
+    size: tuple[int, int] = (64, 64),
+    num_classes: int = 4,
+    seed: int = 0,
 ) -> Path:
     """Scenes whose label is a function of depth bands and colour, so a model can learn them."""
     rng = np.random.default_rng(seed)

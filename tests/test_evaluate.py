@@ -94,7 +94,13 @@ def test_every_depth_source_reaches_the_segmenter(world, source: str) -> None:
     seg = _segmenter(world)
     seen = _record(seg)
     result = evaluate(
-        world["data"], seg, None, source, protocol="single", max_images=2, progress=False,
+        world["data"],
+        seg,
+        None,
+        source,
+        protocol="single",
+        max_images=2,
+        progress=False,
         **_options(world, source),
     )
     assert REQUIRED_KEYS <= set(result)
@@ -112,9 +118,8 @@ def test_every_depth_source_reaches_the_segmenter(world, source: str) -> None:
     if source in ("geomprompt", "recovery"):
         from geomprompt.evaluation.depth_sources import load_prompt_module
 
-        module, info = load_prompt_module(world[_options(world, source)["prompt_checkpoint"].name
-                                                if source == "recovery" else "prompt"],
-                                          source, "dformer_tiny")
+        key = "recovery" if source == "recovery" else "prompt"
+        module, _ = load_prompt_module(world[key], source, "dformer_tiny")
         rgb = EvalTransform("single")(raw)["rgb"][None]
         rgb = torch.nn.functional.pad(rgb, (0, 16))
         if source == "recovery":
@@ -178,8 +183,13 @@ def test_prompt_checkpoint_and_argument_checks(world, tmp_path: Path) -> None:
         evaluate(world["data"], seg, None, "geomprompt", prompt_checkpoint=tmp_path / "gf_prompt")
     with pytest.raises(ValueError, match="--depth-source geomprompt with it"):
         evaluate(
-            world["data"], seg, None, "recovery", prompt_checkpoint=world["prompt"],
-            corruption="noise", severity=0.5,
+            world["data"],
+            seg,
+            None,
+            "recovery",
+            prompt_checkpoint=world["prompt"],
+            corruption="noise",
+            severity=0.5,
         )
     with pytest.raises(ValueError, match="needs --corruption"):
         evaluate(world["data"], seg, None, "recovery", prompt_checkpoint=world["recovery"])

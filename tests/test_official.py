@@ -40,11 +40,17 @@ def _official_file(tmp_path: Path, model, wrapper: str, extra: dict) -> Path:
 @pytest.mark.parametrize(
     ("name", "wrapper", "extra"),
     [
-        ("dformer_tiny", "model",
-         {f"backbone.norm{i}.{p}": torch.ones(4) for i in range(4) for p in ("weight", "bias")}),
+        (
+            "dformer_tiny",
+            "model",
+            {f"backbone.norm{i}.{p}": torch.ones(4) for i in range(4) for p in ("weight", "bias")},
+        ),
         ("dformer_tiny", "state_dict", {}),
-        ("geminifusion_mit_b0", "segmenter",
-         {f"score_predictor.{i}.weight": torch.ones(2) for i in range(80)}),
+        (
+            "geminifusion_mit_b0",
+            "segmenter",
+            {f"score_predictor.{i}.weight": torch.ones(2) for i in range(80)},
+        ),
     ],
 )
 def test_official_round_trip(tmp_path, name, wrapper, extra):
@@ -83,7 +89,9 @@ def test_wrong_variant_is_named(tmp_path):
 
 
 def test_wrong_class_count_is_named(tmp_path):
-    path = _official_file(tmp_path, create_model("geminifusion_mit_b0", num_classes=40), "segmenter", {})
+    path = _official_file(
+        tmp_path, create_model("geminifusion_mit_b0", num_classes=40), "segmenter", {}
+    )
     with pytest.raises(CheckpointError, match="geminifusion_mit_b0 with num_classes=40"):
         load_official_checkpoint(create_model("geminifusion_mit_b0", num_classes=37), path)
 

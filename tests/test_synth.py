@@ -115,6 +115,10 @@ def test_every_class_appears_in_a_small_set():
 
 def test_classes_share_materials_and_differ_by_geometry():
     """Cabinets in the wall's own texture and tables in the floor's exist (depth is needed)."""
+
+    def same(a, b) -> bool:  # the same texture field (jittered copies keep kind and offset)
+        return a.kind == b.kind and np.array_equal(a.offset, b.offset)
+
     wall_cab = floor_table = 0
     for i in range(40):
         s = sample_scene(np.random.default_rng(i), *SIZE)
@@ -122,7 +126,6 @@ def test_classes_share_materials_and_differ_by_geometry():
         floor = s.materials[s.room_material[0]]
         for surf, lab in enumerate(s.surf_label[6:], 6):
             m = s.materials[s.surf_material[surf]]
-            same = lambda a, b: a.kind == b.kind and np.array_equal(a.offset, b.offset)  # noqa: E731
             wall_cab += lab == LABEL["cabinet"] and same(m, wall)
             floor_table += lab == LABEL["table"] and same(m, floor)
     assert wall_cab > 0 and floor_table > 0

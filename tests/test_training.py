@@ -45,10 +45,24 @@ def seg_ckpt(tmp_path_factory) -> Path:
 
 def _cfg(data, out, seg_ckpt, **kw) -> PromptTrainConfig:
     base = dict(
-        data=str(data), out=str(out), segmenter="dformer_tiny", segmenter_checkpoint=str(seg_ckpt),
-        encoder="vit_tiny_patch16_224", image_size=64, epochs=3, batch_size=2, effective_batch=4,
-        crop="64x64", scales=[0.75, 1.0], warmup_epochs=1, workers=0, val_fraction=0.2,
-        ema_rate=0.1, checkpoint_every=1, lr_encoder=1e-3, lr_decoder=1e-3,
+        data=str(data),
+        out=str(out),
+        segmenter="dformer_tiny",
+        segmenter_checkpoint=str(seg_ckpt),
+        encoder="vit_tiny_patch16_224",
+        image_size=64,
+        epochs=3,
+        batch_size=2,
+        effective_batch=4,
+        crop="64x64",
+        scales=[0.75, 1.0],
+        warmup_epochs=1,
+        workers=0,
+        val_fraction=0.2,
+        ema_rate=0.1,
+        checkpoint_every=1,
+        lr_encoder=1e-3,
+        lr_decoder=1e-3,
     )
     base.update(kw)
     return PromptTrainConfig(**base)
@@ -85,7 +99,9 @@ def test_training_changes_only_prompt_and_follows_schedules(data, seg_ckpt, tmp_
     # The prompt module's weights moved.
     init = create_model("geomprompt_vits16", encoder="vit_tiny_patch16_224", image_size=64)
     trained = load_file(str(run / "last" / "model.safetensors"))
-    assert not torch.equal(trained["decoder.conv1.weight"], init.state_dict()["decoder.conv1.weight"])
+    assert not torch.equal(
+        trained["decoder.conv1.weight"], init.state_dict()["decoder.conv1.weight"]
+    )
 
 
 def test_resume_mid_epoch_is_exact(data, seg_ckpt, tmp_path):
@@ -149,9 +165,17 @@ def test_config_round_trip_and_flag_override(tmp_path):
 
 def test_train_segmenter_then_prompt_from_run_folder(data, tmp_path):
     seg_cfg = SegmenterTrainConfig(
-        data=str(data), out=str(tmp_path / "seg"), segmenter="geminifusion_mit_b0", epochs=1,
-        batch_size=2, effective_batch=4, crop="64x64", scales=[1.0], warmup_epochs=0,
-        workers=0, lr=1e-3,
+        data=str(data),
+        out=str(tmp_path / "seg"),
+        segmenter="geminifusion_mit_b0",
+        epochs=1,
+        batch_size=2,
+        effective_batch=4,
+        crop="64x64",
+        scales=[1.0],
+        warmup_epochs=0,
+        workers=0,
+        lr=1e-3,
     )
     summary = train_segmenter(seg_cfg)
     assert summary["steps"] == 2 and (tmp_path / "seg" / "best" / "model.safetensors").is_file()
@@ -162,22 +186,65 @@ def test_train_segmenter_then_prompt_from_run_folder(data, tmp_path):
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
 def test_torchrun_two_processes_match_one(data, seg_ckpt, tmp_path):
     common = [
-        "--data", str(data), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
-        str(seg_ckpt), "--encoder", "vit_tiny_patch16_224", "--image-size", "64", "--epochs",
-        "2", "--batch-size", "2", "--effective-batch", "4", "--crop", "64x64", "--workers", "0",
-        "--warmup-epochs", "1", "--val-fraction", "0.2", "--lr-encoder", "1e-3",
-        "--lr-decoder", "1e-3", "--device", "cpu",
+        "--data",
+        str(data),
+        "--segmenter",
+        "dformer_tiny",
+        "--segmenter-checkpoint",
+        str(seg_ckpt),
+        "--encoder",
+        "vit_tiny_patch16_224",
+        "--image-size",
+        "64",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "2",
+        "--effective-batch",
+        "4",
+        "--crop",
+        "64x64",
+        "--workers",
+        "0",
+        "--warmup-epochs",
+        "1",
+        "--val-fraction",
+        "0.2",
+        "--lr-encoder",
+        "1e-3",
+        "--lr-decoder",
+        "1e-3",
+        "--device",
+        "cpu",
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     one = subprocess.run(
         [sys.executable, "-m", "geomprompt", "train", *common, "--out", str(tmp_path / "one")],
-        env=env, capture_output=True, text=True, timeout=300,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert one.returncode == 0, one.stderr[-3000:]
     two = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port",
-         "29517", "-m", "geomprompt", "train", *common, "--out", str(tmp_path / "two")],
-        env=env, capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node=2",
+            "--master_port",
+            "29517",
+            "-m",
+            "geomprompt",
+            "train",
+            *common,
+            "--out",
+            str(tmp_path / "two"),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert two.returncode == 0, two.stderr[-3000:]
     h1 = json.loads((tmp_path / "one" / "summary.json").read_text())["history"]

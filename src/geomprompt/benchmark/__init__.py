@@ -5,20 +5,29 @@
 * :mod:`~geomprompt.benchmark.fast`: bf16 / fp16, channels-last, ``torch.compile`` and
   onnxruntime paths for the prompt module.
 * :mod:`~geomprompt.benchmark.flops`: operation counting over PyTorch's dispatcher.
+
+Names are imported lazily so that ``geomprompt --help`` does not import torch.
 """
 
-from geomprompt.benchmark.bench import DEFAULT_MODELS, input_sizes, markdown_table, run_bench
-from geomprompt.benchmark.fast import FAST_PATHS, build_fast_path, list_fast_paths
-from geomprompt.benchmark.flops import count_ops, peak_memory
+from typing import Any
 
-__all__ = [
-    "DEFAULT_MODELS",
-    "FAST_PATHS",
-    "build_fast_path",
-    "count_ops",
-    "input_sizes",
-    "list_fast_paths",
-    "markdown_table",
-    "peak_memory",
-    "run_bench",
-]
+_WHERE = {
+    "DEFAULT_MODELS": "bench",
+    "input_sizes": "bench",
+    "markdown_table": "bench",
+    "run_bench": "bench",
+    "FAST_PATHS": "fast",
+    "build_fast_path": "fast",
+    "list_fast_paths": "fast",
+    "count_ops": "flops",
+    "peak_memory": "flops",
+}
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        import importlib
+
+        return getattr(importlib.import_module(f"geomprompt.benchmark.{_WHERE[name]}"), name)
+    raise AttributeError(f"module 'geomprompt.benchmark' has no attribute {name!r}")

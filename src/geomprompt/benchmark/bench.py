@@ -55,7 +55,10 @@ DEFAULT_MODELS: tuple[str, ...] = (
 #: DA2 entries mirror the Hugging Face configs of depth-anything/Depth-Anything-V2-{Small,Base}-hf.
 DEFAULT_SPECS: dict[str, dict[str, Any]] = {
     "geomprompt": {"model": "geomprompt_vits16", "kwargs": {"residual_scale": 80.0}},
-    "geomprompt_recovery": {"model": "geomprompt_recovery_vits16", "kwargs": {"residual_scale": 80.0}},
+    "geomprompt_recovery": {
+        "model": "geomprompt_recovery_vits16",
+        "kwargs": {"residual_scale": 80.0},
+    },
     "da2_vits": {
         "hf_id": "depth-anything/Depth-Anything-V2-Small-hf",
         "hidden_size": 384,
@@ -74,7 +77,11 @@ DEFAULT_SPECS: dict[str, dict[str, Any]] = {
     },
     "metric3d_vits": {"canvas": [616, 1064]},
     "dformer_base": {"model": "dformer_base", "kwargs": {"num_classes": 37}},
-    "geminifusion_mit_b3": {"model": "geminifusion_mit_b3", "kwargs": {"num_classes": 37}},
+    "geminifusion_mit_b3": {
+        "model": "geminifusion_mit_b3",
+        "kwargs": {"num_classes": 37},
+        "short_side": 480,
+    },
 }
 
 _LABELS = {
@@ -93,13 +100,17 @@ def _up(v: int, m: int) -> int:
 
 
 def input_sizes(
-    height: int, width: int, da2_side: int = 518, canvas: tuple[int, int] = (616, 1064)
+    height: int,
+    width: int,
+    da2_side: int = 518,
+    canvas: tuple[int, int] = (616, 1064),
+    gf_short_side: int = 480,
 ) -> dict[str, tuple[int, int]]:
     """Each model's own input size for one ``height x width`` camera frame."""
     from geomprompt.baselines.depth_anything import da2_input_size
 
     pad = (_up(height, 32), _up(width, 32))
-    scale = 480 / min(height, width)
+    scale = gf_short_side / min(height, width)
     gf = (_up(int(round(height * scale)), 32), _up(int(round(width * scale)), 32))
     da2 = da2_input_size(height, width, da2_side)
     return {
@@ -114,12 +125,16 @@ def input_sizes(
 
 
 # ------------------------------------------------------------------------------ model builders
-def _prompt_module(spec: dict, checkpoint: str | None, device: torch.device) -> tuple[nn.Module, str]:
+def _prompt_module(
+    spec: dict, checkpoint: str | None, device: torch.device
+) -> tuple[nn.Module, str]:
     from geomprompt.models import create_model
     from geomprompt.models.io import from_pretrained
 
     if checkpoint:
-        return from_pretrained(checkpoint, expected_model=spec["model"]).to(device).eval(), checkpoint
+        return from_pretrained(checkpoint, expected_model=spec["model"]).to(
+            device
+        ).eval(), checkpoint
     return create_model(spec["model"], **spec.get("kwargs", {})).to(device).eval(), "random"
 
 
@@ -246,7 +261,10 @@ def run_bench(
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     sizes = input_sizes(
-        *size, da2_side=specs["da2_vits"]["input_side"], canvas=tuple(specs["metric3d_vits"]["canvas"])
+        *size,
+        da2_side=specs["da2_vits"]["input_side"],
+        canvas=tuple(specs["metric3d_vits"]["canvas"]),
+        gf_short_side=specs["geminifusion_mit_b3"]["short_side"],
     )
     wanted = list(dict.fromkeys(models))
     if "geomprompt_fastest" in wanted and "geomprompt" not in wanted:
@@ -288,11 +306,15 @@ def run_bench(
     report_models: dict[str, dict[str, Any]] = {}
     for key, e in entries.items():
         say(f"counting {key}")
-        info: dict[str, Any] = {"label": _LABELS[key], "input_hw": list(sizes[key]), "weights": e.weights}
+        info: dict[str, Any] = {
+            "label": _LABELS[key],
+            "input_hw": list(sizes[key]),
+            "weights": e.weights,
+        }
         if e.module is not None:
             info["params_m"] = sum(p.numel() for p in e.module.parameters()) / 1e6
             try:
-                info.update(count_ops(e.fn, *[t.cpu() for t in e.inputs]).summary())
+                info.update(count_ops(e.fn, *e.inputs).summary())
             except Exception as err:  # a model the fake-tensor pass cannot follow
                 info["flops_error"] = f"{type(err).__name__}: {str(err)[:200]}"
             with autocast():

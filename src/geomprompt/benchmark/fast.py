@@ -82,9 +82,7 @@ FAST_PATHS: dict[str, FastPath] = {
 def list_fast_paths(device: str, compile: bool = True) -> list[str]:
     """The paths that apply on ``device`` (``"cpu"``/``"cuda"``); ``compile=False`` drops
     the ``torch.compile`` ones."""
-    return [
-        n for n, p in FAST_PATHS.items() if device in p.devices and (compile or not p.compiles)
-    ]
+    return [n for n, p in FAST_PATHS.items() if device in p.devices and (compile or not p.compiles)]
 
 
 def cpu_bf16_support() -> dict[str, bool]:

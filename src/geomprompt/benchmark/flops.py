@@ -269,9 +269,7 @@ def _is_free(func) -> bool:
     return func.overloadpacket.__name__ in _FREE
 
 
-def count_ops(
-    fn: Callable[..., Any], *inputs: torch.Tensor, fake: bool = True
-) -> OpCount:
+def count_ops(fn: Callable[..., Any], *inputs: torch.Tensor, fake: bool = True) -> OpCount:
     """Count one call ``fn(*inputs)``.
 
     Args:

@@ -19,7 +19,11 @@ def _run(args: argparse.Namespace) -> int:
     from geomprompt.utils import parse_hw
 
     out = generate_dataset(
-        args.out, args.train, args.test, size=parse_hw(args.size), seed=args.seed,
+        args.out,
+        args.train,
+        args.test,
+        size=parse_hw(args.size),
+        seed=args.seed,
         workers=args.workers,
     )
     print(f"wrote {args.train} train + {args.test} test scenes to {out}")

@@ -133,7 +133,10 @@ class TrainTransform:
         return out
 
     def __repr__(self) -> str:
-        return f"TrainTransform(crop={self.crop}, scales={self.scales}, flip={self.flip}, seed={self.seed})"
+        return (
+            f"TrainTransform(crop={self.crop}, scales={self.scales}, flip={self.flip}, "
+            f"seed={self.seed})"
+        )
 
 
 def geminifusion_size(h: int, w: int, short_side: int = 480, multiple: int = 32):

@@ -125,11 +125,11 @@ def load_prompt_module(
                 f"--depth-source {source} needs a {_PROMPT_MODEL[source]} module, got "
                 f"{getattr(prompt, 'model_name', type(prompt).__name__)}"
             )
-        kwargs = dict(getattr(prompt, "model_kwargs", {}))
+        variant, options = _prompt_variant(Path("."), dict(getattr(prompt, "model_kwargs", {})))
         return prompt.eval(), {
             "prompt_checkpoint": None,
-            "prompt_variant": _prompt_variant(Path("."), kwargs)[0],
-            "prompt_options": _prompt_variant(Path("."), kwargs)[1],
+            "prompt_variant": variant,
+            "prompt_options": options,
         }
     from geomprompt.models.io import from_pretrained, read_config, resolve_checkpoint_dir
 

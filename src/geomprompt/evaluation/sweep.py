@@ -43,8 +43,6 @@ SWEEP_FIELDS = (
     "segmenter",
     "protocol",
 )
-#: Settings that must agree for a cached cell to be reused.
-_CACHE_KEYS = ("segmenter", "protocol", "protocol_settings", "num_images", "seed", "split")
 
 
 def _cell_path(out: Path, source: str, corruption: str | None, severity: float | None) -> Path:

@@ -8,8 +8,8 @@ cannot follow, reusing the models' own submodules and weights.
 
 * timm's ``dynamic_img_size`` resamples the ViT position embedding with
   ``F.interpolate(mode="bicubic", antialias=True)``, which the TorchScript exporter rejects and
-  which onnxruntime's antialiased cubic Resize computes differently (its kernel uses a=-0.75,
-  PyTorch's antialias path a=-0.5: measured 0.1 max error on the prompt). :class:`TraceableViT`
+  whose ``dynamo=True`` translation (an antialiased cubic ``Resize``) onnxruntime computes
+  differently from PyTorch (measured: 0.1 max error on the prompt). :class:`TraceableViT`
   computes the same resampling as two small interpolation matrices built from the input shape
   (``arange`` arithmetic), so the graph has dynamic H and W and matches eager to ~1e-6.
 * DFormer's decoder draws fresh random NMF bases on every forward (``torch.rand``). An exported
@@ -20,9 +20,14 @@ cannot follow, reusing the models' own submodules and weights.
   tolerance check measures the export alone; :func:`nmf_bases_spread` reports how much the
   official per-call redraw itself moves the logits, for comparison.
 
-The legacy TorchScript exporter (``dynamo=False``) is used: with these wrappers it handles
-timm's ViT and both segmenter families, exports in seconds and keeps H and W symbolic. The
-``dynamo=True`` exporter also works on the wrapped prompt module (slower, ~16 s for a tiny ViT).
+Exporter choice (torch 2.14, measured on tiny models): the legacy TorchScript exporter
+(``dynamo=False``, used here) exports these wrappers in seconds with symbolic H and W and matches
+eager to ~1e-7. Without the wrappers it fails on timm's ``_upsample_bicubic2d_aa`` and on
+DFormer's ``adaptive_avg_pool2d`` of a dynamic input (:class:`TraceableOps` re-expresses the
+latter). ``dynamo=True`` exports the raw models too (GeminiFusion matches eager; DFormer's
+``torch.rand`` becomes an in-graph random op, so it cannot match a seeded eager run; timm's
+antialiased resize gives a 0.1 prompt error in onnxruntime), but takes ~45 s for a tiny
+DFormer or GeminiFusion against ~5 s; ``export_onnx(..., dynamo=True)`` remains available.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ __all__ = [
     "bicubic_aa_matrix",
     "export_onnx",
     "nmf_bases_spread",
+    "onnx_session",
+    "seeded_bases",
     "verify_onnx",
 ]
 
@@ -431,15 +438,16 @@ def nmf_bases_spread(wrapper: SegmentOnnxModel, hw: tuple[int, int], draws: int 
     with torch.no_grad():
         ref = wrapper(*inputs)
         diffs, agree = [], []
-        for d in range(draws):
-            bases = seeded_bases(wrapper.nmf[0].fixed_bases.shape[1], wrapper.nmf[0].rank, 1000 + d)
-            for nmf in wrapper.nmf:
-                nmf.fixed_bases, saved = bases, nmf.fixed_bases
-            try:
-                out = wrapper(*inputs)
-            finally:
+        saved = [nmf.fixed_bases for nmf in wrapper.nmf]
+        try:
+            for d in range(draws):
                 for nmf in wrapper.nmf:
-                    nmf.fixed_bases = saved
-            diffs.append(float((out - ref).abs().max()))
-            agree.append(float((out.argmax(1) == ref.argmax(1)).float().mean()))
+                    dim = nmf.fixed_bases.shape[1]
+                    nmf.fixed_bases = seeded_bases(dim, nmf.rank, 1000 + d)
+                out = wrapper(*inputs)
+                diffs.append(float((out - ref).abs().max()))
+                agree.append(float((out.argmax(1) == ref.argmax(1)).float().mean()))
+        finally:
+            for nmf, bases in zip(wrapper.nmf, saved):
+                nmf.fixed_bases = bases
     return {"max_abs_diff": max(diffs), "argmax_agreement": min(agree)}

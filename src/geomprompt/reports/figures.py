@@ -85,7 +85,8 @@ def robustness_figure(
         for source, (label, colour, style) in _REFERENCE_STYLE.items():
             ref = [r for r in rows if r.get("depth_source") == source and not r.get("corruption")]
             if ref:
-                ax.axhline(float(ref[-1][metric]), color=colour, ls=style, lw=1, label=label)
+                best = max(ref, key=lambda r: int(r.get("num_images", 0)))
+                ax.axhline(float(best[metric]), color=colour, ls=style, lw=1, label=label)
         ax.set_title(corruption.replace("_", " "))
         ax.set_xlabel("severity")
         ax.grid(alpha=0.3)

@@ -94,6 +94,7 @@ class SegmenterTrainConfig(TrainConfig):
     loss: str = _f("ce", "segmentation loss", choices=("ohem", "ce"))
     ema: bool = _f(False, "keep an EMA of the weights")
     drop_path_rate: float = _f(-1.0, "stochastic depth (-1: the variant's default)")
+    decoder_channels: int = _f(0, "DFormer LightHam decoder width (0: the official 512)")
 
 
 def apply_ablation(cfg: PromptTrainConfig) -> PromptTrainConfig:

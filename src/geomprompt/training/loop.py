@@ -107,7 +107,7 @@ def _fit(task, cfg, info, resume, force, stop_after_steps, t_start):  # noqa: C9
     total_steps = cfg.epochs * spe
     warmup_steps = int(round(cfg.warmup_epochs * spe))
     groups = task.param_groups(cfg)
-    optimizer = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+    optimizer = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay, fused=True)
     base_lrs = [g["lr"] for g in optimizer.param_groups]
     scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp == "fp16")
     ema = copy.deepcopy(module).requires_grad_(False) if cfg.ema else None
@@ -215,8 +215,12 @@ def _fit(task, cfg, info, resume, force, stop_after_steps, t_start):  # noqa: C9
                 for k, v in logs_acc.items()
             }
             history.append(
-                {"step": step, "lr": [g["lr"] for g in optimizer.param_groups], **reduced,
-                 **task.scalars()}
+                {
+                    "step": step,
+                    "lr": [g["lr"] for g in optimizer.param_groups],
+                    **reduced,
+                    **task.scalars(),
+                }
             )
             logs_acc = {}
             dt = time.time() - t0

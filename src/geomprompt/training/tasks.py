@@ -165,6 +165,10 @@ class SegmenterTask(_Task):
         kwargs: dict[str, Any] = {"num_classes": self.num_classes}
         if cfg.drop_path_rate >= 0:
             kwargs["drop_path_rate"] = cfg.drop_path_rate
+        if cfg.decoder_channels:
+            if not cfg.segmenter.startswith("dformer"):
+                raise ValueError("--decoder-channels applies to DFormer segmenters only")
+            kwargs["decoder_channels"] = cfg.decoder_channels
         model = create_model(cfg.segmenter, **kwargs)
         self.module = FrozenSegmenter(model, freeze=False).to(device)
         self.transform = _train_transform(cfg)

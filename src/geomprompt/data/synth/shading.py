@@ -115,7 +115,7 @@ def shade(scene: Scene, hits: Hits, rng: np.random.Generator) -> np.ndarray:
     lin *= (f32(gain) * vig.astype(f32))[None, :]
     q = (np.clip(lin, 0, 1) * 4095).astype(np.int32)
     srgb = _srgb_lut()[q]
-    sigma = rng.uniform(0.004, 0.015)
-    srgb += rng.standard_normal(srgb.shape, dtype=f32) * f32(sigma)
+    sigma = f32(rng.uniform(0.004, 0.015))
+    srgb += rng.standard_normal(srgb.shape[1], dtype=f32) * sigma  # sensor (luma) noise
     out = np.clip(srgb * 255 + 0.5, 0, 255).astype(np.uint8)
     return np.ascontiguousarray(out.T).reshape(cam.height, cam.width, 3)

@@ -104,6 +104,8 @@ def generate_dataset(
         raise ValueError(
             f"need n_train, n_test >= 0 and at least one image, got {n_train}, {n_test}"
         )
+    if int(seed) < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     size = _check_size(size)

@@ -1,0 +1,330 @@
+"""``geomprompt demo``: the paper's effect end to end on generated RGB-D scenes, on a CPU.
+
+Steps (each one a library call that has a CLI twin, printed in ``report.md``):
+
+1. ``synth``: procedural indoor rooms in the SUN RGB-D layout (or ``--data DIR``: any folder in
+   that layout, e.g. made by another program).
+2. ``train-segmenter``: a small DFormer and a small GeminiFusion, with GT depth; then frozen.
+3. ``train``: GeomPrompt and GeomPrompt-Recovery for each frozen segmenter. The ViT encoder is
+   randomly initialised (no pretrained weights can be downloaded here), so the learning rates are
+   about ten times the paper's.
+4. ``eval``: every depth source that needs no downloaded weights; ``sweep``: broken vs recovered
+   depth for quantize, dropout and noise.
+5. ``DIR/report.md`` (tables, figures, commands, time) and ``DIR/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+DEPTH_SOURCES = ("gt", "zeros", "geomprompt", "luminance", "canny", "laplacian", "scharr")
+SWEEP_CORRUPTIONS = ("quantize", "dropout", "noise")
+SWEEP_SEVERITIES = (0.1, 0.5, 0.9)
+
+
+@dataclass(frozen=True)
+class DemoPlan:
+    """Sizes and schedules of one demo run."""
+
+    n_train: int
+    n_test: int
+    size: tuple[int, int]
+    seg_epochs: int
+    prompt_epochs: int
+    recovery_epochs: int
+    batch_size: int = 8
+    seg_lr: float = 2e-3
+    lr_encoder: float = 5e-4
+    lr_decoder: float = 2e-3
+    scale_start: float = 40.0
+    ema_rate: float = 0.05
+    protocol: str = "single"
+    amp: str = "bf16"
+
+
+FULL = DemoPlan(
+    n_train=400, n_test=100, size=(96, 128), seg_epochs=30, prompt_epochs=30, recovery_epochs=10
+)
+QUICK = DemoPlan(
+    n_train=160, n_test=60, size=(96, 128), seg_epochs=12, prompt_epochs=12, recovery_epochs=4
+)
+
+#: The two frozen segmenters: one per fusion family, small enough for a CPU.
+SEGMENTERS: dict[str, dict[str, Any]] = {
+    "dformer_tiny": {"decoder_channels": 128},
+    "geminifusion_mit_b0": {},
+}
+ENCODER = "vit_tiny_patch16_224"
+
+
+def _cmd(*parts: Any) -> str:
+    return " ".join(str(p) for p in parts)
+
+
+def run_demo(
+    out: str | os.PathLike = "demo_out",
+    quick: bool = False,
+    seed: int = 0,
+    data: str | os.PathLike | None = None,
+    segmenters: tuple[str, ...] = tuple(SEGMENTERS),
+    plan: DemoPlan | None = None,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Run the demo; returns what ``results.json`` holds."""
+    import torch
+
+    from geomprompt.data.synth import generate_dataset
+    from geomprompt.evaluation.evaluate import evaluate
+    from geomprompt.evaluation.sweep import run_sweep
+    from geomprompt.training.cli import train_prompt, train_segmenter
+    from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig
+
+    plan = plan or (QUICK if quick else FULL)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    timings: dict[str, float] = {}
+    commands: list[str] = []
+    h, w = plan.size
+    crop = f"{h}x{w}"
+
+    def timed(key: str, fn, *args, **kwargs):
+        start = time.time()
+        result = fn(*args, **kwargs)
+        timings[key] = round(time.time() - start, 1)
+        return result
+
+    print(f"[demo] {'quick' if quick else 'full'} plan: {dataclasses.asdict(plan)}")
+    if data is None:
+        data = out / "data"
+        timed(
+            "synth",
+            generate_dataset,
+            data,
+            plan.n_train,
+            plan.n_test,
+            size=plan.size,
+            seed=seed,
+            workers=max(1, workers),
+        )
+        commands.append(
+            _cmd(
+                "geomprompt synth",
+                data,
+                "--train",
+                plan.n_train,
+                "--test",
+                plan.n_test,
+                "--size",
+                crop,
+                "--seed",
+                seed,
+            )
+        )
+    data = Path(data)
+    results: dict[str, Any] = {
+        "segmenters": {},
+        "plan": dataclasses.asdict(plan),
+        "seed": seed,
+        "data": str(data),
+    }
+    all_results: list[dict[str, Any]] = []
+    common = dict(
+        data=str(data),
+        crop=crop,
+        batch_size=plan.batch_size,
+        effective_batch=plan.batch_size,
+        seed=seed,
+        warmup_epochs=1,
+        workers=workers,
+        amp=plan.amp,
+        checkpoint_every=0,
+        scales=[0.75, 1.0, 1.25],
+        val_every=10**6,
+    )
+    for name in segmenters:
+        runs = out / "runs" / name
+        seg_cfg = SegmenterTrainConfig(
+            segmenter=name,
+            out=str(runs / "segmenter"),
+            epochs=plan.seg_epochs,
+            lr=plan.seg_lr,
+            decoder_channels=SEGMENTERS.get(name, {}).get("decoder_channels", 0),
+            **common,
+        )
+        print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)")
+        timed(f"{name}/train-segmenter", train_segmenter, seg_cfg, force=True)
+        commands.append(_cmd("geomprompt train-segmenter", _flags(seg_cfg)))
+        seg_ckpt = runs / "segmenter"
+        prompt_runs = {}
+        for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
+            cfg = PromptTrainConfig(
+                segmenter=name,
+                segmenter_checkpoint=str(seg_ckpt),
+                method=method,
+                out=str(runs / method),
+                epochs=epochs,
+                encoder=ENCODER,
+                image_size=max(h, w),
+                lr_encoder=plan.lr_encoder,
+                lr_decoder=plan.lr_decoder,
+                ema_rate=plan.ema_rate,
+                scale_start=plan.scale_start,
+                **common,
+            )
+            print(f"[demo] {name}: train --method {method} ({epochs} epochs)")
+            timed(f"{name}/train-{method}", train_prompt, cfg, force=True)
+            commands.append(_cmd("geomprompt train", _flags(cfg)))
+            prompt_runs[method] = runs / method
+        sources: dict[str, Any] = {}
+        for source in DEPTH_SOURCES:
+            ckpt = prompt_runs["prompt"] if source == "geomprompt" else None
+            r = timed(
+                f"{name}/eval-{source}",
+                evaluate,
+                data,
+                name,
+                seg_ckpt,
+                source,
+                prompt_checkpoint=ckpt,
+                protocol=plan.protocol,
+                short_side=min(h, w),
+                examples=4 if source in ("gt", "geomprompt") else 0,
+            )
+            _save_result(out / "results" / name / f"{source}.json", r)
+            all_results.append(r)
+            sources[source] = {
+                "miou": r["miou"],
+                "pixel_accuracy": r["pixel_accuracy"],
+                "miou_present": r["miou_present"],
+            }
+            commands.append(
+                _cmd(
+                    "geomprompt eval --data",
+                    data,
+                    "--segmenter",
+                    name,
+                    "--segmenter-checkpoint",
+                    seg_ckpt,
+                    "--depth-source",
+                    source,
+                    *(["--prompt-checkpoint", ckpt] if ckpt else []),
+                    "--protocol",
+                    plan.protocol,
+                    "--output",
+                    out / "results" / name / f"{source}.json",
+                )
+            )
+        print(f"[demo] {name}: robustness sweep")
+        cells = timed(
+            f"{name}/sweep",
+            run_sweep,
+            data,
+            name,
+            seg_ckpt,
+            prompt_runs["recovery"],
+            out / "sweeps" / name,
+            corruptions=SWEEP_CORRUPTIONS,
+            severities=SWEEP_SEVERITIES,
+            protocol=plan.protocol,
+            short_side=min(h, w),
+        )
+        commands.append(
+            _cmd(
+                "geomprompt sweep --data",
+                data,
+                "--segmenter",
+                name,
+                "--segmenter-checkpoint",
+                seg_ckpt,
+                "--recovery-checkpoint",
+                prompt_runs["recovery"],
+                "--corruptions",
+                ",".join(SWEEP_CORRUPTIONS),
+                "--severities",
+                ",".join(map(str, SWEEP_SEVERITIES)),
+                "--protocol",
+                plan.protocol,
+                "--out",
+                out / "sweeps" / name,
+            )
+        )
+        all_results.extend(cells)
+        robustness = _robustness_rows(cells)
+        results["segmenters"][name] = {"depth_sources": sources, "robustness": robustness}
+        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+    results["seconds"] = round(time.time() - t0, 1)
+    results["timings"] = timings
+    results["commands"] = commands
+    from geomprompt.demo_report import summary_lines, write_demo_report
+
+    write_demo_report(out, results, all_results)
+    from geomprompt.utils import write_json
+
+    write_json(out / "results.json", results)
+    print("\n".join(summary_lines(results)))
+    print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
+    return results
+
+
+def _flags(cfg: Any) -> str:
+    defaults = type(cfg)(data=cfg.data, out=cfg.out)
+    parts = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in ("data", "out") or value != getattr(defaults, f.name):
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(value, bool):
+                parts.append(flag if value else "--no-" + f.name.replace("_", "-"))
+            elif isinstance(value, list):
+                parts.append(f"{flag} {' '.join(map(str, value))}")
+            else:
+                parts.append(f"{flag} {value}")
+    return " ".join(parts)
+
+
+def _save_result(path: Path, result: dict[str, Any]) -> None:
+    from geomprompt.evaluation.evaluate import save_examples
+    from geomprompt.utils import write_json
+
+    examples = result.pop("examples", None)
+    if examples:
+        save_examples(path.with_suffix(".examples.npz"), examples)
+        result["examples_file"] = str(path.with_suffix(".examples.npz"))
+    write_json(path, result)
+
+
+def _robustness_rows(cells: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    by_key: dict[tuple[str, float], dict[str, Any]] = {}
+    for c in cells:
+        if not c.get("corruption"):
+            continue
+        key = (c["corruption"], round(float(c["severity"]), 3))
+        row = by_key.setdefault(key, {"corruption": key[0], "severity": key[1]})
+        row[f"{c['depth_source']}_miou"] = c["miou"]
+    return [by_key[k] for k in sorted(by_key)]
+
+
+def _add(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo_out", help="output folder")
+    p.add_argument("--quick", action="store_true", help="the five-minute version")
+    p.add_argument("--seed", type=int, default=0, help="seed of data and training")
+    p.add_argument("--data", help="use this dataset (SUN RGB-D layout) instead of generating one")
+    p.add_argument("--workers", type=int, default=1, help="data-loader processes")
+
+
+def _run(args: argparse.Namespace) -> int:
+    run_demo(args.out, quick=args.quick, seed=args.seed, data=args.data, workers=args.workers)
+    return 0
+
+
+COMMANDS = {
+    "demo": ("the whole method end to end on generated RGB-D scenes (CPU, minutes)", _add, _run)
+}

@@ -1,0 +1,399 @@
+"""Inference on a user's images: RGB (and optionally depth) in, segmentation out.
+
+Runs the method of "GeomPrompt" (paper in ``paper/geomprompt.tex``; authors' code
+kja7/geomprompt, MIT licence) with a frozen DFormer (VCIP-RGBD/DFormer, MIT) or GeminiFusion
+(JiaDingCN/GeminiFusion, MIT) segmenter:
+
+* no depth: GeomPrompt predicts the prompt from RGB;
+* depth: GeomPrompt-Recovery repairs it (or, with ``trust_depth=True``, the depth is fed as is).
+
+Images are ImageNet-normalised, zero-padded (in normalised space, as in training) to a multiple
+of 32, and the logits cropped back to the image size. DFormer draws random NMF bases on every
+forward; the pipeline seeds them per call (``seed``) so the same image gives the same labels.
+
+    pipe = Pipeline.from_checkpoints(segmenter="dformer_base",
+                                     segmenter_checkpoint="SUNRGBD_DFormer_Base.pth",
+                                     prompt_checkpoint="runs/geomprompt")
+    result = pipe(rgb_uint8)            # result.labels (H,W), result.prompt (H,W) uint8
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from geomprompt.constants import DEPTH_MEAN, DEPTH_STD, IMAGENET_MEAN, IMAGENET_STD
+
+__all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_result"]
+
+#: Smallest image side accepted (GeminiFusion needs 29 px, DFormer's last stage 1/32).
+MIN_SIDE = 32
+
+
+@dataclass
+class PipelineResult:
+    """What one call of :class:`Pipeline` returns.
+
+    Attributes:
+        labels: ``(H,W)`` int64 class indices (0-based, into ``class_names``).
+        logits: ``(K,H,W)`` float32 logits at the image size (CPU).
+        prompt: ``(H,W)`` uint8, the depth-like input the segmenter saw (0..255, near = 0).
+        depth_source: ``"geomprompt"``, ``"recovery"`` or ``"depth"``.
+        class_names: names of the ``K`` classes.
+        timings_ms: ``{"prompt", "segmenter", "total"}``.
+        warnings: problems that were handled (e.g. a depth map resized to the image).
+    """
+
+    labels: np.ndarray
+    logits: Tensor
+    prompt: np.ndarray
+    depth_source: str
+    class_names: list[str]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def probabilities(self) -> Tensor:
+        """Softmax over classes, ``(K,H,W)``."""
+        return self.logits.softmax(dim=0)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready description: size, depth source, class pixel fractions, timings."""
+        counts = np.bincount(self.labels.ravel(), minlength=len(self.class_names))
+        total = max(1, int(counts.sum()))
+        present = {
+            self.class_names[k]: round(int(c) / total, 6)
+            for k, c in sorted(enumerate(counts), key=lambda kc: -kc[1])
+            if c > 0
+        }
+        return {
+            "height": int(self.labels.shape[0]),
+            "width": int(self.labels.shape[1]),
+            "depth_source": self.depth_source,
+            "class_pixel_fractions": present,
+            "prompt_mean": float(self.prompt.mean()),
+            "prompt_std": float(self.prompt.std()),
+            "timings_ms": self.timings_ms,
+            "warnings": self.warnings,
+        }
+
+
+def _default_class_names(k: int) -> list[str]:
+    from geomprompt.data.classes import NYUV2_CLASSES, SUNRGBD_CLASSES
+
+    if k == len(SUNRGBD_CLASSES):
+        return list(SUNRGBD_CLASSES)
+    if k == len(NYUV2_CLASSES):
+        return list(NYUV2_CLASSES)
+    return [f"class{i}" for i in range(k)]
+
+
+def _config_of(path: str | os.PathLike | None) -> dict[str, Any]:
+    from geomprompt.models.io import is_geomprompt_checkpoint, read_config
+
+    if path is None or not is_geomprompt_checkpoint(path):
+        return {}
+    return read_config(path)
+
+
+def _load_prompt(path, expected: str, task: str, segmenter: str):
+    """Load a prompt checkpoint and check it was trained for this task and segmenter."""
+    from geomprompt.models.io import CheckpointError, from_pretrained, read_config
+
+    if not Path(path).exists():
+        raise FileNotFoundError(f"{task} checkpoint {path} does not exist")
+    config = read_config(path)
+    if config.get("task") not in (None, task):
+        flag = "--prompt-checkpoint" if config["task"] == "prompt" else "--recovery-checkpoint"
+        raise CheckpointError(
+            f"{path} is a {config['task']!r} checkpoint, not a {task!r} one: pass it as {flag}"
+        )
+    trained_for = config.get("segmenter")
+    if trained_for is not None and trained_for != segmenter:
+        raise CheckpointError(
+            f"{path} was trained for the segmenter {trained_for}, not {segmenter}: a prompt only "
+            f"works with the frozen segmenter it was trained against. Pass --segmenter "
+            f"{trained_for} (with its checkpoint) or a prompt checkpoint trained for {segmenter}"
+        )
+    return from_pretrained(path, expected_model=expected).eval(), config
+
+
+class Pipeline:
+    """Frozen segmenter + prompt modules behind ``pipeline(rgb, depth=None)``.
+
+    Args:
+        segmenter: a :class:`~geomprompt.models.segmenter.FrozenSegmenter`.
+        prompt: a GeomPrompt module (used when no depth is given), or None.
+        recovery: a GeomPrompt-Recovery module (used when depth is given), or None.
+        class_names: names of the segmenter's classes (default: SUN RGB-D / NYUv2 by count).
+        device: where everything runs (default: CUDA if available).
+        trust_depth: feed a given depth directly instead of repairing it.
+        strict: raise instead of resizing a depth map whose size differs from the image.
+        seed: seed of DFormer's per-call random NMF bases.
+    """
+
+    def __init__(
+        self,
+        segmenter: torch.nn.Module,
+        prompt: torch.nn.Module | None = None,
+        recovery: torch.nn.Module | None = None,
+        class_names: list[str] | None = None,
+        device: str | torch.device | None = None,
+        trust_depth: bool = False,
+        strict: bool = False,
+        seed: int = 0,
+    ) -> None:
+        from geomprompt.utils import resolve_device
+
+        self.device = resolve_device(device if device is None else str(device))
+        self.segmenter = segmenter.to(self.device).eval()
+        self.prompt = prompt.to(self.device).eval() if prompt is not None else None
+        self.recovery = recovery.to(self.device).eval() if recovery is not None else None
+        k = int(segmenter.num_classes)
+        names = list(class_names) if class_names else _default_class_names(k)
+        if len(names) != k:
+            warnings.warn(
+                f"{len(names)} class names for a {k}-class segmenter; using generic names",
+                stacklevel=2,
+            )
+            names = [f"class{i}" for i in range(k)]
+        self.class_names = names
+        self.trust_depth = trust_depth
+        self.strict = strict
+        self.seed = seed
+        self.info: dict[str, Any] = {}
+
+    @classmethod
+    def from_checkpoints(
+        cls,
+        segmenter: str,
+        segmenter_checkpoint: str | os.PathLike,
+        prompt_checkpoint: str | os.PathLike | None = None,
+        recovery_checkpoint: str | os.PathLike | None = None,
+        device: str | None = None,
+        **kwargs: Any,
+    ) -> Pipeline:
+        """Build from checkpoint files (official segmenter ``.pth`` or ours; our prompt folders /
+        run folders). Prompt checkpoints must name ``segmenter`` as the segmenter they were
+        trained for. ``kwargs`` go to the constructor (``trust_depth``, ``strict``, ...)."""
+        from geomprompt.models.official import load_segmenter
+        from geomprompt.models.segmenter import FrozenSegmenter
+
+        if not Path(segmenter_checkpoint).exists():
+            raise FileNotFoundError(
+                f"--segmenter-checkpoint {segmenter_checkpoint} does not exist (an official "
+                "DFormer/GeminiFusion file, one of our checkpoints, or a run folder)"
+            )
+        prompt = recovery = None
+        configs = []
+        if prompt_checkpoint is not None:
+            prompt, cfg = _load_prompt(prompt_checkpoint, "geomprompt_vits16", "prompt", segmenter)
+            configs.append(cfg)
+        if recovery_checkpoint is not None:
+            recovery, cfg = _load_prompt(
+                recovery_checkpoint, "geomprompt_recovery_vits16", "recovery", segmenter
+            )
+            configs.append(cfg)
+        seg = FrozenSegmenter(load_segmenter(segmenter, segmenter_checkpoint))
+        configs.append(_config_of(segmenter_checkpoint))
+        names = next((c["class_names"] for c in configs if c.get("class_names")), None)
+        if names is not None and len(names) != seg.num_classes:
+            raise ValueError(
+                f"the prompt checkpoint lists {len(names)} classes but {segmenter_checkpoint} "
+                f"predicts {seg.num_classes}: they were not trained together"
+            )
+        kwargs.setdefault("class_names", names)
+        pipe = cls(seg, prompt, recovery, device=device, **kwargs)
+        pipe.info = {
+            "segmenter": segmenter,
+            "segmenter_checkpoint": str(segmenter_checkpoint),
+            "prompt_checkpoint": None if prompt_checkpoint is None else str(prompt_checkpoint),
+            "recovery_checkpoint": None
+            if recovery_checkpoint is None
+            else str(recovery_checkpoint),
+        }
+        return pipe
+
+    # ------------------------------------------------------------------------------ inputs
+    @staticmethod
+    def _check_rgb(rgb: np.ndarray) -> None:
+        if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
+            shape = getattr(rgb, "shape", None)
+            raise ValueError(f"rgb must be an (H,W,3) uint8 array in RGB order, got shape {shape}")
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be uint8 (0..255), got {rgb.dtype}")
+        if min(rgb.shape[:2]) < MIN_SIDE:
+            raise ValueError(
+                f"image {rgb.shape[1]}x{rgb.shape[0]} is too small: both sides must be at least "
+                f"{MIN_SIDE} pixels for the segmenters; upscale it first"
+            )
+
+    def _depth_u8(self, depth: np.ndarray, hw: tuple[int, int], notes: list[str]) -> np.ndarray:
+        """Any depth array -> ``(H,W)`` float32 on the 0..255 scale, sized like the image."""
+        import cv2
+
+        d = np.asarray(depth)
+        if d.ndim == 3:
+            d = d[..., 0]  # RGBA/grey-as-RGB depth PNGs carry the value in channel 0
+        if d.ndim != 2:
+            raise ValueError(
+                f"depth must be (H,W) (or (H,W,C) with the value in channel 0), got {d.shape}"
+            )
+        if d.dtype == np.uint16:
+            d = np.clip(d / 256.0, 0, 255)  # 16-bit -> 8-bit (REFERENCE.md section 4)
+        d = d.astype(np.float32)
+        if d.shape != hw:
+            msg = f"depth {d.shape[1]}x{d.shape[0]} differs from the image {hw[1]}x{hw[0]}"
+            if self.strict:
+                raise ValueError(msg + " (--strict): resize the depth to the image first")
+            d = cv2.resize(d, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
+            notes.append(msg + "; resized with nearest-neighbour")
+            warnings.warn(notes[-1], stacklevel=4)
+        return d
+
+    def _to_tensor(self, rgb: np.ndarray) -> Tensor:
+        mean = np.asarray(IMAGENET_MEAN, np.float32)
+        std = np.asarray(IMAGENET_STD, np.float32)
+        x = (rgb.astype(np.float32) / 255.0 - mean) / std
+        return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None].to(self.device)
+
+    # ------------------------------------------------------------------------------- call
+    @torch.inference_mode()
+    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None) -> PipelineResult:
+        """Segment one image.
+
+        Args:
+            rgb: ``(H,W,3)`` uint8, RGB order.
+            depth: optional ``(H,W)`` depth on the 8-bit scale (uint8, uint16 or float 0..255,
+                near = 0); resized to the image with a warning unless ``strict``.
+        """
+        self._check_rgb(rgb)
+        notes: list[str] = []
+        h, w = rgb.shape[:2]
+        ph, pw = (-h) % 32, (-w) % 32
+        x = F.pad(self._to_tensor(rgb), (0, pw, 0, ph), value=0.0)
+        d = None
+        if depth is not None:
+            du8 = self._depth_u8(depth, (h, w), notes)
+            d = F.pad(torch.from_numpy(du8)[None, None].to(self.device), (0, pw, 0, ph))
+        t0 = time.perf_counter()
+        if d is None:
+            if self.prompt is None:
+                raise ValueError(
+                    "no depth was given and no GeomPrompt checkpoint is loaded: pass "
+                    "--prompt-checkpoint, or --depth (with --recovery-checkpoint or --trust-depth)"
+                )
+            source, prompt = "geomprompt", self.prompt(x)[0]
+        elif self.trust_depth:
+            source, prompt = "depth", (d.expand(-1, 3, -1, -1) / 255.0 - DEPTH_MEAN) / DEPTH_STD
+        elif self.recovery is not None:
+            source, prompt = "recovery", self.recovery.forward_u8(x, d)[0]
+        else:
+            raise ValueError(
+                "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
+                "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
+            )
+        t1 = time.perf_counter()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            logits = self.segmenter(x, prompt=prompt)
+        logits = logits[0, :, :h, :w].float().cpu()
+        t2 = time.perf_counter()
+        grey = ((prompt[0, 0, :h, :w] * DEPTH_STD + DEPTH_MEAN) * 255.0).clamp(0, 255)
+        return PipelineResult(
+            labels=logits.argmax(0).numpy(),
+            logits=logits,
+            prompt=grey.round().to(torch.uint8).cpu().numpy(),
+            depth_source=source,
+            class_names=self.class_names,
+            timings_ms={
+                "prompt": (t1 - t0) * 1e3,
+                "segmenter": (t2 - t1) * 1e3,
+                "total": (t2 - t0) * 1e3,
+            },
+            warnings=notes,
+        )
+
+
+# --------------------------------------------------------------------------------- outputs
+def palette(k: int) -> np.ndarray:
+    """``(k,3)`` uint8 distinct colours (golden-angle hues, fixed per class index)."""
+    import cv2
+
+    hues = (np.arange(k) * 137.508) % 180
+    hsv = np.stack([hues, np.full(k, 200), 255 - 60 * (np.arange(k) % 3)], axis=1).astype(np.uint8)
+    return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
+
+
+def colour_overlay(
+    rgb: np.ndarray, labels: np.ndarray, class_names: list[str], alpha: float = 0.5
+) -> np.ndarray:
+    """The image blended with class colours, plus a legend of the classes present (most
+    pixels first) on a panel at the right: ``(H,W,3) -> (H,W+panel,3)`` uint8 RGB."""
+    import cv2
+
+    colours = palette(len(class_names))
+    blend = (rgb.astype(np.float32) * (1 - alpha) + colours[labels] * alpha).astype(np.uint8)
+    counts = np.bincount(labels.ravel(), minlength=len(class_names))
+    present = [k for k in np.argsort(-counts) if counts[k] > 0]
+    row = 18
+    rows = max(1, min(len(present), (rgb.shape[0] - 4) // row))
+    panel = np.full((rgb.shape[0], 170, 3), 255, np.uint8)
+    for i, k in enumerate(present[:rows]):
+        y = 4 + i * row
+        panel[y : y + 12, 6:22] = colours[k]
+        text = f"{class_names[k][:16]} {100 * counts[k] / labels.size:.0f}%"
+        cv2.putText(panel, text, (28, y + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+    return np.concatenate([blend, panel], axis=1)
+
+
+def save_result(
+    result: PipelineResult,
+    rgb: np.ndarray,
+    out_dir: str | os.PathLike,
+    stem: str,
+    extra: dict[str, Any] | None = None,
+    write_json: bool = True,
+) -> dict[str, str]:
+    """Write ``<stem>_labels.png`` (value = class index + 1, the dataset convention; 0 is never
+    written), ``<stem>_overlay.png``, ``<stem>_prompt.png`` and ``<stem>.json`` to ``out_dir``.
+
+    Returns:
+        ``{"labels", "overlay", "prompt"[, "summary"]}`` paths.
+    """
+    from PIL import Image
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "labels": out / f"{stem}_labels.png",
+        "overlay": out / f"{stem}_overlay.png",
+        "prompt": out / f"{stem}_prompt.png",
+    }
+    if len(result.class_names) > 254:
+        raise ValueError("label PNGs hold at most 254 classes")
+    Image.fromarray((result.labels + 1).astype(np.uint8)).save(paths["labels"])
+    Image.fromarray(colour_overlay(rgb, result.labels, result.class_names)).save(paths["overlay"])
+    Image.fromarray(result.prompt).save(paths["prompt"])
+    if write_json:
+        from geomprompt.utils import write_json as dump
+
+        summary = {
+            **(extra or {}),
+            **result.summary(),
+            "class_names": result.class_names,
+            "label_png": "value k = class k-1 (class_names index + 1); SUN RGB-D convention",
+            "files": {k: v.name for k, v in paths.items()},
+        }
+        paths["summary"] = dump(out / f"{stem}.json", json.loads(json.dumps(summary)))
+    return {k: str(v) for k, v in paths.items()}

@@ -1,0 +1,167 @@
+"""Benchmark: operation counting, memory tracking, fast paths agree with eager, a tiny run's JSON.
+
+Nothing here is timed: latency values are only checked for shape and sign.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from geomprompt.benchmark.bench import DEFAULT_MODELS, input_sizes, run_bench
+from geomprompt.benchmark.fast import build_fast_path, latency_stats, time_interleaved
+from geomprompt.benchmark.flops import count_ops, peak_memory
+from geomprompt.cli import main
+from geomprompt.models import create_model
+
+TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
+
+
+class _Toy(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(3, 8, 3, padding=1)
+        self.bn = nn.BatchNorm2d(8)
+        self.fc = nn.Linear(8, 16)
+        self.ln = nn.LayerNorm(16)
+
+    def forward(self, x):
+        y = self.bn(self.conv(x))  # (1,8,10,12)
+        t = self.ln(self.fc(y.flatten(2).transpose(1, 2)))  # (1,120,16)
+        q = t.view(1, 2, 120, 8)
+        a = F.scaled_dot_product_attention(q, q, q)
+        up = F.interpolate(y, scale_factor=2, mode="bilinear", align_corners=False)
+        return a.sum() + up.sum() + torch.bmm(t, t.transpose(1, 2)).sum()
+
+
+def test_counts_follow_fvcore_rules():
+    c = count_ops(_Toy().eval(), torch.randn(1, 3, 10, 12))
+    conv = 8 * 10 * 12 * 3 * 9
+    bn = 8 * 10 * 12 * 2
+    fc = 120 * 8 * 16
+    ln = 120 * 16 * 5
+    up = 4 * 8 * 20 * 24
+    bmm = 120 * 16 * 120
+    assert c.macs == conv + bn + fc + ln + up + bmm
+    assert c.attention_macs == 2 * (2 * 120 * 120 * 8)
+    assert c.macs_with_attention == c.macs + c.attention_macs
+    assert c.torch_flops > 2 * (conv + fc + bmm) - 1
+
+
+def test_geomprompt_counts_match_the_paper():
+    """REFERENCE.md 1: 44.0 G without attention, 66.6 G with, at 544x736; 23.41 M params."""
+    model = create_model("geomprompt_vits16").eval()
+    c = count_ops(model, torch.randn(1, 3, 544, 736))
+    assert round(c.macs / 1e9, 1) == 44.0
+    assert round(c.macs_with_attention / 1e9, 1) == 66.6
+    assert round(sum(p.numel() for p in model.parameters()) / 1e6, 2) == 23.41
+
+
+def test_peak_memory_tracks_intermediates():
+    lin = nn.Linear(256, 1024)
+    x = torch.randn(512, 256)
+    mem = peak_memory(lambda t: F.relu(lin(t)) + 1, x, module=lin)
+    out_mb = 512 * 1024 * 4 / 2**20
+    weights_mb = (256 * 1024 + 1024) * 4 / 2**20
+    # two (512,1024) intermediates are alive at once (relu output and the +1 result)
+    assert mem["peak_mem_mb"] >= weights_mb + 2 * out_mb
+    assert mem["peak_mem_mb"] < weights_mb + 4 * out_mb + 1
+
+
+@pytest.mark.parametrize("name", ["geomprompt_vits16", "geomprompt_recovery_vits16"])
+def test_fast_paths_agree_with_eager(name, tmp_path):
+    torch.manual_seed(0)
+    model = create_model(name, **TINY).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            if not p.any():
+                p.normal_(0, 0.05)
+    rgb = torch.randn(1, 3, 64, 96)
+    depth = model.normalise_depth(torch.rand(1, 1, 64, 96) * 255) if model.is_recovery else None
+    with torch.inference_mode():
+        ref = (model(rgb) if depth is None else model(rgb, depth))[0]
+        tolerances = {"channels_last": 1e-4, "onnxruntime": 1e-4, "bf16_autocast": 0.15}
+        tolerances["bf16_weights"] = 0.15
+        for path, tol in tolerances.items():
+            fn = build_fast_path(path, model, rgb, depth, workdir=tmp_path)
+            out = fn(rgb) if depth is None else fn(rgb, depth)
+            assert out.dtype == torch.float32 and out.shape == ref.shape
+            assert (out - ref).abs().max() <= tol, path
+    assert any(p.is_floating_point() and p.dtype == torch.float32 for p in model.parameters())
+
+
+def test_latency_helpers():
+    calls = {"a": 0, "b": 0}
+
+    def bump(k):
+        calls[k] += 1
+
+    times = time_interleaved(
+        {"a": lambda: bump("a"), "b": lambda: bump("b")}, 3, 1, torch.device("cpu")
+    )
+    assert calls == {"a": 4, "b": 4} and all(len(v) == 3 for v in times.values())
+    stats = latency_stats([5.0, 1.0, 3.0, 2.0, 4.0])
+    assert stats["median"] == 3.0 and stats["min"] == 1.0 and stats["p90"] == 5.0
+
+
+def test_input_sizes_per_model():
+    s = input_sizes(480, 640)
+    assert s["da2_vitb"] == (518, 686) and s["geomprompt"] == (480, 640)
+    assert s["geminifusion_mit_b3"] == (480, 640) and s["metric3d_vits"] == (616, 1064)
+    s = input_sizes(530, 730)
+    assert s["geomprompt"] == (544, 736) and s["geminifusion_mit_b3"] == (480, 672)
+
+
+def test_tiny_bench_run_json_shape():
+    tiny_da2 = {"hidden_size": 64, "heads": 2, "neck": [8, 16, 32, 64], "fusion": 16}
+    overrides = {
+        "geomprompt": {"kwargs": TINY},
+        "geomprompt_recovery": {"kwargs": TINY},
+        "da2_vits": {**tiny_da2, "input_side": 70, "hf_id": None},
+        "dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}},
+    }
+    keys = ["geomprompt", "geomprompt_fastest", "geomprompt_recovery", "da2_vits", "dformer_base"]
+    report = run_bench(
+        models=keys,
+        size=(64, 64),
+        runs=2,
+        warmup=1,
+        fast_paths=["channels_last", "bf16_weights"],
+        overrides=overrides,
+    )
+    json.dumps(report)  # JSON-ready
+    assert report["device"].startswith("cpu") and set(report["models"]) == set(keys)
+    for key in keys:
+        m = report["models"][key]
+        assert len(m["input_hw"]) == 2 and m["params_m"] > 0
+        assert 0 < m["latency_ms"]["median"] <= m["latency_ms"]["p90"]
+    for key in ("geomprompt", "da2_vits", "dformer_base"):
+        m = report["models"][key]
+        assert m["macs_g"] > 0 and m["macs_with_attention_g"] >= m["macs_g"]
+        assert m["torch_flops_g"] > 0 and m["peak_mem_mb"] > 0
+    assert report["models"]["da2_vits"]["input_hw"] == [70, 70]
+    fastest = report["models"]["geomprompt_fastest"]
+    assert fastest["path"] in ("eager_fp32", "channels_last", "bf16_weights")
+    assert set(report["fast_paths"]) == {"eager_fp32", "channels_last", "bf16_weights"}
+    for info in report["fast_paths"].values():
+        assert 0.0 <= info["seg_agreement"] <= 1.0 and "kept" in info
+    assert report["fast_paths"]["eager_fp32"]["max_abs_prompt_diff"] == 0.0
+    assert "da2_vits_over_geomprompt" in report["ratios"]
+    assert "| model |" in report["markdown"] and "| prompt path |" in report["markdown"]
+    assert set(report["checks"]) >= {"fastest_2_5x_faster_than_eager_fp32"}
+
+
+def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    args = ["bench", "--models", "geomprompt", "--size", "64x64", "--runs", "1", "--warmup", "0"]
+    assert main([*args, "--output", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["models"]["geomprompt"]["input_hw"] == [64, 64]
+    assert out.with_suffix(".md").read_text().startswith("Device:")
+    assert main(["bench", "--models", "nope", "--output", str(out)]) == 2
+    assert "unknown bench model" in capsys.readouterr().err
+    assert set(DEFAULT_MODELS) >= {"geomprompt_fastest", "metric3d_vits", "da2_vitb"}
