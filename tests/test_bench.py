@@ -84,8 +84,8 @@ def test_fast_paths_agree_with_eager(name, tmp_path):
     depth = model.normalise_depth(torch.rand(1, 1, 64, 96) * 255) if model.is_recovery else None
     with torch.inference_mode():
         ref = (model(rgb) if depth is None else model(rgb, depth))[0]
-        tolerances = {"channels_last": 1e-4, "onnxruntime": 1e-4, "bf16_autocast": 0.15}
-        tolerances["bf16_weights"] = 0.15
+        tolerances = {"channels_last": 1e-4, "onnxruntime": 1e-4, "bf16_autocast": 0.05}
+        tolerances["bf16_weights"] = 0.05
         for path, tol in tolerances.items():
             fn = build_fast_path(path, model, rgb, depth, workdir=tmp_path)
             out = fn(rgb) if depth is None else fn(rgb, depth)

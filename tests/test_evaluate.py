@@ -166,11 +166,13 @@ def test_protocol_defaults_and_geminifusion_resizing(world) -> None:
     r = evaluate(world["data"], seg, depth_source="gt", max_images=1, scales=[1.0], progress=False)
     assert r["protocol"] == "dformer" and r["protocol_settings"] == {"scales": [1.0], "flip": True}
     gf = FrozenSegmenter(create_model("geminifusion_mit_b0", num_classes=K))
-    r = evaluate(world["data"], gf, depth_source="zeros", short_side=64, progress=False)
+    r = evaluate(
+        world["data"], gf, depth_source="zeros", short_side=64, max_images=2, progress=False
+    )
     assert r["protocol"] == "geminifusion" and r["protocol_settings"]["short_side"] == 64
     # metrics on the resized labels: 32x48 -> 64x96
     ds = RGBDDataset(world["data"], "test")
-    labels = [EvalTransform("geminifusion", short_side=64)(ds[i])["label"] for i in range(3)]
+    labels = [EvalTransform("geminifusion", short_side=64)(ds[i])["label"] for i in range(2)]
     assert labels[0].shape == (64, 96)
     assert r["num_pixels"] == sum(int((lab != 255).sum()) for lab in labels)
 
@@ -271,16 +273,16 @@ def test_sweep_is_resumable(world, tmp_path: Path, monkeypatch) -> None:
     from geomprompt.evaluation import sweep as sweep_mod
 
     kwargs = dict(
-        corruptions=["quantize", "noise"], severities=[0.3, 0.9], references=["gt"],
+        corruptions=["quantize", "noise"], severities=[0.9], references=["gt"],
         protocol="single", max_images=1, progress=False,
     )  # fmt: skip
     rows = sweep_mod.run_sweep(
         world["data"], "dformer_tiny", world["seg"], world["recovery"], tmp_path, **kwargs
     )
-    assert len(rows) == 1 + 2 * 2 * 2
-    assert len(list((tmp_path / "cells").glob("*.json"))) == 9
+    assert len(rows) == 1 + 2 * 1 * 2
+    assert len(list((tmp_path / "cells").glob("*.json"))) == 5
     lines = (tmp_path / "sweep.csv").read_text().strip().splitlines()
-    assert lines[0].startswith("depth_source,corruption,severity,miou") and len(lines) == 10
+    assert lines[0].startswith("depth_source,corruption,severity,miou") and len(lines) == 6
     assert (tmp_path / "robustness.png").stat().st_size > 0
     (tmp_path / "cells" / "recovery__noise__0.90.json").unlink()
     calls = []

@@ -84,6 +84,7 @@ def test_main_table_structure_and_bold() -> None:
     tex = t.to_latex()
     assert r"\multicolumn{2}{c}{\textbf{DFormer-Base}}" in tex and r"\textbf{47.8}" in tex
     assert tex.count(r"\midrule") == 2  # header rule and the rule under the upper bound
+    assert r"$\bigstar$ GeomPrompt" in tex and "★" not in tex
 
 
 def test_naive_table() -> None:

@@ -27,7 +27,6 @@ from geomprompt.training.config import (
 from geomprompt.training.loop import TrainingError, fit
 from geomprompt.training.schedule import lr_factor, residual_scale
 from geomprompt.training.tasks import PromptTask
-
 from helpers import write_tiny_dataset
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import time
 from dataclasses import dataclass
@@ -44,16 +43,20 @@ class DemoPlan:
     lr_encoder: float = 5e-4
     lr_decoder: float = 2e-3
     scale_start: float = 40.0
+    warmup_epochs: float = 0.3
+    val_fraction: float = 0.05
     ema_rate: float = 0.05
     protocol: str = "single"
     amp: str = "bf16"
 
 
+# Generating scenes is cheap, so the plans favour many images and few epochs (less
+# over-fitting of the randomly initialised ViT than many epochs over few images).
 FULL = DemoPlan(
-    n_train=400, n_test=100, size=(96, 128), seg_epochs=30, prompt_epochs=30, recovery_epochs=10
+    n_train=1000, n_test=100, size=(96, 128), seg_epochs=6, prompt_epochs=4, recovery_epochs=2
 )
 QUICK = DemoPlan(
-    n_train=160, n_test=60, size=(96, 128), seg_epochs=12, prompt_epochs=12, recovery_epochs=4
+    n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=1
 )
 
 #: The two frozen segmenters: one per fusion family, small enough for a CPU.
@@ -75,16 +78,11 @@ def run_demo(
     data: str | os.PathLike | None = None,
     segmenters: tuple[str, ...] = tuple(SEGMENTERS),
     plan: DemoPlan | None = None,
-    workers: int = 1,
+    workers: int = 0,
+    parallel: bool = True,
 ) -> dict[str, Any]:
     """Run the demo; returns what ``results.json`` holds."""
-    import torch
-
     from geomprompt.data.synth import generate_dataset
-    from geomprompt.evaluation.evaluate import evaluate
-    from geomprompt.evaluation.sweep import run_sweep
-    from geomprompt.training.cli import train_prompt, train_segmenter
-    from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig
 
     plan = plan or (QUICK if quick else FULL)
     out = Path(out)
@@ -112,7 +110,7 @@ def run_demo(
             plan.n_test,
             size=plan.size,
             seed=seed,
-            workers=max(1, workers),
+            workers=2,
         )
         commands.append(
             _cmd(
@@ -135,131 +133,21 @@ def run_demo(
         "seed": seed,
         "data": str(data),
     }
+    jobs = [(name, plan, str(data), str(out), seed, workers) for name in segmenters]
+    if parallel and len(jobs) > 1:
+        import multiprocessing as mp
+
+        print(f"[demo] running {len(jobs)} segmenter pipelines in parallel, one core each")
+        with mp.get_context("spawn").Pool(len(jobs)) as pool:
+            done = pool.starmap(_run_family, jobs)
+    else:
+        done = [_run_family(*job) for job in jobs]
     all_results: list[dict[str, Any]] = []
-    common = dict(
-        data=str(data),
-        crop=crop,
-        batch_size=plan.batch_size,
-        effective_batch=plan.batch_size,
-        seed=seed,
-        warmup_epochs=1,
-        workers=workers,
-        amp=plan.amp,
-        checkpoint_every=0,
-        scales=[0.75, 1.0, 1.25],
-        val_every=10**6,
-    )
-    for name in segmenters:
-        runs = out / "runs" / name
-        seg_cfg = SegmenterTrainConfig(
-            segmenter=name,
-            out=str(runs / "segmenter"),
-            epochs=plan.seg_epochs,
-            lr=plan.seg_lr,
-            decoder_channels=SEGMENTERS.get(name, {}).get("decoder_channels", 0),
-            **common,
-        )
-        print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)")
-        timed(f"{name}/train-segmenter", train_segmenter, seg_cfg, force=True)
-        commands.append(_cmd("geomprompt train-segmenter", _flags(seg_cfg)))
-        seg_ckpt = runs / "segmenter"
-        prompt_runs = {}
-        for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
-            cfg = PromptTrainConfig(
-                segmenter=name,
-                segmenter_checkpoint=str(seg_ckpt),
-                method=method,
-                out=str(runs / method),
-                epochs=epochs,
-                encoder=ENCODER,
-                image_size=max(h, w),
-                lr_encoder=plan.lr_encoder,
-                lr_decoder=plan.lr_decoder,
-                ema_rate=plan.ema_rate,
-                scale_start=plan.scale_start,
-                **common,
-            )
-            print(f"[demo] {name}: train --method {method} ({epochs} epochs)")
-            timed(f"{name}/train-{method}", train_prompt, cfg, force=True)
-            commands.append(_cmd("geomprompt train", _flags(cfg)))
-            prompt_runs[method] = runs / method
-        sources: dict[str, Any] = {}
-        for source in DEPTH_SOURCES:
-            ckpt = prompt_runs["prompt"] if source == "geomprompt" else None
-            r = timed(
-                f"{name}/eval-{source}",
-                evaluate,
-                data,
-                name,
-                seg_ckpt,
-                source,
-                prompt_checkpoint=ckpt,
-                protocol=plan.protocol,
-                short_side=min(h, w),
-                examples=4 if source in ("gt", "geomprompt") else 0,
-            )
-            _save_result(out / "results" / name / f"{source}.json", r)
-            all_results.append(r)
-            sources[source] = {
-                "miou": r["miou"],
-                "pixel_accuracy": r["pixel_accuracy"],
-                "miou_present": r["miou_present"],
-            }
-            commands.append(
-                _cmd(
-                    "geomprompt eval --data",
-                    data,
-                    "--segmenter",
-                    name,
-                    "--segmenter-checkpoint",
-                    seg_ckpt,
-                    "--depth-source",
-                    source,
-                    *(["--prompt-checkpoint", ckpt] if ckpt else []),
-                    "--protocol",
-                    plan.protocol,
-                    "--output",
-                    out / "results" / name / f"{source}.json",
-                )
-            )
-        print(f"[demo] {name}: robustness sweep")
-        cells = timed(
-            f"{name}/sweep",
-            run_sweep,
-            data,
-            name,
-            seg_ckpt,
-            prompt_runs["recovery"],
-            out / "sweeps" / name,
-            corruptions=SWEEP_CORRUPTIONS,
-            severities=SWEEP_SEVERITIES,
-            protocol=plan.protocol,
-            short_side=min(h, w),
-        )
-        commands.append(
-            _cmd(
-                "geomprompt sweep --data",
-                data,
-                "--segmenter",
-                name,
-                "--segmenter-checkpoint",
-                seg_ckpt,
-                "--recovery-checkpoint",
-                prompt_runs["recovery"],
-                "--corruptions",
-                ",".join(SWEEP_CORRUPTIONS),
-                "--severities",
-                ",".join(map(str, SWEEP_SEVERITIES)),
-                "--protocol",
-                plan.protocol,
-                "--out",
-                out / "sweeps" / name,
-            )
-        )
-        all_results.extend(cells)
-        robustness = _robustness_rows(cells)
-        results["segmenters"][name] = {"depth_sources": sources, "robustness": robustness}
-        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+    for name, (summary, family_results, family_timings, family_commands) in zip(segmenters, done):
+        results["segmenters"][name] = summary
+        all_results.extend(family_results)
+        timings.update(family_timings)
+        commands.extend(family_commands)
     results["seconds"] = round(time.time() - t0, 1)
     results["timings"] = timings
     results["commands"] = commands
@@ -272,6 +160,162 @@ def run_demo(
     print("\n".join(summary_lines(results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
     return results
+
+
+def _run_family(
+    name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int
+) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, float], list[str]]:
+    """Train and evaluate one frozen segmenter with its two prompt modules."""
+    import torch
+
+    from geomprompt.evaluation.evaluate import evaluate
+    from geomprompt.evaluation.sweep import run_sweep
+    from geomprompt.training.cli import train_prompt, train_segmenter
+    from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig
+
+    torch.set_num_threads(1)  # one core per pipeline: small ops scale badly across threads
+    os.environ.setdefault("TQDM_MININTERVAL", "5")
+    out = Path(out_dir)
+    timings: dict[str, float] = {}
+    commands: list[str] = []
+    family_results: list[dict[str, Any]] = []
+    h, w = plan.size
+    crop = f"{h}x{w}"
+
+    def timed(key: str, fn, *args, **kwargs):
+        start = time.time()
+        result = fn(*args, **kwargs)
+        timings[key] = round(time.time() - start, 1)
+        return result
+
+    common = dict(
+        data=data,
+        crop=crop,
+        batch_size=plan.batch_size,
+        effective_batch=plan.batch_size,
+        seed=seed,
+        warmup_epochs=plan.warmup_epochs,
+        val_fraction=plan.val_fraction,
+        workers=workers,
+        amp=plan.amp,
+        checkpoint_every=0,
+        scales=[0.75, 1.0, 1.25],
+        val_every=10**6,
+        device="cpu",
+    )
+    runs = out / "runs" / name
+    seg_cfg = SegmenterTrainConfig(
+        segmenter=name,
+        out=str(runs / "segmenter"),
+        epochs=plan.seg_epochs,
+        lr=plan.seg_lr,
+        decoder_channels=SEGMENTERS.get(name, {}).get("decoder_channels", 0),
+        **common,
+    )
+    print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)", flush=True)
+    timed(f"{name}/train-segmenter", train_segmenter, seg_cfg, force=True)
+    commands.append(_cmd("geomprompt train-segmenter", _flags(seg_cfg)))
+    seg_ckpt = runs / "segmenter"
+    prompt_runs = {}
+    for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
+        cfg = PromptTrainConfig(
+            segmenter=name,
+            segmenter_checkpoint=str(seg_ckpt),
+            method=method,
+            out=str(runs / method),
+            epochs=epochs,
+            encoder=ENCODER,
+            image_size=max(h, w),
+            lr_encoder=plan.lr_encoder,
+            lr_decoder=plan.lr_decoder,
+            ema_rate=plan.ema_rate,
+            scale_start=plan.scale_start,
+            **common,
+        )
+        print(f"[demo] {name}: train --method {method} ({epochs} epochs)", flush=True)
+        timed(f"{name}/train-{method}", train_prompt, cfg, force=True)
+        commands.append(_cmd("geomprompt train", _flags(cfg)))
+        prompt_runs[method] = runs / method
+    sources: dict[str, Any] = {}
+    print(f"[demo] {name}: evaluating {len(DEPTH_SOURCES)} depth sources", flush=True)
+    for source in DEPTH_SOURCES:
+        ckpt = prompt_runs["prompt"] if source == "geomprompt" else None
+        path = out / "results" / name / f"{source}.json"
+        r = timed(
+            f"{name}/eval-{source}",
+            evaluate,
+            data,
+            name,
+            seg_ckpt,
+            source,
+            prompt_checkpoint=ckpt,
+            protocol=plan.protocol,
+            short_side=min(h, w),
+            device="cpu",
+            examples=4 if source in ("gt", "geomprompt") else 0,
+        )
+        _save_result(path, r)
+        family_results.append(r)
+        sources[source] = {
+            "miou": r["miou"],
+            "pixel_accuracy": r["pixel_accuracy"],
+            "miou_present": r["miou_present"],
+        }
+        commands.append(
+            _cmd(
+                "geomprompt eval --data",
+                data,
+                "--segmenter",
+                name,
+                "--segmenter-checkpoint",
+                seg_ckpt,
+                "--depth-source",
+                source,
+                *(["--prompt-checkpoint", ckpt] if ckpt else []),
+                "--protocol",
+                plan.protocol,
+                "--output",
+                path,
+            )
+        )
+    print(f"[demo] {name}: robustness sweep", flush=True)
+    cells = timed(
+        f"{name}/sweep",
+        run_sweep,
+        data,
+        name,
+        seg_ckpt,
+        prompt_runs["recovery"],
+        out / "sweeps" / name,
+        corruptions=SWEEP_CORRUPTIONS,
+        severities=SWEEP_SEVERITIES,
+        protocol=plan.protocol,
+        short_side=min(h, w),
+        device="cpu",
+    )
+    commands.append(
+        _cmd(
+            "geomprompt sweep --data",
+            data,
+            "--segmenter",
+            name,
+            "--segmenter-checkpoint",
+            seg_ckpt,
+            "--recovery-checkpoint",
+            prompt_runs["recovery"],
+            "--corruptions",
+            ",".join(SWEEP_CORRUPTIONS),
+            "--severities",
+            ",".join(map(str, SWEEP_SEVERITIES)),
+            "--protocol",
+            plan.protocol,
+            "--out",
+            out / "sweeps" / name,
+        )
+    )
+    family_results.extend(cells)
+    summary = {"depth_sources": sources, "robustness": _robustness_rows(cells)}
+    return summary, family_results, timings, commands
 
 
 def _flags(cfg: Any) -> str:
@@ -317,11 +361,24 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="the five-minute version")
     p.add_argument("--seed", type=int, default=0, help="seed of data and training")
     p.add_argument("--data", help="use this dataset (SUN RGB-D layout) instead of generating one")
-    p.add_argument("--workers", type=int, default=1, help="data-loader processes")
+    p.add_argument("--workers", type=int, default=0, help="data-loader processes per pipeline")
+    p.add_argument(
+        "--sequential",
+        action="store_true",
+        help="run the two segmenter pipelines one after the other (default: in "
+        "parallel, one core each)",
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
-    run_demo(args.out, quick=args.quick, seed=args.seed, data=args.data, workers=args.workers)
+    run_demo(
+        args.out,
+        quick=args.quick,
+        seed=args.seed,
+        data=args.data,
+        workers=args.workers,
+        parallel=not args.sequential,
+    )
     return 0
 
 

@@ -145,7 +145,7 @@ def _da2(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module
 
     from geomprompt.baselines.depth_anything import load_depth_anything
 
-    for source in [local] if local else [spec.get("hf_id")]:
+    for source in [local] if local else [s for s in [spec.get("hf_id")] if s]:
         try:
             return load_depth_anything(source).to(device).eval(), str(source)
         except (FileNotFoundError, OSError, ValueError):
@@ -236,7 +236,9 @@ def run_bench(
         checkpoints: optional weights per key: ``geomprompt`` / ``geomprompt_recovery`` (our
             checkpoints), ``dformer_base`` / ``geminifusion_mit_b3`` (official or ours),
             ``da2_vits`` / ``da2_vitb`` (local transformers folders).
-        metric3d_onnx: Metric3Dv2 ViT-S ONNX file; ``metric3d_vits`` is skipped without it.
+        metric3d_onnx: Metric3Dv2 ViT-S ONNX file (default: ``onnx/model.onnx`` of
+            onnx-community/metric3d-vit-small if it is in the local HF cache); ``metric3d_vits``
+            is skipped without one.
         overrides: per-key changes merged into :data:`DEFAULT_SPECS` (tiny models in tests).
         seed: seed of the random inputs and weights.
         progress: called with short status lines.
@@ -293,6 +295,7 @@ def run_bench(
                 key, lambda x, m=m: m(pixel_values=x).predicted_depth, [rand(1, 3, h, w)], m, src
             )
         elif key == "metric3d_vits":
+            metric3d_onnx = metric3d_onnx or _cached_metric3d()
             if not metric3d_onnx:
                 skipped[key] = "no --metric3d-onnx file given (onnx-community/metric3d-vit-small)"
                 continue
@@ -327,9 +330,11 @@ def run_bench(
     for key, e in entries.items():
         timed[key] = (lambda e=e: _with(autocast, e.call)) if e.module is not None else e.call
     fast_report: dict[str, dict[str, Any]] = {}
+    agreement_name = None
     if "geomprompt_fastest" in wanted:
         names = fast_paths or list_fast_paths(dev.type, compile=compile)
         seg = _agreement_segmenter(specs, checkpoints, dev, entries)
+        agreement_name = seg.model_name
         gp = entries["geomprompt"]
         fast_fns = evaluate_fast_paths(gp.module, gp.inputs[0], names, seg, say)
         for name, (fn, info) in fast_fns.items():
@@ -362,6 +367,7 @@ def run_bench(
         "do not depend on the weight values; prompt differences and segmentation agreement do",
         "models": report_models,
         "fast_paths": fast_report,
+        "agreement_segmenter": agreement_name,
         "skipped": skipped,
     }
     report["ratios"] = _ratios(report_models)
@@ -382,6 +388,16 @@ def _describe(dev: torch.device) -> str:
     names = ",".join(k for k, v in flags.items() if v) or "no bf16 flags"
     cpu = platform.processor() or platform.machine()
     return f"cpu: {cpu}, {torch.get_num_threads()} threads ({names})"
+
+
+def _cached_metric3d() -> str | None:
+    """The fp32 ONNX file of onnx-community/metric3d-vit-small in the local HF cache, if any."""
+    try:
+        from huggingface_hub import try_to_load_from_cache
+    except ImportError:  # pragma: no cover - ships with transformers
+        return None
+    path = try_to_load_from_cache("onnx-community/metric3d-vit-small", "onnx/model.onnx")
+    return path if isinstance(path, str) else None
 
 
 def _metric3d_entry(path: str, hw: tuple[int, int]) -> _Entry:
@@ -418,15 +434,18 @@ def _agreement_segmenter(specs, checkpoints, dev, entries) -> nn.Module:
 
 
 def _ratios(models: dict[str, dict[str, Any]]) -> dict[str, float]:
-    """``<key>_over_geomprompt``: how many times slower each model is than GeomPrompt (medians);
-    ``eager_over_fastest``: the fastest path's speedup."""
+    """``<key>_over_geomprompt``: how many times slower each model is than GeomPrompt (medians;
+    ``..._min``: the same from the fastest run of each, less sensitive to a loaded machine);
+    ``eager_fp32_over_fastest``: the fastest path's speedup."""
     out: dict[str, float] = {}
-    gp = models.get("geomprompt", {}).get("latency_ms", {}).get("median")
-    if gp:
+    for stat, suffix in (("median", ""), ("min", "_min")):
+        gp = models.get("geomprompt", {}).get("latency_ms", {}).get(stat)
+        if not gp:
+            continue
         for key, info in models.items():
-            med = info.get("latency_ms", {}).get("median")
-            if key not in ("geomprompt", "geomprompt_fastest") and med:
-                out[f"{key}_over_geomprompt"] = med / gp
+            value = info.get("latency_ms", {}).get(stat)
+            if key not in ("geomprompt", "geomprompt_fastest") and value:
+                out[f"{key}_over_geomprompt{suffix}"] = value / gp
     fastest = models.get("geomprompt_fastest")
     if fastest:
         out["eager_fp32_over_fastest"] = fastest["speedup_vs_eager_fp32"]
@@ -475,8 +494,8 @@ def markdown_table(report: dict[str, Any]) -> str:
         lines += [
             "",
             "| prompt path | median (ms) | p90 (ms) | speedup vs eager fp32 | max abs prompt diff | "
-            "seg agreement | kept |",
-            "|---|---|---|---|---|---|---|",
+            "seg agreement | max abs logit diff | kept |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for name, p in report["fast_paths"].items():
             lat = p.get("latency_ms", {})
@@ -486,8 +505,23 @@ def markdown_table(report: dict[str, Any]) -> str:
                 f"{_fmt(p.get('speedup_vs_eager_fp32'), '.2f')} | "
                 f"{_fmt(p.get('max_abs_prompt_diff'), '.2e')} | "
                 f"{_fmt(None if agree is None else 100 * agree, '.2f')}% | "
+                f"{_fmt(p.get('max_abs_logit_diff'), '.2e')} | "
                 f"{'yes' if p.get('kept') else ('error: ' + p['error'] if 'error' in p else 'no')} |"
             )
+    control = next(
+        (
+            p["control_noise_agreement"]
+            for p in report["fast_paths"].values()
+            if "control_noise_agreement" in p
+        ),
+        None,
+    )
+    if control is not None:
+        lines.append(
+            f"\nSegmentation agreement through {report.get('agreement_segmenter', 'the segmenter')}"
+            f" ({report['models'].get('dformer_base', {}).get('weights', 'random')} weights); "
+            f"control: the fp32 prompt + N(0, 0.05) noise agrees on {100 * control:.2f}%."
+        )
     for key, why in report.get("skipped", {}).items():
         lines.append(f"\n{key} skipped: {why}")
     return "\n".join(lines) + "\n"

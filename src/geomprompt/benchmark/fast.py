@@ -269,9 +269,11 @@ def evaluate_fast_paths(
 
     For each path: ``max_abs_prompt_diff`` (normalised prompt units) and ``seg_agreement``,
     the fraction of pixels where ``segmenter``'s argmax with the path's prompt equals the one
-    with the fp32 prompt (DFormer's random NMF bases re-seeded identically for both).
-    ``rgb_only_agreement`` (same for a zero depth instead of the prompt) says how much the
-    prompt moves the segmentation at all with these weights.
+    with the fp32 prompt (DFormer's random NMF bases re-seeded identically for both), and
+    ``max_abs_logit_diff``. ``control_noise_agreement`` (the same for the fp32 prompt plus
+    Gaussian noise of std ``0.05``) shows how strongly these weights react to prompt errors, so a
+    100% agreement can be read: with random weights DFormer ignores a spatially constant depth
+    change, but not a noisy one.
 
     Returns:
         ``{name: (fn or None if it failed to build, info)}``.
@@ -280,16 +282,18 @@ def evaluate_fast_paths(
     if "eager_fp32" not in names:
         names = ["eager_fp32", *names]
 
-    def segment(**kw: Tensor) -> Tensor:
+    def segment(prompt: Tensor) -> Tensor:
         torch.manual_seed(1234)
-        return segmenter(rgb, **kw).argmax(1)
+        return segmenter(rgb, prompt=prompt).float()
 
     out: dict[str, tuple[PromptFn | None, dict[str, Any]]] = {}
     with torch.inference_mode():
         ref = _call(module, rgb, None).float()
-        ref_seg = segment(prompt=ref)
-        zero = torch.zeros((1, 1, *rgb.shape[-2:]), device=rgb.device)
-        rgb_only = float((segment(depth=zero) == ref_seg).float().mean())
+        ref_logits = segment(ref)
+        ref_seg = ref_logits.argmax(1)
+        gen = torch.Generator().manual_seed(0)
+        noise = torch.randn(ref.shape, generator=gen).to(ref.device) * 0.05
+        control = float((segment(ref + noise).argmax(1) == ref_seg).float().mean())
         for name in names:
             info: dict[str, Any] = {"description": FAST_PATHS[name].description}
             say(f"building fast path {name}")
@@ -301,8 +305,11 @@ def evaluate_fast_paths(
                 out[name] = (None, info)
                 continue
             info["max_abs_prompt_diff"] = float((prompt - ref).abs().max())
-            info["seg_agreement"] = float((segment(prompt=prompt) == ref_seg).float().mean())
-            info["rgb_only_agreement"] = rgb_only
+            logits = segment(prompt)
+            info["seg_agreement"] = float((logits.argmax(1) == ref_seg).float().mean())
+            info["max_abs_logit_diff"] = float((logits - ref_logits).abs().max())
+            info["control_noise_agreement"] = control
+            info["reference_classes_present"] = int(ref_seg.unique().numel())
             out[name] = (fn, info)
     return out
 

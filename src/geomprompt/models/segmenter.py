@@ -8,7 +8,10 @@ or a normalised GeomPrompt prompt; the wrapper converts to what each family was 
   *by position*; depth ``(d/255 - 0.48)/0.28`` on 3 channels. A normalised prompt is already in
   that space.
 * GeminiFusion: RGB order, ImageNet-normalised; depth ``d/255`` on 3 channels (no mean/std), so a
-  prompt is un-normalised first (``p*0.28 + 0.48``).
+  prompt is un-normalised first (``p*0.28 + 0.48``) and clamped to [0, 1], as the authors do.
+* The authors feed DFormer ``rgb.flip(1)`` of the ImageNet-normalised tensor (each channel keeps
+  its own statistics); we follow the official DFormer pipeline (statistics by position), which
+  the released checkpoints were trained and evaluated with.
 """
 
 from __future__ import annotations
@@ -89,7 +92,8 @@ class FrozenSegmenter(nn.Module):
     def depth_input_from_prompt(self, prompt: Tensor) -> Tensor:
         """Normalised prompt ``(B,3,H,W)`` (DFormer depth space) -> this family's depth input."""
         if self.family == "geminifusion":
-            return prompt * DEPTH_STD + DEPTH_MEAN
+            # The authors clamp to GeminiFusion's depth range [0, 1] after un-normalising.
+            return (prompt * DEPTH_STD + DEPTH_MEAN).clamp(0.0, 1.0)
         return prompt
 
     # ------------------------------------------------------------------------ forward

@@ -84,6 +84,10 @@ def _examples(results: Sequence[dict[str, Any]], segmenter: str | None) -> dict[
     )
     seg = segmenter if segmenter in segs else segs[0]
     out: dict[str, list] = {}
+    order = ["gt", "zeros", "geomprompt", "da2", "da2-metric-indoor", "metric3d"]
+    with_files.sort(
+        key=lambda r: order.index(r["depth_source"]) if r["depth_source"] in order else len(order)
+    )
     for r in with_files:
         if r["segmenter"] == seg and r["depth_source"] not in out:
             if (

@@ -91,7 +91,10 @@ class Table:
 
     def to_latex(self) -> str:
         def esc(v: str) -> str:
-            return v.replace("&", r"\&").replace("%", r"\%").replace("_", r"\_").replace("–", "--")
+            v = v.replace("&", r"\&").replace("%", r"\%").replace("_", r"\_").replace("–", "--")
+            for symbol, tex in (("★", r"$\bigstar$"), ("≥", r"$\geq$"), ("Δ", r"$\Delta$")):
+                v = v.replace(symbol, tex)
+            return v
 
         def cell(r: int, c: int, v: str) -> str:
             return f"\\textbf{{{esc(v)}}}" if (r, c) in self.bold else esc(v)
@@ -212,7 +215,18 @@ def _pretty(segmenter: str) -> str:
 def _fmt(v: float | None, signed: bool = False) -> str:
     if v is None:
         return _DASH
+    v = 0.0 if round(v, 1) == 0 else v  # no "-0.0"
     return f"{v:+.1f}" if signed else f"{v:.1f}"
+
+
+def _protocol_text(r: dict[str, Any]) -> str:
+    settings = r.get("protocol_settings") or {}
+    scales = settings.get("scales")
+    extra = ""
+    if scales is not None:
+        extra = f" (scales {','.join(f'{float(v):g}' for v in scales)}"
+        extra += ", flip)" if settings.get("flip") else ")"
+    return f"{r.get('protocol')}{extra}"
 
 
 def _bold_best(table: Table, rows: Sequence[int], columns: Sequence[int]) -> None:
@@ -247,7 +261,7 @@ def _source_table(
     _bold_best(table, body, range(1, len(cols)))
     if upper_bound is not None and rows and rows[0][0] == upper_bound:
         table.rules_after.add(0)
-    protos = sorted({f"{_pretty(r['segmenter'])}: {r.get('protocol')}" for r in clean})
+    protos = sorted({f"{_pretty(r['segmenter'])}: {_protocol_text(r)}" for r in clean})
     table.note = f"{metric} in percent; protocols: {', '.join(protos) or _DASH}."
     return table
 

@@ -1,0 +1,35 @@
+"""``geomprompt demo --quick`` end to end: the integration test of the whole package.
+
+It checks the direction of the paper's comparisons (not the time, not the full demo's margins).
+"""
+
+import json
+import os
+
+import pytest
+
+from geomprompt.demo import DEPTH_SOURCES, run_demo
+
+
+@pytest.mark.slow
+def test_quick_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    results = run_demo(out, quick=True, seed=0, workers=int(os.environ.get("DEMO_WORKERS", "1")))
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["segmenters"].keys() == results["segmenters"].keys()
+    assert set(on_disk["segmenters"]) == {"dformer_tiny", "geminifusion_mit_b0"}
+    report = (out / "report.md").read_text()
+    assert "Table 1" in report and "geomprompt train" in report and "![" in report
+    for name, seg in on_disk["segmenters"].items():
+        s = {k: v["miou"] for k, v in seg["depth_sources"].items()}
+        assert set(s) == set(DEPTH_SOURCES)
+        assert all(0.0 <= v <= 100.0 for v in s.values())
+        assert s["gt"] > s["zeros"], (name, s)
+        assert s["geomprompt"] > s["zeros"], (name, s)
+        rows = seg["robustness"]
+        assert {(r["corruption"], r["severity"]) for r in rows} == {
+            (c, v) for c in ("quantize", "dropout", "noise") for v in (0.1, 0.5, 0.9)
+        }
+        high = [r["recovery_miou"] - r["broken_miou"] for r in rows if r["severity"] == 0.9]
+        assert sum(high) / len(high) > 0, (name, rows)
+    assert on_disk["seconds"] > 0
