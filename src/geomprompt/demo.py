@@ -39,6 +39,7 @@ class DemoPlan:
     prompt_epochs: int
     recovery_epochs: int
     batch_size: int = 8
+    seg_batch_size: int = 4
     seg_lr: float = 2e-3
     lr_encoder: float = 5e-4
     lr_decoder: float = 2e-3
@@ -56,7 +57,7 @@ FULL = DemoPlan(
     n_train=1000, n_test=100, size=(96, 128), seg_epochs=6, prompt_epochs=4, recovery_epochs=2
 )
 QUICK = DemoPlan(
-    n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=1
+    n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=2
 )
 
 #: The two frozen segmenters: one per fusion family, small enough for a CPU.
@@ -65,6 +66,19 @@ SEGMENTERS: dict[str, dict[str, Any]] = {
     "geminifusion_mit_b0": {},
 }
 ENCODER = "vit_tiny_patch16_224"
+
+
+class _Timer:
+    """``timed(key, fn, *args)`` runs ``fn`` and records its wall time under ``key``."""
+
+    def __init__(self, timings: dict[str, float]) -> None:
+        self.timings = timings
+
+    def __call__(self, key: str, fn, *args, **kwargs):
+        start = time.time()
+        result = fn(*args, **kwargs)
+        self.timings[key] = round(time.time() - start, 1)
+        return result
 
 
 def _cmd(*parts: Any) -> str:
@@ -93,11 +107,7 @@ def run_demo(
     h, w = plan.size
     crop = f"{h}x{w}"
 
-    def timed(key: str, fn, *args, **kwargs):
-        start = time.time()
-        result = fn(*args, **kwargs)
-        timings[key] = round(time.time() - start, 1)
-        return result
+    timed = _Timer(timings)
 
     print(f"[demo] {'quick' if quick else 'full'} plan: {dataclasses.asdict(plan)}")
     if data is None:
@@ -182,12 +192,8 @@ def _run_family(
     h, w = plan.size
     crop = f"{h}x{w}"
 
-    def timed(key: str, fn, *args, **kwargs):
-        start = time.time()
-        result = fn(*args, **kwargs)
-        timings[key] = round(time.time() - start, 1)
-        return result
-
+    timed = _Timer(timings)
+    short_side = min(h, w) if plan.protocol == "geminifusion" else None
     common = dict(
         data=data,
         crop=crop,
@@ -209,8 +215,8 @@ def _run_family(
         out=str(runs / "segmenter"),
         epochs=plan.seg_epochs,
         lr=plan.seg_lr,
+        **{**common, "batch_size": plan.seg_batch_size, "effective_batch": plan.seg_batch_size},
         decoder_channels=SEGMENTERS.get(name, {}).get("decoder_channels", 0),
-        **common,
     )
     print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)", flush=True)
     timed(f"{name}/train-segmenter", train_segmenter, seg_cfg, force=True)
@@ -250,7 +256,7 @@ def _run_family(
             source,
             prompt_checkpoint=ckpt,
             protocol=plan.protocol,
-            short_side=min(h, w),
+            short_side=short_side,
             device="cpu",
             examples=4 if source in ("gt", "geomprompt") else 0,
         )
@@ -290,7 +296,7 @@ def _run_family(
         corruptions=SWEEP_CORRUPTIONS,
         severities=SWEEP_SEVERITIES,
         protocol=plan.protocol,
-        short_side=min(h, w),
+        short_side=short_side,
         device="cpu",
     )
     commands.append(
