@@ -149,6 +149,8 @@ def test_tiny_bench_run_json_shape():
     assert set(report["fast_paths"]) == {"eager_fp32", "channels_last", "bf16_weights"}
     for info in report["fast_paths"].values():
         assert 0.0 <= info["seg_agreement"] <= 1.0 and "kept" in info
+        judge = info["by_segmenter"]["dformer_base"]
+        assert 0.0 <= judge["control_noise_agreement"] <= 1.0 and judge["max_abs_logit_diff"] >= 0
     assert report["fast_paths"]["eager_fp32"]["max_abs_prompt_diff"] == 0.0
     assert "da2_vits_over_geomprompt" in report["ratios"]
     assert "| model |" in report["markdown"] and "| prompt path |" in report["markdown"]

@@ -333,10 +333,10 @@ def run_bench(
     agreement_name = None
     if "geomprompt_fastest" in wanted:
         names = fast_paths or list_fast_paths(dev.type, compile=compile)
-        seg = _agreement_segmenter(specs, checkpoints, dev, entries)
-        agreement_name = seg.model_name
+        segs = _agreement_segmenters(specs, checkpoints, dev, entries)
+        agreement_name = ", ".join(segs)
         gp = entries["geomprompt"]
-        fast_fns = evaluate_fast_paths(gp.module, gp.inputs[0], names, seg, say)
+        fast_fns = evaluate_fast_paths(gp.module, gp.inputs[0], names, segs, say)
         for name, (fn, info) in fast_fns.items():
             fast_report[name] = info
             if fn is not None:
@@ -421,16 +421,16 @@ def _metric3d_entry(path: str, hw: tuple[int, int]) -> _Entry:
     return _Entry("metric3d_vits", lambda: sess.run(None, {inp.name: x}), [], None, path, counted)
 
 
-def _agreement_segmenter(specs, checkpoints, dev, entries) -> nn.Module:
-    """The frozen segmenter that judges the fast paths' segmentation agreement (DFormer-Base,
-    the paper's, or its ``overrides`` replacement)."""
+def _agreement_segmenters(specs, checkpoints, dev, entries) -> dict[str, nn.Module]:
+    """The frozen segmenters that judge the fast paths' segmentation agreement: those in this
+    run (DFormer-Base, GeminiFusion MiT-B3 or their ``overrides``), else DFormer-Base alone."""
     from geomprompt.models.segmenter import FrozenSegmenter
 
-    if "dformer_base" in entries:
-        model = entries["dformer_base"].module
-    else:
-        model, _ = _segmenter(specs["dformer_base"], checkpoints.get("dformer_base"), dev)
-    return FrozenSegmenter(model).to(dev)
+    keys = [k for k in ("dformer_base", "geminifusion_mit_b3") if k in entries]
+    if keys:
+        return {k: FrozenSegmenter(entries[k].module).to(dev) for k in keys}
+    model, _ = _segmenter(specs["dformer_base"], checkpoints.get("dformer_base"), dev)
+    return {"dformer_base": FrozenSegmenter(model).to(dev)}
 
 
 def _ratios(models: dict[str, dict[str, Any]]) -> dict[str, float]:
@@ -508,19 +508,13 @@ def markdown_table(report: dict[str, Any]) -> str:
                 f"{_fmt(p.get('max_abs_logit_diff'), '.2e')} | "
                 f"{'yes' if p.get('kept') else ('error: ' + p['error'] if 'error' in p else 'no')} |"
             )
-    control = next(
-        (
-            p["control_noise_agreement"]
-            for p in report["fast_paths"].values()
-            if "control_noise_agreement" in p
-        ),
-        None,
-    )
-    if control is not None:
+    first = next((p for p in report["fast_paths"].values() if "by_segmenter" in p), None)
+    for seg, v in (first or {}).get("by_segmenter", {}).items():
+        weights = report["models"].get(seg, {}).get("weights", "random")
         lines.append(
-            f"\nSegmentation agreement through {report.get('agreement_segmenter', 'the segmenter')}"
-            f" ({report['models'].get('dformer_base', {}).get('weights', 'random')} weights); "
-            f"control: the fp32 prompt + N(0, 0.05) noise agrees on {100 * control:.2f}%."
+            f"\nAgreement through {seg} ({weights} weights): control, the fp32 prompt + "
+            f"N(0, 0.05) noise, agrees on {100 * v['control_noise_agreement']:.2f}% "
+            "(100% means this segmenter ignores prompt errors and cannot judge a path)."
         )
     for key, why in report.get("skipped", {}).items():
         lines.append(f"\n{key} skipped: {why}")

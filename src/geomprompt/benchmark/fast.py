@@ -262,18 +262,19 @@ def evaluate_fast_paths(
     module: nn.Module,
     rgb: Tensor,
     names: list[str],
-    segmenter: nn.Module,
+    segmenters: dict[str, nn.Module],
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, tuple[PromptFn | None, dict[str, Any]]]:
     """Build each path and compare its output with eager fp32 (untimed).
 
-    For each path: ``max_abs_prompt_diff`` (normalised prompt units) and ``seg_agreement``,
-    the fraction of pixels where ``segmenter``'s argmax with the path's prompt equals the one
-    with the fp32 prompt (DFormer's random NMF bases re-seeded identically for both), and
-    ``max_abs_logit_diff``. ``control_noise_agreement`` (the same for the fp32 prompt plus
-    Gaussian noise of std ``0.05``) shows how strongly these weights react to prompt errors, so a
-    100% agreement can be read: with random weights DFormer ignores a spatially constant depth
-    change, but not a noisy one.
+    For each path: ``max_abs_prompt_diff`` (normalised prompt units) and, per frozen segmenter,
+    the fraction of pixels where its argmax with the path's prompt equals the one with the fp32
+    prompt (DFormer's random NMF bases re-seeded identically for both) and the max logit
+    difference; ``seg_agreement`` is the lowest over the segmenters. The control
+    ``control_noise_agreement`` (the fp32 prompt plus Gaussian noise of std 0.05) tells how
+    strongly each segmenter reacts to prompt errors at all: with random weights DFormer ignores
+    the prompt (control 100%, so its agreement says nothing) while GeminiFusion, whose depth
+    branch shares the RGB weights, reacts.
 
     Returns:
         ``{name: (fn or None if it failed to build, info)}``.
@@ -282,18 +283,21 @@ def evaluate_fast_paths(
     if "eager_fp32" not in names:
         names = ["eager_fp32", *names]
 
-    def segment(prompt: Tensor) -> Tensor:
+    def segment(seg: nn.Module, prompt: Tensor) -> Tensor:
         torch.manual_seed(1234)
-        return segmenter(rgb, prompt=prompt).float()
+        return seg(rgb, prompt=prompt).float()
 
     out: dict[str, tuple[PromptFn | None, dict[str, Any]]] = {}
     with torch.inference_mode():
         ref = _call(module, rgb, None).float()
-        ref_logits = segment(ref)
-        ref_seg = ref_logits.argmax(1)
         gen = torch.Generator().manual_seed(0)
         noise = torch.randn(ref.shape, generator=gen).to(ref.device) * 0.05
-        control = float((segment(ref + noise).argmax(1) == ref_seg).float().mean())
+        refs, control = {}, {}
+        for key, seg in segmenters.items():
+            say(f"reference segmentation through {key}")
+            refs[key] = segment(seg, ref)
+            agree = segment(seg, ref + noise).argmax(1) == refs[key].argmax(1)
+            control[key] = float(agree.float().mean())
         for name in names:
             info: dict[str, Any] = {"description": FAST_PATHS[name].description}
             say(f"building fast path {name}")
@@ -305,11 +309,19 @@ def evaluate_fast_paths(
                 out[name] = (None, info)
                 continue
             info["max_abs_prompt_diff"] = float((prompt - ref).abs().max())
-            logits = segment(prompt)
-            info["seg_agreement"] = float((logits.argmax(1) == ref_seg).float().mean())
-            info["max_abs_logit_diff"] = float((logits - ref_logits).abs().max())
-            info["control_noise_agreement"] = control
-            info["reference_classes_present"] = int(ref_seg.unique().numel())
+            by_seg = {}
+            for key, seg in segmenters.items():
+                logits = segment(seg, prompt)
+                by_seg[key] = {
+                    "seg_agreement": float(
+                        (logits.argmax(1) == refs[key].argmax(1)).float().mean()
+                    ),
+                    "max_abs_logit_diff": float((logits - refs[key]).abs().max()),
+                    "control_noise_agreement": control[key],
+                }
+            info["seg_agreement"] = min(v["seg_agreement"] for v in by_seg.values())
+            info["max_abs_logit_diff"] = max(v["max_abs_logit_diff"] for v in by_seg.values())
+            info["by_segmenter"] = by_seg
             out[name] = (fn, info)
     return out
 
