@@ -285,14 +285,7 @@ class PromptTask(_Task):
     def _prompt(self, net, rgb: Tensor, depth_u8: Tensor | None):
         if not self.recovery:
             return net(rgb)
-        return net(rgb, self.segmenter_depth_norm(depth_u8))
-
-    @staticmethod
-    def segmenter_depth_norm(depth_u8: Tensor) -> Tensor:
-        from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
-
-        d = depth_u8.float().expand(-1, 3, -1, -1) / 255.0
-        return (d - DEPTH_MEAN) / DEPTH_STD
+        return net(rgb, self.module.normalise_depth(depth_u8))
 
     def loss(self, net, batch, device, cfg: PromptTrainConfig):
         rgb, label = batch["rgb"].to(device), batch["label"].to(device)
