@@ -167,3 +167,19 @@ def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
     assert main(["bench", "--models", "nope", "--output", str(out)]) == 2
     assert "unknown bench model" in capsys.readouterr().err
     assert set(DEFAULT_MODELS) >= {"geomprompt_fastest", "metric3d_vits", "da2_vitb"}
+
+
+def test_da2_plain_attention_variant_switches_kernel_not_weights():
+    from geomprompt.benchmark.bench import _da2
+
+    tiny = {"hidden_size": 64, "heads": 2, "neck": [8, 16, 32, 64], "fusion": 16, "hf_id": None}
+    torch.manual_seed(0)
+    sdpa, src = _da2(tiny, None, torch.device("cpu"))
+    torch.manual_seed(0)
+    plain, plain_src = _da2({**tiny, "attention": "eager"}, None, torch.device("cpu"))
+    assert plain.backbone.config._attn_implementation == "eager" and "eager" in plain_src
+    assert sdpa.backbone.config._attn_implementation == "sdpa" and "eager" not in src
+    x = torch.randn(1, 3, 56, 56)
+    with torch.no_grad():
+        a, b = sdpa(pixel_values=x).predicted_depth, plain(pixel_values=x).predicted_depth
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -203,3 +203,14 @@ def test_pretrained_points_to_the_official_file() -> None:
         gf.geminifusion_mit_b3(pretrained=True)
     with pytest.raises(ValueError, match="load_official_checkpoint"):
         gf.geminifusion_mit_b0(pretrained=True)
+
+
+def test_decoder_channels_sets_the_head_width():
+    from geomprompt.models import create_model
+
+    model = create_model("geminifusion_mit_b0", num_classes=5, decoder_channels=64)
+    assert model.decoder.linear_pred.in_channels == 64
+    assert model.decoder.linear_c1.proj.out_features == 64
+    out = model(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 64, 64))
+    out = out[0] if isinstance(out, (tuple, list)) else out
+    assert out.shape[:2] == (1, 5)

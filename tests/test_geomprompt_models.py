@@ -301,3 +301,32 @@ def test_registered_through_create_model():
     assert {"geomprompt_vits16", "geomprompt_recovery_vits16"} <= set(list_models("geomprompt"))
     model = create_model("geomprompt_recovery_vits16", residual_scale=40.0, **TINY)
     assert model.is_recovery and float(model.residual_scale) == 40.0
+
+
+@pytest.mark.parametrize("builder", [geomprompt_vits16, geomprompt_recovery_vits16])
+def test_input_scale_runs_the_vit_on_an_upsampled_image(builder):
+    torch.manual_seed(0)
+    model = builder(input_scale=2, residual_scale=30.0, **TINY).eval()
+    with torch.no_grad():
+        model.decoder.conv3.bias.fill_(3.0)
+    seen = []
+    model.encoder.patch_embed.register_forward_hook(lambda m, i, o: seen.append(i[0].shape))
+    rgb = _rgb(2, 48, 64)
+    args = (rgb,) if builder is geomprompt_vits16 else (rgb, torch.zeros(2, 3, 48, 64))
+    with torch.no_grad():
+        prompt, delta, raw = model(*args)
+    assert seen[-1][-2:] == (96, 128)  # the ViT saw the image upsampled x2
+    assert prompt.shape == (2, 3, 48, 64) and raw.shape == (2, 3, 48, 64)
+    assert delta.shape == (2, 1, 12, 16)  # twice the x1 resolution of H/8
+    if builder is geomprompt_vits16:
+        assert (raw - 127.5).abs().max() <= 30.0 + 1e-4 and (raw - 127.5).max() > 25.0
+    with pytest.raises(ValueError, match="input_scale"):
+        builder(input_scale=0, **TINY)
+
+
+def test_input_scale_recovery_still_starts_as_identity():
+    model = geomprompt_recovery_vits16(input_scale=2, **TINY).eval()
+    depth_u8 = torch.randint(0, 256, (1, 1, 32, 48), dtype=torch.uint8)
+    with torch.no_grad():
+        _, _, raw = model.forward_u8(_rgb(1, 32, 48), depth_u8)
+    torch.testing.assert_close(raw, depth_u8.float().expand(-1, 3, -1, -1), rtol=0, atol=1e-3)

@@ -253,3 +253,26 @@ def test_torchrun_two_processes_match_one(data, seg_ckpt, tmp_path):
     assert len(l1) == len(l2) == 4
     assert l1 == pytest.approx(l2, rel=1e-4, abs=1e-5)
     assert h2[0]["residual_scale"] == h1[0]["residual_scale"]
+
+
+def test_prompt_task_starts_the_encoder_from_a_weights_file_and_input_scale(
+    data, seg_ckpt, tmp_path
+):
+    import timm
+    from safetensors.torch import save_file
+
+    from geomprompt.training.tasks import PromptTask
+
+    torch.manual_seed(3)
+    vit = timm.create_model("vit_tiny_patch16_224", num_classes=0, global_pool="", img_size=128)
+    weights = tmp_path / "vit.safetensors"
+    save_file({k: v.contiguous() for k, v in vit.state_dict().items()}, str(weights))
+    cfg = _cfg(data, tmp_path / "run", seg_ckpt, encoder_weights=str(weights), input_scale=2,
+               image_size=128)  # fmt: skip
+    task = PromptTask()
+    task.build(cfg, torch.device("cpu"), None)
+    got = task.module.encoder.state_dict()
+    for key, value in vit.state_dict().items():
+        torch.testing.assert_close(got[key], value, rtol=0, atol=0)
+    assert task.module.input_scale == 2
+    assert "pretrained_file" not in task.module.model_kwargs  # the source is not architecture

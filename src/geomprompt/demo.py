@@ -11,6 +11,9 @@ Steps (each one a library call that has a CLI twin, printed in ``report.md``):
 4. ``eval``: every depth source that needs no downloaded weights; ``sweep``: broken vs recovered
    depth for quantize, dropout and noise.
 5. ``DIR/report.md`` (tables, figures, commands, time) and ``DIR/results.json``.
+
+Steps 2-4 are jobs on one-thread worker processes, one per core, each started when what it needs
+is done (see :func:`_run_jobs`).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ class DemoPlan:
     lr_encoder: float = 5e-4
     lr_decoder: float = 2e-3
     scale_start: float = 40.0
+    scale_end: float = 80.0
     warmup_epochs: float = 0.3
     val_fraction: float = 0.05
     ema_rate: float = 0.05
@@ -61,9 +65,13 @@ QUICK = DemoPlan(
 )
 
 #: The two frozen segmenters: one per fusion family, small enough for a CPU.
+#: ``prompt_input_scale``: GeomPrompt's ViT sees the RGB upsampled by this factor. GeminiFusion
+#: needs finer prompts than DFormer (at 96x128 the /16 token grid is only 6x8): x2 lifts its
+#: GeomPrompt from 14.2 to 17.6 mIoU at the same epochs, while DFormer's does not gain. Recovery
+#: keeps x1: the degraded depth it corrects carries the fine detail.
 SEGMENTERS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
-    "geminifusion_mit_b0": {},
+    "geminifusion_mit_b0": {"prompt_input_scale": 2},
 }
 ENCODER = "vit_tiny_patch16_224"
 
@@ -143,17 +151,10 @@ def run_demo(
         "seed": seed,
         "data": str(data),
     }
-    jobs = [(name, plan, str(data), str(out), seed, workers) for name in segmenters]
-    if parallel and len(jobs) > 1:
-        import multiprocessing as mp
-
-        print(f"[demo] running {len(jobs)} segmenter pipelines in parallel, one core each")
-        with mp.get_context("spawn").Pool(len(jobs)) as pool:
-            done = pool.starmap(_run_family, jobs)
-    else:
-        done = [_run_family(*job) for job in jobs]
+    done = _run_jobs(segmenters, plan, str(data), str(out), seed, workers, parallel)
     all_results: list[dict[str, Any]] = []
-    for name, (summary, family_results, family_timings, family_commands) in zip(segmenters, done):
+    for name in segmenters:
+        summary, family_results, family_timings, family_commands = _collect(name, done)
         results["segmenters"][name] = summary
         all_results.extend(family_results)
         timings.update(family_timings)
@@ -172,31 +173,23 @@ def run_demo(
     return results
 
 
-def _run_family(
-    name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int
-) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, float], list[str]]:
-    """Train and evaluate one frozen segmenter with its two prompt modules."""
-    import torch
+# ------------------------------------------------------------------------------- jobs
+# One demo = per segmenter: segmenter -> (prompt, recovery) -> (eval after prompt, sweep after
+# recovery). The jobs run in a pool of one-thread processes (one per core), started as soon as
+# what they need is done, longest chains first, so both cores stay busy to the end.
+_STAGES = ("segmenter", "prompt", "recovery", "eval", "sweep")
+_NEEDS = {"segmenter": (), "prompt": ("segmenter",), "recovery": ("segmenter",),
+          "eval": ("prompt",), "sweep": ("recovery",)}  # fmt: skip
 
-    from geomprompt.evaluation.evaluate import evaluate
-    from geomprompt.evaluation.sweep import run_sweep
-    from geomprompt.training.cli import train_prompt, train_segmenter
+
+def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int):
+    """The segmenter and prompt training configs of one segmenter's pipeline."""
     from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig
 
-    torch.set_num_threads(1)  # one core per pipeline: small ops scale badly across threads
-    os.environ.setdefault("TQDM_MININTERVAL", "5")
-    out = Path(out_dir)
-    timings: dict[str, float] = {}
-    commands: list[str] = []
-    family_results: list[dict[str, Any]] = []
     h, w = plan.size
-    crop = f"{h}x{w}"
-
-    timed = _Timer(timings)
-    short_side = min(h, w) if plan.protocol == "geminifusion" else None
     common = dict(
         data=data,
-        crop=crop,
+        crop=f"{h}x{w}",
         batch_size=plan.batch_size,
         effective_batch=plan.batch_size,
         seed=seed,
@@ -209,43 +202,79 @@ def _run_family(
         val_every=10**6,
         device="cpu",
     )
-    runs = out / "runs" / name
-    seg_cfg = SegmenterTrainConfig(
+    runs = Path(out_dir) / "runs" / name
+    options = SEGMENTERS.get(name, {})
+    seg = SegmenterTrainConfig(
         segmenter=name,
         out=str(runs / "segmenter"),
         epochs=plan.seg_epochs,
         lr=plan.seg_lr,
         **{**common, "batch_size": plan.seg_batch_size, "effective_batch": plan.seg_batch_size},
-        decoder_channels=SEGMENTERS.get(name, {}).get("decoder_channels", 0),
+        decoder_channels=options.get("decoder_channels", 0),
     )
-    print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)", flush=True)
-    timed(f"{name}/train-segmenter", train_segmenter, seg_cfg, force=True)
-    commands.append(_cmd("geomprompt train-segmenter", _flags(seg_cfg)))
-    seg_ckpt = runs / "segmenter"
-    prompt_runs = {}
+    prompts = {}
     for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
-        cfg = PromptTrainConfig(
+        scale = int(options.get("prompt_input_scale", 1)) if method == "prompt" else 1
+        prompts[method] = PromptTrainConfig(
             segmenter=name,
-            segmenter_checkpoint=str(seg_ckpt),
+            segmenter_checkpoint=seg.out,
             method=method,
             out=str(runs / method),
             epochs=epochs,
             encoder=ENCODER,
-            image_size=max(h, w),
+            image_size=max(h, w) * scale,
+            input_scale=scale,
             lr_encoder=plan.lr_encoder,
             lr_decoder=plan.lr_decoder,
             ema_rate=plan.ema_rate,
             scale_start=plan.scale_start,
+            scale_end=plan.scale_end,
             **common,
         )
-        print(f"[demo] {name}: train --method {method} ({epochs} epochs)", flush=True)
-        timed(f"{name}/train-{method}", train_prompt, cfg, force=True)
-        commands.append(_cmd("geomprompt train", _flags(cfg)))
-        prompt_runs[method] = runs / method
-    sources: dict[str, Any] = {}
+    return seg, prompts
+
+
+def _job(
+    stage: str, name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int
+) -> tuple[str, str, dict[str, Any]]:
+    """Run one stage of one segmenter's pipeline (in a worker process, one thread)."""
+    import torch
+
+    from geomprompt.training.cli import train_prompt, train_segmenter
+
+    torch.set_num_threads(1)  # one core per job: small ops scale badly across threads
+    os.environ.setdefault("TQDM_MININTERVAL", "5")
+    timings: dict[str, float] = {}
+    timed = _Timer(timings)
+    seg, prompts = _configs(name, plan, data, out_dir, seed, workers)
+    out: dict[str, Any] = {"timings": timings, "commands": [], "results": []}
+    if stage == "segmenter":
+        print(f"[demo] {name}: train-segmenter ({plan.seg_epochs} epochs, GT depth)", flush=True)
+        timed(f"{name}/train-segmenter", train_segmenter, seg, force=True)
+        out["commands"].append(_cmd("geomprompt train-segmenter", _flags(seg)))
+    elif stage in ("prompt", "recovery"):
+        cfg = prompts[stage]
+        print(f"[demo] {name}: train --method {stage} ({cfg.epochs} epochs)", flush=True)
+        timed(f"{name}/train-{stage}", train_prompt, cfg, force=True)
+        out["commands"].append(_cmd("geomprompt train", _flags(cfg)))
+    elif stage == "eval":
+        out.update(_evaluate_sources(name, plan, data, Path(out_dir), seg.out, prompts, timed))
+        out["timings"] = timings
+    else:
+        out.update(_sweep(name, plan, data, Path(out_dir), seg.out, prompts, timed))
+        out["timings"] = timings
+    return stage, name, out
+
+
+def _evaluate_sources(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
+    from geomprompt.evaluation.evaluate import evaluate
+
+    h, w = plan.size
+    short_side = min(h, w) if plan.protocol == "geminifusion" else None
+    commands, results, sources = [], [], {}
     print(f"[demo] {name}: evaluating {len(DEPTH_SOURCES)} depth sources", flush=True)
     for source in DEPTH_SOURCES:
-        ckpt = prompt_runs["prompt"] if source == "geomprompt" else None
+        ckpt = prompts["prompt"].out if source == "geomprompt" else None
         path = out / "results" / name / f"{source}.json"
         r = timed(
             f"{name}/eval-{source}",
@@ -261,7 +290,7 @@ def _run_family(
             examples=4 if source in ("gt", "geomprompt") else 0,
         )
         _save_result(path, r)
-        family_results.append(r)
+        results.append(r)
         sources[source] = {
             "miou": r["miou"],
             "pixel_accuracy": r["pixel_accuracy"],
@@ -284,6 +313,14 @@ def _run_family(
                 path,
             )
         )
+    return {"commands": commands, "results": results, "depth_sources": sources}
+
+
+def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
+    from geomprompt.evaluation.sweep import run_sweep
+
+    h, w = plan.size
+    short_side = min(h, w) if plan.protocol == "geminifusion" else None
     print(f"[demo] {name}: robustness sweep", flush=True)
     cells = timed(
         f"{name}/sweep",
@@ -291,7 +328,7 @@ def _run_family(
         data,
         name,
         seg_ckpt,
-        prompt_runs["recovery"],
+        prompts["recovery"].out,
         out / "sweeps" / name,
         corruptions=SWEEP_CORRUPTIONS,
         severities=SWEEP_SEVERITIES,
@@ -299,29 +336,87 @@ def _run_family(
         short_side=short_side,
         device="cpu",
     )
-    commands.append(
-        _cmd(
-            "geomprompt sweep --data",
-            data,
-            "--segmenter",
-            name,
-            "--segmenter-checkpoint",
-            seg_ckpt,
-            "--recovery-checkpoint",
-            prompt_runs["recovery"],
-            "--corruptions",
-            ",".join(SWEEP_CORRUPTIONS),
-            "--severities",
-            ",".join(map(str, SWEEP_SEVERITIES)),
-            "--protocol",
-            plan.protocol,
-            "--out",
-            out / "sweeps" / name,
-        )
+    command = _cmd(
+        "geomprompt sweep --data",
+        data,
+        "--segmenter",
+        name,
+        "--segmenter-checkpoint",
+        seg_ckpt,
+        "--recovery-checkpoint",
+        prompts["recovery"].out,
+        "--corruptions",
+        ",".join(SWEEP_CORRUPTIONS),
+        "--severities",
+        ",".join(map(str, SWEEP_SEVERITIES)),
+        "--protocol",
+        plan.protocol,
+        "--out",
+        out / "sweeps" / name,
     )
-    family_results.extend(cells)
-    summary = {"depth_sources": sources, "robustness": _robustness_rows(cells)}
-    return summary, family_results, timings, commands
+    return {"commands": [command], "results": cells, "robustness": _robustness_rows(cells)}
+
+
+def _run_jobs(
+    segmenters: tuple[str, ...],
+    plan: DemoPlan,
+    data: str,
+    out_dir: str,
+    seed: int,
+    workers: int,
+    parallel: bool,
+) -> dict[tuple[str, str], dict[str, Any]]:
+    """Every stage of every pipeline, each started once what it needs is done."""
+    args = (plan, data, out_dir, seed, workers)
+    pending = [(stage, name) for stage in _STAGES for name in segmenters]
+    done: dict[tuple[str, str], dict[str, Any]] = {}
+
+    def ready() -> list[tuple[str, str]]:
+        return [
+            (stage, name)
+            for stage, name in pending
+            if all((need, name) in done for need in _NEEDS[stage])
+        ]
+
+    if not parallel:
+        while pending:
+            stage, name = ready()[0]
+            pending.remove((stage, name))
+            done[(stage, name)] = _job(stage, name, *args)[2]
+        return done
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    cores = max(1, min(os.cpu_count() or 1, 2 * len(segmenters)))
+    print(f"[demo] running the pipelines' jobs on {cores} one-thread worker processes")
+    running: dict[Any, tuple[str, str]] = {}
+    with ProcessPoolExecutor(cores, mp_context=mp.get_context("spawn")) as pool:
+        while pending or running:
+            for key in ready()[: cores - len(running)]:
+                pending.remove(key)
+                running[pool.submit(_job, *key, *args)] = key
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                key = running.pop(future)
+                done[key] = future.result()[2]
+    return done
+
+
+def _collect(name: str, done: dict[tuple[str, str], dict[str, Any]]):
+    """One segmenter's summary, raw results, timings and commands from its finished jobs."""
+    timings: dict[str, float] = {}
+    commands: list[str] = []
+    results: list[dict[str, Any]] = []
+    for stage in _STAGES:
+        job = done[(stage, name)]
+        timings.update(job["timings"])
+        commands.extend(job["commands"])
+        results.extend(job["results"])
+    summary = {
+        "depth_sources": done[("eval", name)]["depth_sources"],
+        "robustness": done[("sweep", name)]["robustness"],
+    }
+    return summary, results, timings, commands
 
 
 def _flags(cfg: Any) -> str:

@@ -46,10 +46,20 @@ DEFAULT_MODELS: tuple[str, ...] = (
     "geomprompt_recovery",
     "da2_vits",
     "da2_vitb",
+    "da2_vitb_plain_attn",
     "metric3d_vits",
     "dformer_base",
     "geminifusion_mit_b3",
 )
+
+_DA2_VITB: dict[str, Any] = {
+    "hf_id": "depth-anything/Depth-Anything-V2-Base-hf",
+    "hidden_size": 768,
+    "heads": 12,
+    "neck": [96, 192, 384, 768],
+    "fusion": 128,
+    "input_side": 518,
+}
 
 #: What each key builds; ``overrides`` in :func:`run_bench` merge into these (tests use tiny ones).
 #: DA2 entries mirror the Hugging Face configs of depth-anything/Depth-Anything-V2-{Small,Base}-hf.
@@ -67,14 +77,10 @@ DEFAULT_SPECS: dict[str, dict[str, Any]] = {
         "fusion": 64,
         "input_side": 518,
     },
-    "da2_vitb": {
-        "hf_id": "depth-anything/Depth-Anything-V2-Base-hf",
-        "hidden_size": 768,
-        "heads": 12,
-        "neck": [96, 192, 384, 768],
-        "fusion": 128,
-        "input_side": 518,
-    },
+    "da2_vitb": _DA2_VITB,
+    # The same ViT-B with attention as the official Depth-Anything-V2 code runs it on a CPU (its
+    # DINOv2 layers fall back from xFormers to plain softmax(q k^T) v; transformers uses SDPA).
+    "da2_vitb_plain_attn": {**_DA2_VITB, "attention": "eager"},
     "metric3d_vits": {"canvas": [616, 1064]},
     "dformer_base": {"model": "dformer_base", "kwargs": {"num_classes": 37}},
     "geminifusion_mit_b3": {
@@ -89,6 +95,7 @@ _LABELS = {
     "geomprompt_recovery": "GeomPrompt-Recovery",
     "da2_vits": "Depth Anything V2 ViT-S",
     "da2_vitb": "Depth Anything V2 ViT-B",
+    "da2_vitb_plain_attn": "Depth Anything V2 ViT-B, plain attention (official code on CPU)",
     "metric3d_vits": "Metric3Dv2 ViT-S (onnxruntime)",
     "dformer_base": "DFormer-Base (segmenter)",
     "geminifusion_mit_b3": "GeminiFusion MiT-B3 (segmenter)",
@@ -118,6 +125,7 @@ def input_sizes(
         "geomprompt_recovery": pad,
         "da2_vits": da2,
         "da2_vitb": da2,
+        "da2_vitb_plain_attn": da2,
         "metric3d_vits": tuple(canvas),
         "dformer_base": pad,
         "geminifusion_mit_b3": gf,
@@ -139,6 +147,15 @@ def _prompt_module(
 
 
 def _da2(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module, str]:
+    """Depth Anything V2 (``spec["attention"]``: transformers' attention kernel, default SDPA)."""
+    model, source = _da2_model(spec, local, device)
+    if spec.get("attention"):
+        model.set_attn_implementation(spec["attention"])
+        source += f", {spec['attention']} attention"
+    return model, source
+
+
+def _da2_model(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module, str]:
     """Depth Anything V2 from a local folder / the HF cache, else random weights from its config."""
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
     from transformers.utils import logging as hf_logging
@@ -458,6 +475,10 @@ def _checks(report: dict[str, Any]) -> dict[str, Any]:
     checks: dict[str, Any] = {}
     if "da2_vitb_over_geomprompt" in r and report["dtype"] == "fp32":
         checks["geomprompt_8x_faster_than_da2_vitb"] = r["da2_vitb_over_geomprompt"] >= 8.0
+    if "da2_vitb_plain_attn_over_geomprompt" in r and report["dtype"] == "fp32":
+        checks["geomprompt_8x_faster_than_da2_vitb_plain_attn"] = (
+            r["da2_vitb_plain_attn_over_geomprompt"] >= 8.0
+        )
     fastest = models.get("geomprompt_fastest")
     if fastest:
         checks["fastest_2_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 2.5

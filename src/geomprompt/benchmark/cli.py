@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 _KEYS = (
-    "geomprompt,geomprompt_fastest,geomprompt_recovery,da2_vits,da2_vitb,metric3d_vits,"
-    "dformer_base,geminifusion_mit_b3"
+    "geomprompt,geomprompt_fastest,geomprompt_recovery,da2_vits,da2_vitb,da2_vitb_plain_attn,"
+    "metric3d_vits,dformer_base,geminifusion_mit_b3"
 )
 
 
@@ -61,6 +61,7 @@ def _run(args: argparse.Namespace) -> int:
         "geminifusion_mit_b3": args.geminifusion_checkpoint,
         "da2_vits": args.da2_small,
         "da2_vitb": args.da2_base,
+        "da2_vitb_plain_attn": args.da2_base,
     }
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     fast = [f.strip() for f in args.fast_paths.split(",") if f.strip()] or None

@@ -120,6 +120,8 @@ class GeminiFusion(nn.Module):
         drop_rate: dropout inside the encoder (official 0.0).
         drop_path_rate: stochastic depth of the encoder (official training default 0.4).
         detach_ensemble: detach the branch logits inside the ensemble like the official code.
+        decoder_channels: width of the SegFormer head (``embedding_dim``; 256 officially, smaller
+            for quick CPU training).
     """
 
     family = "geminifusion"
@@ -132,6 +134,7 @@ class GeminiFusion(nn.Module):
         drop_rate: float = 0.0,
         drop_path_rate: float = DEFAULT_DROP_PATH_RATE,
         detach_ensemble: bool = False,
+        decoder_channels: int = 256,
     ) -> None:
         super().__init__()
         if variant not in MIT_CONFIGS:
@@ -143,7 +146,7 @@ class GeminiFusion(nn.Module):
         self.detach_ensemble = detach_ensemble
         self.alpha = nn.Parameter(torch.ones(2))
         self.encoder = MixTransformer(MIT_CONFIGS[variant], fusion_heads, drop_rate, drop_path_rate)
-        self.decoder = SegFormerHead(self.encoder.embed_dims, num_classes)
+        self.decoder = SegFormerHead(self.encoder.embed_dims, num_classes, decoder_channels)
 
     @staticmethod
     def _check_inputs(rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:

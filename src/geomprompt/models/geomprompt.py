@@ -114,10 +114,14 @@ class _PromptModule(nn.Module):
         freeze_encoder: bool = False,
         lowpass_factor: int = 2,
         pretrained_file: str | Path | None = None,
+        input_scale: int = 1,
     ) -> None:
         super().__init__()
         if lowpass_factor < 1:
             raise ValueError(f"lowpass_factor must be >= 1, got {lowpass_factor}")
+        if int(input_scale) != input_scale or input_scale < 1:
+            raise ValueError(f"input_scale must be a positive integer, got {input_scale}")
+        self.input_scale = int(input_scale)
         self.encoder = _build_encoder(
             encoder, pretrained, image_size, dynamic_img_size, pretrained_file
         )
@@ -173,10 +177,18 @@ class _PromptModule(nn.Module):
             )
 
     def encode_rgb(self, rgb: Tensor) -> Tensor:
-        """Patch tokens as a grid: ``(B,3,H,W) -> (B,C,H/16,W/16)`` (prefix tokens dropped)."""
+        """Patch tokens as a grid: ``(B,3,H,W) -> (B,C,H/16,W/16)`` (prefix tokens dropped).
+
+        The grid is a channels-last view of the tokens (no copy); the decoder's convolutions run
+        several times faster on CPU in that layout, with the same values.
+        """
+        if self.input_scale > 1:
+            rgb = F.interpolate(
+                rgb, scale_factor=self.input_scale, mode="bilinear", align_corners=False
+            )
         b, _, h, w = rgb.shape
         tokens = self.encoder.forward_features(rgb)[:, self.encoder.num_prefix_tokens :, :]
-        return tokens.transpose(1, 2).reshape(b, -1, h // _PATCH, w // _PATCH)
+        return tokens.reshape(b, h // _PATCH, w // _PATCH, -1).permute(0, 3, 1, 2)
 
     def refine(self, raw: Tensor) -> Tensor:
         """0..255 prompt to the normalised prompt: ``(B,3,H,W) -> (B,3,H,W)``.
@@ -190,13 +202,18 @@ class _PromptModule(nn.Module):
         return low_pass_projection(prompt, self.lowpass_factor)
 
     def residual(self, delta: Tensor) -> Tensor:
-        """``s*tanh(upsample(delta))``: ``(B,1,H/8,W/8) -> (B,1,H,W)``."""
-        return self.residual_scale * torch.tanh(self.upsampler(delta))
+        """``s*tanh(upsample(delta))``: ``(B,1,H/8,W/8) -> (B,1,H,W)``.
+
+        With ``input_scale`` f > 1, delta is ``(B,1,fH/8,fW/8)`` and the upsampled residual is
+        average-pooled by f back to ``(B,1,H,W)``.
+        """
+        r = self.residual_scale * torch.tanh(self.upsampler(delta))
+        return F.avg_pool2d(r, self.input_scale) if self.input_scale > 1 else r
 
     def extra_repr(self) -> str:
         return (
             f"residual_scale={float(self.residual_scale):g}, use_adapter={self.use_adapter}, "
-            f"lowpass_factor={self.lowpass_factor}"
+            f"lowpass_factor={self.lowpass_factor}, input_scale={self.input_scale}"
         )
 
 
@@ -219,6 +236,9 @@ class GeomPrompt(_PromptModule):
         freeze_encoder: ``requires_grad_(False)`` on the ViT (the "frozen ViT" ablation).
         lowpass_factor: pooling factor of the low-pass projection (2).
         pretrained_file: explicit timm weights file used when ``pretrained=True``.
+        input_scale: the ViT sees the RGB bilinearly upsampled by this integer factor (1 in the
+            paper). For small images, e.g. 96x128 (only 6x8 tokens at /16), 2 gives the token
+            density of a 480x640 frame per scene detail; the residual is pooled back to HxW.
     """
 
     gray_mean: Tensor
@@ -279,12 +299,13 @@ class GeomPromptRecovery(_PromptModule):
         self._check_rgb(rgb)
         depth = self._check_depth(rgb, depth)
         rgb_features = self.encode_rgb(rgb)
-        depth_features = self.depth_encoder(depth)
+        depth_features = self.depth_encoder(depth.contiguous(memory_format=torch.channels_last))
         if depth_features.shape[-2:] != rgb_features.shape[-2:]:
             depth_features = F.interpolate(
                 depth_features, size=rgb_features.shape[-2:], mode="bilinear", align_corners=False
             )
-        delta = self.decoder(self.fuser(torch.cat([rgb_features, depth_features], dim=1)))
+        fused = torch.cat([rgb_features, depth_features], dim=1)
+        delta = self.decoder(self.fuser(fused.contiguous(memory_format=torch.channels_last)))
         depth_raw = (depth * self.depth_std + self.depth_mean) * 255.0
         raw = (depth_raw + self.residual(delta)).clamp(0.0, 255.0)
         return self.refine(raw), delta, raw
@@ -314,6 +335,7 @@ def _options(kwargs: dict[str, Any]) -> dict[str, Any]:
         "freeze_encoder",
         "lowpass_factor",
         "pretrained_file",
+        "input_scale",
     }
     unknown = sorted(set(kwargs) - allowed)
     if unknown:

@@ -109,7 +109,8 @@ class PromptAdapter(nn.Module):
 
     ``x + conv3(relu(conv2(relu(conv1(x)))))`` with conv1 1x1 ``3->16``, conv2 3x3 ``16->16``
     (padding 1) and conv3 1x1 ``16->3``. ``conv3`` starts at zero, so the adapter starts as the
-    identity.
+    identity. The convolutions run in channels-last layout (several times faster on CPU for
+    these few channels, same values); the output keeps the default layout.
     """
 
     def __init__(self, channels: int = 3, hidden: int = 16):
@@ -122,9 +123,9 @@ class PromptAdapter(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         """``(B,3,H,W) -> (B,3,H,W)``."""
-        r = F.relu(self.conv1(x))
+        r = F.relu(self.conv1(x.contiguous(memory_format=torch.channels_last)))
         r = F.relu(self.conv2(r))
-        return x + self.conv3(r)
+        return (x + self.conv3(r)).contiguous()
 
 
 def low_pass_projection(x: Tensor, factor: int = 2) -> Tensor:

@@ -56,7 +56,8 @@ def create_model(name: str, pretrained: bool = False, **kwargs: Any) -> nn.Modul
         )
     model = _MODELS[name](pretrained=pretrained, **kwargs)
     model.model_name = name
-    model.model_kwargs = dict(kwargs)
+    # Where the initial weights came from is not part of the architecture: not recorded.
+    model.model_kwargs = {k: v for k, v in kwargs.items() if k != "pretrained_file"}
     return model
 
 

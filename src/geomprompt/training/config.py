@@ -69,7 +69,9 @@ class PromptTrainConfig(TrainConfig):
     )
     encoder: str = _f("vit_small_patch16_224", "timm ViT of the prompt module")
     image_size: int = _f(480, "ViT img_size (position-embedding grid)")
+    input_scale: int = _f(1, "the ViT sees the RGB upsampled by this factor (small images)")
     pretrained_encoder: bool = _f(False, "timm weights for the encoder (local cache only)")
+    encoder_weights: str = _f("", "a timm state-dict file to start the encoder from")
     lr_encoder: float = _f(3e-5, "learning rate of the ViT encoder")
     lr_decoder: float = _f(1e-4, "learning rate of everything else")
     tv_weight: float = _f(1e-5, "weight of TV(raw)")
@@ -94,7 +96,10 @@ class SegmenterTrainConfig(TrainConfig):
     loss: str = _f("ce", "segmentation loss", choices=("ohem", "ce"))
     ema: bool = _f(False, "keep an EMA of the weights")
     drop_path_rate: float = _f(-1.0, "stochastic depth (-1: the variant's default)")
-    decoder_channels: int = _f(0, "DFormer LightHam decoder width (0: the official 512)")
+    decoder_channels: int = _f(
+        0,
+        "decoder width: DFormer LightHam (official 512), GeminiFusion SegFormer head (256); 0: official",
+    )
 
 
 def apply_ablation(cfg: PromptTrainConfig) -> PromptTrainConfig:

@@ -166,8 +166,6 @@ class SegmenterTask(_Task):
         if cfg.drop_path_rate >= 0:
             kwargs["drop_path_rate"] = cfg.drop_path_rate
         if cfg.decoder_channels:
-            if not cfg.segmenter.startswith("dformer"):
-                raise ValueError("--decoder-channels applies to DFormer segmenters only")
             kwargs["decoder_channels"] = cfg.decoder_channels
         model = create_model(cfg.segmenter, **kwargs)
         self.module = FrozenSegmenter(model, freeze=False).to(device)
@@ -226,9 +224,11 @@ class PromptTask(_Task):
         name = "geomprompt_recovery_vits16" if recovery else "geomprompt_vits16"
         self.module = create_model(
             name,
-            pretrained=cfg.pretrained_encoder,
+            pretrained=cfg.pretrained_encoder or bool(cfg.encoder_weights),
+            pretrained_file=cfg.encoder_weights or None,
             encoder=cfg.encoder,
             image_size=cfg.image_size,
+            input_scale=cfg.input_scale,
             residual_scale=cfg.scale_start,
             use_adapter=cfg.use_adapter,
             use_lowpass=cfg.use_lowpass,
