@@ -236,7 +236,7 @@ def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, work
 
 def _job(
     stage: str, name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int
-) -> tuple[str, str, dict[str, Any]]:
+) -> dict[str, Any]:
     """Run one stage of one segmenter's pipeline (in a worker process, one thread)."""
     import torch
 
@@ -259,18 +259,19 @@ def _job(
         out["commands"].append(_cmd("geomprompt train", _flags(cfg)))
     elif stage == "eval":
         out.update(_evaluate_sources(name, plan, data, Path(out_dir), seg.out, prompts, timed))
-        out["timings"] = timings
     else:
         out.update(_sweep(name, plan, data, Path(out_dir), seg.out, prompts, timed))
-        out["timings"] = timings
-    return stage, name, out
+    return out
+
+
+def _short_side(plan: DemoPlan) -> int | None:
+    """The GeminiFusion protocol's short side: the images' own, so nothing is resized."""
+    return min(plan.size) if plan.protocol == "geminifusion" else None
 
 
 def _evaluate_sources(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
     from geomprompt.evaluation.evaluate import evaluate
 
-    h, w = plan.size
-    short_side = min(h, w) if plan.protocol == "geminifusion" else None
     commands, results, sources = [], [], {}
     print(f"[demo] {name}: evaluating {len(DEPTH_SOURCES)} depth sources", flush=True)
     for source in DEPTH_SOURCES:
@@ -285,7 +286,7 @@ def _evaluate_sources(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[s
             source,
             prompt_checkpoint=ckpt,
             protocol=plan.protocol,
-            short_side=short_side,
+            short_side=_short_side(plan),
             device="cpu",
             examples=4 if source in ("gt", "geomprompt") else 0,
         )
@@ -319,8 +320,6 @@ def _evaluate_sources(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[s
 def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
     from geomprompt.evaluation.sweep import run_sweep
 
-    h, w = plan.size
-    short_side = min(h, w) if plan.protocol == "geminifusion" else None
     print(f"[demo] {name}: robustness sweep", flush=True)
     cells = timed(
         f"{name}/sweep",
@@ -333,7 +332,7 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         corruptions=SWEEP_CORRUPTIONS,
         severities=SWEEP_SEVERITIES,
         protocol=plan.protocol,
-        short_side=short_side,
+        short_side=_short_side(plan),
         device="cpu",
     )
     command = _cmd(
@@ -382,7 +381,7 @@ def _run_jobs(
         while pending:
             stage, name = ready()[0]
             pending.remove((stage, name))
-            done[(stage, name)] = _job(stage, name, *args)[2]
+            done[(stage, name)] = _job(stage, name, *args)
         return done
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -398,7 +397,7 @@ def _run_jobs(
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for future in finished:
                 key = running.pop(future)
-                done[key] = future.result()[2]
+                done[key] = future.result()
     return done
 
 
@@ -466,8 +465,8 @@ def _add(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sequential",
         action="store_true",
-        help="run the two segmenter pipelines one after the other (default: in "
-        "parallel, one core each)",
+        help="run the jobs one after the other in this process (default: one-thread worker "
+        "processes, one per core)",
     )
 
 
