@@ -4,6 +4,7 @@ It checks the direction of the paper's comparisons (not the time, not the full d
 """
 
 import json
+import shlex
 
 import pytest
 
@@ -35,3 +36,12 @@ def test_quick_demo_end_to_end(tmp_path):
     # corruptions at severity 0.9 it must repair more than it breaks.
     assert sum(gains) / len(gains) > 0, gains
     assert on_disk["seconds"] > 0
+    # every command the report prints to reproduce a number is one the CLI accepts
+    from geomprompt.cli import build_parser
+
+    parser = build_parser()
+    assert len(on_disk["commands"]) >= 1 + 2 * (2 + len(DEPTH_SOURCES) + 1)
+    for command in on_disk["commands"]:
+        words = shlex.split(command)
+        assert words[0] == "geomprompt", command
+        parser.parse_args(words[1:])  # exits (fails the test) on an unknown flag

@@ -160,6 +160,24 @@ def _expected_depth(source: str, raw: dict, world) -> np.ndarray:
     return DepthAnythingV2(world[source], name=source).depth_u8(raw["rgb"])
 
 
+@pytest.mark.parametrize("source", ["geomprompt", "recovery"])
+def test_depth_view_of_a_prompt_is_its_raw_prediction(world, source: str) -> None:
+    from geomprompt.evaluation.depth_sources import build_depth_source
+
+    src = build_depth_source(source, _segmenter(world), **_options(world, source))
+    torch.manual_seed(0)
+    rgb, depth = torch.randn(1, 3, 32, 48), torch.randint(0, 256, (1, 1, 32, 48)).float()
+    view = src.depth_view(rgb, depth)
+    from geomprompt.training.tasks import pad_to_multiple
+
+    prompt, rgb_p, depth_p = src.prompt, pad_to_multiple(rgb), pad_to_multiple(depth)
+    with torch.no_grad():
+        raw = prompt.forward_u8(rgb_p, depth_p)[2] if source == "recovery" else prompt(rgb_p)[2]
+    assert view.shape == (1, 1, 32, 48)  # the segmenters' /32 padding is cropped off
+    torch.testing.assert_close(view, raw[:, :1, :32, :48])
+    assert 0.0 <= float(view.min()) and float(view.max()) <= 255.0
+
+
 def test_protocol_defaults_and_geminifusion_resizing(world) -> None:
     torch.manual_seed(0)
     seg = FrozenSegmenter(create_model("dformer_tiny", num_classes=K, decoder_channels=32))

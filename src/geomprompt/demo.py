@@ -342,7 +342,7 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         name,
         "--segmenter-checkpoint",
         seg_ckpt,
-        "--recovery-checkpoint",
+        "--prompt-checkpoint",
         prompts["recovery"].out,
         "--corruptions",
         ",".join(SWEEP_CORRUPTIONS),

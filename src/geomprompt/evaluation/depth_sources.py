@@ -27,7 +27,6 @@ import torch
 from torch import Tensor, nn
 
 from geomprompt.baselines.handcrafted import HANDCRAFTED, HandcraftedParams, handcrafted_depth
-from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
 
 __all__ = [
     "CORRUPTED_SOURCES",
@@ -215,10 +214,14 @@ class DepthSource:
         return self.estimator.depth_u8(rgb)
 
     # ------------------------------------------------------------------- the model
-    def _prompt(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
+    def _outputs(self, rgb: Tensor, depth: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """The prompt module's ``(prompt, delta, raw)``."""
         if self.name == "recovery":
-            return self.prompt.forward_u8(rgb, depth)[0]
-        return self.prompt(rgb)[0]
+            return self.prompt.forward_u8(rgb, depth)
+        return self.prompt(rgb)
+
+    def _prompt(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
+        return self._outputs(rgb, depth)[0]
 
     def forward(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
         """``(B,3,h,w)``, ``(B,1,h,w)`` 0..255 or None -> native logits (DFormer: ``(B,K,h,w)``;
@@ -236,17 +239,17 @@ class DepthSource:
 
     @torch.no_grad()
     def depth_view(self, rgb: Tensor, depth: Tensor | None) -> Tensor:
-        """What the segmenter receives at scale 1, on the 8-bit scale, for figures:
-        ``(B,3,H,W), (B,1,H,W)|None -> (B,1,H,W)`` (a prompt is un-normalised,
-        ``(p*0.28 + 0.48)*255``, channel 0)."""
+        """The depth a figure shows, on the 8-bit scale: ``(B,3,H,W), (B,1,H,W)|None ->
+        (B,1,H,W)``. A depth map as it is; a prompt module's ``raw`` 0..255 prediction (before
+        the PromptAdapter, whose unbounded output channels need not look like depth)."""
         if self.prompt is None:
             return depth.float()
         from geomprompt.training.tasks import pad_to_multiple
 
         h, w = rgb.shape[-2:]
         d = pad_to_multiple(depth) if depth is not None else None
-        prompt = self._prompt(pad_to_multiple(rgb), d)
-        return ((prompt[:, :1] * DEPTH_STD + DEPTH_MEAN) * 255.0)[..., :h, :w].float()
+        raw = self._outputs(pad_to_multiple(rgb), d)[2]
+        return raw[:, :1, :h, :w].float()
 
     def metadata(self) -> dict[str, Any]:
         out: dict[str, Any] = {"depth_source": self.name}
