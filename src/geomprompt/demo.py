@@ -175,8 +175,9 @@ def run_demo(
 
 # ------------------------------------------------------------------------------- jobs
 # One demo = per segmenter: segmenter -> (prompt, recovery) -> (eval after prompt, sweep after
-# recovery). The jobs run in a pool of one-thread processes (one per core), started as soon as
-# what they need is done, longest chains first, so both cores stay busy to the end.
+# recovery). The jobs run in a pool of one-thread processes (one per core), each started as soon
+# as what it needs is done; among ready jobs, earlier stages in ``_STAGES`` go first (so prompt,
+# the longer training, before recovery), which keeps both cores busy to the end.
 _STAGES = ("segmenter", "prompt", "recovery", "eval", "sweep")
 _NEEDS = {"segmenter": (), "prompt": ("segmenter",), "recovery": ("segmenter",),
           "eval": ("prompt",), "sweep": ("recovery",)}  # fmt: skip
@@ -321,6 +322,7 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
     from geomprompt.evaluation.sweep import run_sweep
 
     print(f"[demo] {name}: robustness sweep", flush=True)
+    sweep_dir = out / "sweeps" / name
     cells = timed(
         f"{name}/sweep",
         run_sweep,
@@ -328,7 +330,7 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         name,
         seg_ckpt,
         prompts["recovery"].out,
-        out / "sweeps" / name,
+        sweep_dir,
         corruptions=SWEEP_CORRUPTIONS,
         severities=SWEEP_SEVERITIES,
         protocol=plan.protocol,
@@ -351,7 +353,7 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         "--protocol",
         plan.protocol,
         "--out",
-        out / "sweeps" / name,
+        sweep_dir,
     )
     return {"commands": [command], "results": cells, "robustness": _robustness_rows(cells)}
 
