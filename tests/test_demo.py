@@ -45,3 +45,23 @@ def test_quick_demo_end_to_end(tmp_path):
         words = shlex.split(command)
         assert words[0] == "geomprompt", command
         parser.parse_args(words[1:])  # exits (fails the test) on an unknown flag
+
+
+def test_jobs_run_after_what_they_need_and_the_sweep_is_split(monkeypatch):
+    """The scheduler (sequential mode, same dependency rules as the pool) runs every job once."""
+    import geomprompt.demo as demo
+
+    order: list[tuple[str, str]] = []
+
+    def fake_job(stage, name, *args):
+        order.append((stage, name))
+        return {"timings": {}, "commands": [], "results": []}
+
+    monkeypatch.setattr(demo, "_job", fake_job)
+    done = demo._run_jobs(("a", "b"), demo.QUICK, "data", "out", 0, 0, parallel=False)
+    sweeps = [f"sweep:{c}" for c in demo.SWEEP_CORRUPTIONS]
+    expected = {(s, n) for n in "ab" for s in ("segmenter", "prompt", "recovery", "eval", *sweeps)}
+    assert set(done) == expected and len(order) == len(expected)
+    for i, (stage, name) in enumerate(order):
+        for need in demo._NEEDS[stage.split(":")[0]]:
+            assert (need, name) in order[:i], (stage, name, order)

@@ -345,3 +345,17 @@ def test_head_rejects_wrong_number_of_maps() -> None:
     head = LightHamHead([8, 16, 32], num_classes=3, ham_channels=16, channels=16)
     with pytest.raises(ValueError, match="expects 3 feature maps"):
         head([torch.randn(1, 8, 4, 4)])
+
+
+def test_depthwise_convolutions_run_in_float32_under_cpu_autocast() -> None:
+    from geomprompt.models.dformer import _depthwise
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(8, 8, 7, padding=3, groups=8)
+    x = torch.randn(2, 8, 6, 5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = _depthwise(conv, x.bfloat16())
+        plain = conv(x.bfloat16())
+    assert y.dtype == torch.float32 and plain.dtype == torch.bfloat16
+    torch.testing.assert_close(y, conv(x.bfloat16().float()))
+    torch.testing.assert_close(_depthwise(conv, x), conv(x))

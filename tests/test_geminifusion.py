@@ -214,3 +214,24 @@ def test_decoder_channels_sets_the_head_width():
     out = model(torch.randn(1, 3, 64, 64), torch.randn(1, 3, 64, 64))
     out = out[0] if isinstance(out, (tuple, list)) else out
     assert out.shape[:2] == (1, 5)
+
+
+def test_two_entry_fusion_attention_equals_multihead_attention() -> None:
+    """The elementwise two-entry attention gives nn.MultiheadAttention's output and gradients."""
+    from geomprompt.models.mit import _attend_two
+
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(32, 8)
+    q = torch.randn(10, 32, requires_grad=True)
+    kv = torch.randn(2, 2, 10, 32, requires_grad=True)
+    ref = mha(q[None], kv[0], kv[1], need_weights=False)[0][0]
+    g_ref = torch.autograd.grad(ref.square().sum(), (q, kv, mha.in_proj_weight))
+    got = _attend_two(mha, q, kv[0], kv[1])
+    g_got = torch.autograd.grad(got.square().sum(), (q, kv, mha.in_proj_weight))
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(g_got, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = _attend_two(mha, q, kv[0], kv[1])
+    assert low.dtype == torch.bfloat16
+    torch.testing.assert_close(low.float(), ref, rtol=0.05, atol=0.05)

@@ -13,7 +13,8 @@ Steps (each one a library call that has a CLI twin, printed in ``report.md``):
 5. ``DIR/report.md`` (tables, figures, commands, time) and ``DIR/results.json``.
 
 Steps 2-4 are jobs on one-thread worker processes, one per core, each started when what it needs
-is done (see :func:`_run_jobs`).
+is done (see :func:`_run_jobs`); the sweep runs as one job per corruption, so that both cores
+stay busy to the end, and its report is then written from the cached cells.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ class DemoPlan:
 # Generating scenes is cheap, so the plans favour many images and few epochs (less
 # over-fitting of the randomly initialised ViT than many epochs over few images).
 FULL = DemoPlan(
-    n_train=1000, n_test=100, size=(96, 128), seg_epochs=6, prompt_epochs=4, recovery_epochs=2
+    n_train=1000, n_test=100, size=(96, 128), seg_epochs=5, prompt_epochs=4, recovery_epochs=2
 )
 QUICK = DemoPlan(
     n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=2
@@ -154,6 +155,7 @@ def run_demo(
     done = _run_jobs(segmenters, plan, str(data), str(out), seed, workers, parallel)
     all_results: list[dict[str, Any]] = []
     for name in segmenters:
+        done[("sweep", name)] = _finish_sweep(name, plan, str(data), str(out), seed, workers)
         summary, family_results, family_timings, family_commands = _collect(name, done)
         results["segmenters"][name] = summary
         all_results.extend(family_results)
@@ -174,10 +176,12 @@ def run_demo(
 
 
 # ------------------------------------------------------------------------------- jobs
-# One demo = per segmenter: segmenter -> (prompt, recovery) -> (eval after prompt, sweep after
-# recovery). The jobs run in a pool of one-thread processes (one per core), each started as soon
-# as what it needs is done; among ready jobs, earlier stages in ``_STAGES`` go first (so prompt,
-# the longer training, before recovery), which keeps both cores busy to the end.
+# One demo = per segmenter: segmenter -> (prompt, recovery) -> (eval after prompt, one sweep job
+# per corruption after recovery). The jobs run in a pool of one-thread processes (one per core),
+# each started as soon as what it needs is done; among ready jobs, earlier stages in ``_STAGES``
+# go first (so prompt, the longer training, before recovery), and the short sweep jobs come last
+# to fill both cores to the end. A job is ``(stage, name)``; a sweep job's stage is
+# ``"sweep:<corruption>"``.
 _STAGES = ("segmenter", "prompt", "recovery", "eval", "sweep")
 _NEEDS = {"segmenter": (), "prompt": ("segmenter",), "recovery": ("segmenter",),
           "eval": ("prompt",), "sweep": ("recovery",)}  # fmt: skip
@@ -261,7 +265,11 @@ def _job(
     elif stage == "eval":
         out.update(_evaluate_sources(name, plan, data, Path(out_dir), seg.out, prompts, timed))
     else:
-        out.update(_sweep(name, plan, data, Path(out_dir), seg.out, prompts, timed))
+        corruption = stage.split(":", 1)[1]
+        sweep_dir = _sweep_dir(out_dir, name)
+        recovery = prompts["recovery"].out
+        parts = (name, plan, data, sweep_dir, seg.out, recovery, (corruption,), False)
+        timed(f"{name}/sweep-{corruption}", _sweep, *parts)
     return out
 
 
@@ -318,24 +326,49 @@ def _evaluate_sources(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[s
     return {"commands": commands, "results": results, "depth_sources": sources}
 
 
-def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
+def _sweep(
+    name: str,
+    plan: DemoPlan,
+    data: str,
+    sweep_dir: Path,
+    seg_ckpt: str,
+    recovery_ckpt: str,
+    corruptions: tuple[str, ...],
+    figure: bool,
+) -> list[dict[str, Any]]:
+    """Broken vs recovered depth for ``corruptions``; cells are cached under ``sweep_dir``."""
     from geomprompt.evaluation.sweep import run_sweep
 
-    print(f"[demo] {name}: robustness sweep", flush=True)
-    sweep_dir = out / "sweeps" / name
-    cells = timed(
-        f"{name}/sweep",
-        run_sweep,
+    print(f"[demo] {name}: robustness sweep ({', '.join(corruptions)})", flush=True)
+    return run_sweep(
         data,
         name,
         seg_ckpt,
-        prompts["recovery"].out,
+        recovery_ckpt,
         sweep_dir,
-        corruptions=SWEEP_CORRUPTIONS,
+        corruptions=corruptions,
         severities=SWEEP_SEVERITIES,
         protocol=plan.protocol,
         short_side=_short_side(plan),
         device="cpu",
+        figure=figure,
+    )
+
+
+def _sweep_dir(out_dir: str | os.PathLike, name: str) -> Path:
+    return Path(out_dir) / "sweeps" / name
+
+
+def _finish_sweep(name, plan, data, out_dir, seed, workers) -> dict[str, Any]:
+    """The whole sweep's files and rows, from the cells its per-corruption jobs cached."""
+    timings: dict[str, float] = {}
+    timed = _Timer(timings)
+    seg, prompts = _configs(name, plan, data, out_dir, seed, workers)
+    sweep_dir = _sweep_dir(out_dir, name)
+    recovery = prompts["recovery"].out
+    key = f"{name}/sweep-report"
+    cells = timed(
+        key, _sweep, name, plan, data, sweep_dir, seg.out, recovery, SWEEP_CORRUPTIONS, True
     )
     command = _cmd(
         "geomprompt sweep --data",
@@ -343,9 +376,9 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         "--segmenter",
         name,
         "--segmenter-checkpoint",
-        seg_ckpt,
+        seg.out,
         "--prompt-checkpoint",
-        prompts["recovery"].out,
+        recovery,
         "--corruptions",
         ",".join(SWEEP_CORRUPTIONS),
         "--severities",
@@ -355,7 +388,8 @@ def _sweep(name, plan, data, out, seg_ckpt, prompts, timed) -> dict[str, Any]:
         "--out",
         sweep_dir,
     )
-    return {"commands": [command], "results": cells, "robustness": _robustness_rows(cells)}
+    rows = _robustness_rows(cells)
+    return {"timings": timings, "commands": [command], "results": cells, "robustness": rows}
 
 
 def _run_jobs(
@@ -369,14 +403,19 @@ def _run_jobs(
 ) -> dict[tuple[str, str], dict[str, Any]]:
     """Every stage of every pipeline, each started once what it needs is done."""
     args = (plan, data, out_dir, seed, workers)
-    pending = [(stage, name) for stage in _STAGES for name in segmenters]
+    pending = [
+        (part, name)
+        for stage in _STAGES
+        for name in segmenters
+        for part in ([f"sweep:{c}" for c in SWEEP_CORRUPTIONS] if stage == "sweep" else [stage])
+    ]
     done: dict[tuple[str, str], dict[str, Any]] = {}
 
     def ready() -> list[tuple[str, str]]:
         return [
             (stage, name)
             for stage, name in pending
-            if all((need, name) in done for need in _NEEDS[stage])
+            if all((need, name) in done for need in _NEEDS[stage.split(":")[0]])
         ]
 
     if not parallel:
@@ -408,8 +447,12 @@ def _collect(name: str, done: dict[tuple[str, str], dict[str, Any]]):
     timings: dict[str, float] = {}
     commands: list[str] = []
     results: list[dict[str, Any]] = []
-    for stage in _STAGES:
-        job = done[(stage, name)]
+    order = {stage: i for i, stage in enumerate(_STAGES)}
+    keys = [key for key in done if key[1] == name]
+    # stage order; a sweep's per-corruption jobs before the step that writes its report
+    keys.sort(key=lambda key: (order[key[0].split(":")[0]], key[0] == "sweep", key[0]))
+    for key in keys:
+        job = done[key]
         timings.update(job["timings"])
         commands.extend(job["commands"])
         results.extend(job["results"])

@@ -90,6 +90,18 @@ class DFormerMLP(nn.Module):
         return self.fc2(self.act(x))
 
 
+def _depthwise(conv: nn.Conv2d, x: Tensor) -> Tensor:
+    """``conv(x)`` for the 7x7 depthwise convolutions; in float32 under CPU autocast.
+
+    oneDNN's bfloat16 depthwise 7x7 kernels (the backward above all) took ~2.5x the float32 time
+    on the small channels-last maps of these blocks, ~15% of a DFormer-Tiny training step.
+    """
+    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return conv(x.float())
+    return conv(x)
+
+
 class DFormerAttention(nn.Module):
     """DFormer's RGB-D attention: depth-modulated convolutional attention, plus (``window > 0``)
     a global branch where pooled RGB-D tokens attend to all RGB positions.
@@ -152,12 +164,12 @@ class DFormerAttention(nn.Module):
         q = self.q(x)
         cut = self.q_cut(x)
         x = self.act(self.l(x)).permute(0, 3, 1, 2)
-        a = self.a(self.conv(x).permute(0, 2, 3, 1))
+        a = self.a(_depthwise(self.conv, x).permute(0, 2, 3, 1))
         parts = [q * a]
         if self.window:
             parts.append(self._global_branch(x, short_cut))
         x_e = self.e_fore(x_e).permute(0, 3, 1, 2)
-        x_e = self.e_back(self.e_conv(x_e).permute(0, 2, 3, 1))
+        x_e = self.e_back(_depthwise(self.e_conv, x_e).permute(0, 2, 3, 1))
         parts.append(cut * x_e)
         fused = torch.cat(parts, dim=3)
         if self.proj_e is not None:

@@ -123,6 +123,37 @@ class RelationJudgerMLP(nn.Module):
         return self.fc2(self.act(self.fc1(x)))
 
 
+def _attend_two(
+    mha: nn.MultiheadAttention, query: torch.Tensor, keys: torch.Tensor, values: torch.Tensor
+) -> torch.Tensor:
+    """``mha(query[None], keys, values)[0][0]`` for one query over two entries.
+
+    The same projections as :class:`torch.nn.MultiheadAttention` (its weights, so checkpoints
+    load unchanged), but the two-entry softmax is written out elementwise in float32: a fused
+    attention kernel spends most of its time on set-up for a sequence this short (on CPU the
+    flash kernel's backward was ~10% of a GeminiFusion training step).
+
+    Args:
+        mha: a ``batch_first=False`` module without attention dropout.
+        query: ``(M, C)``, one query per token.
+        keys: ``(2, M, C)``.
+        values: ``(2, M, C)``.
+
+    Returns:
+        ``(M, C)``.
+    """
+    m, c = query.shape
+    heads = mha.num_heads
+    wq, wk, wv = mha.in_proj_weight.chunk(3)
+    bq, bk, bv = mha.in_proj_bias.chunk(3)
+    q = F.linear(query, wq, bq).float().reshape(1, m, heads, c // heads)
+    k = F.linear(keys, wk, bk).float().reshape(2, m, heads, c // heads)
+    v = F.linear(values, wv, bv).float().reshape(2, m, heads, c // heads)
+    weights = ((q * k).sum(-1, keepdim=True) * (c // heads) ** -0.5).softmax(0)
+    out = (weights * v).sum(0).reshape(m, c).to(query.dtype)
+    return F.linear(out, mha.out_proj.weight, mha.out_proj.bias)
+
+
 class Attention(nn.Module):
     """Spatial-reduction self-attention per modality followed by GeminiFusion's pixel-wise fusion.
 
@@ -207,9 +238,7 @@ class Attention(nn.Module):
         values = torch.stack([own + v_noise, other], dim=1)
         fused = []
         for m, mha in enumerate((self.cross_attn_0_to_1, self.cross_attn_1_to_0)):
-            query = own[m : m + 1]
-            out = mha(query, keys[m], values[m], need_weights=False)[0]
-            fused.append(own[m] + out[0])
+            fused.append(own[m] + _attend_two(mha, own[m], keys[m], values[m]))
         return torch.cat(fused, dim=0).reshape(NUM_MODALITIES * b, n, c)
 
     def forward(self, x: torch.Tensor, h: int, w: int) -> torch.Tensor:
