@@ -155,8 +155,8 @@ def run_demo(
     done = _run_jobs(segmenters, plan, str(data), str(out), seed, workers, parallel)
     all_results: list[dict[str, Any]] = []
     for name in segmenters:
-        done[("sweep", name)] = _finish_sweep(name, plan, str(data), str(out), seed, workers)
-        summary, family_results, family_timings, family_commands = _collect(name, done)
+        sweep = _finish_sweep(name, plan, str(data), str(out), seed, workers)
+        summary, family_results, family_timings, family_commands = _collect(name, done, sweep)
         results["segmenters"][name] = summary
         all_results.extend(family_results)
         timings.update(family_timings)
@@ -185,6 +185,11 @@ def run_demo(
 _STAGES = ("segmenter", "prompt", "recovery", "eval", "sweep")
 _NEEDS = {"segmenter": (), "prompt": ("segmenter",), "recovery": ("segmenter",),
           "eval": ("prompt",), "sweep": ("recovery",)}  # fmt: skip
+
+
+def _parts(stage: str) -> list[str]:
+    """The job stages one stage runs as: one per corruption for the sweep, else itself."""
+    return [f"sweep:{c}" for c in SWEEP_CORRUPTIONS] if stage == "sweep" else [stage]
 
 
 def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, workers: int):
@@ -403,12 +408,7 @@ def _run_jobs(
 ) -> dict[tuple[str, str], dict[str, Any]]:
     """Every stage of every pipeline, each started once what it needs is done."""
     args = (plan, data, out_dir, seed, workers)
-    pending = [
-        (part, name)
-        for stage in _STAGES
-        for name in segmenters
-        for part in ([f"sweep:{c}" for c in SWEEP_CORRUPTIONS] if stage == "sweep" else [stage])
-    ]
+    pending = [(part, name) for stage in _STAGES for name in segmenters for part in _parts(stage)]
     done: dict[tuple[str, str], dict[str, Any]] = {}
 
     def ready() -> list[tuple[str, str]]:
@@ -442,23 +442,20 @@ def _run_jobs(
     return done
 
 
-def _collect(name: str, done: dict[tuple[str, str], dict[str, Any]]):
-    """One segmenter's summary, raw results, timings and commands from its finished jobs."""
+def _collect(name: str, done: dict[tuple[str, str], dict[str, Any]], sweep: dict[str, Any]):
+    """One segmenter's summary, raw results, timings and commands from its finished jobs and
+    its sweep report (:func:`_finish_sweep`)."""
     timings: dict[str, float] = {}
     commands: list[str] = []
     results: list[dict[str, Any]] = []
-    order = {stage: i for i, stage in enumerate(_STAGES)}
-    keys = [key for key in done if key[1] == name]
-    # stage order; a sweep's per-corruption jobs before the step that writes its report
-    keys.sort(key=lambda key: (order[key[0].split(":")[0]], key[0] == "sweep", key[0]))
-    for key in keys:
-        job = done[key]
+    jobs = [done[(part, name)] for stage in _STAGES for part in _parts(stage)]
+    for job in [*jobs, sweep]:
         timings.update(job["timings"])
         commands.extend(job["commands"])
         results.extend(job["results"])
     summary = {
         "depth_sources": done[("eval", name)]["depth_sources"],
-        "robustness": done[("sweep", name)]["robustness"],
+        "robustness": sweep["robustness"],
     }
     return summary, results, timings, commands
 
