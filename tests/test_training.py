@@ -67,6 +67,25 @@ def _cfg(data, out, seg_ckpt, **kw) -> PromptTrainConfig:
     return PromptTrainConfig(**base)
 
 
+def _seg_cfg(data, out, **kw) -> SegmenterTrainConfig:
+    """One epoch of a tiny segmenter run on the test dataset."""
+    base = dict(
+        data=str(data),
+        out=str(out),
+        segmenter="dformer_tiny",
+        epochs=1,
+        batch_size=2,
+        effective_batch=4,
+        crop="64x64",
+        scales=[1.0],
+        warmup_epochs=0,
+        workers=0,
+        lr=1e-3,
+    )
+    base.update(kw)
+    return SegmenterTrainConfig(**base)
+
+
 def test_schedule_formulas():
     assert lr_factor(0, 10, 100) == pytest.approx(0.1)
     assert lr_factor(9, 10, 100) == pytest.approx(1.0)
@@ -162,24 +181,61 @@ def test_config_round_trip_and_flag_override(tmp_path):
         config_from_args(p.parse_args(["--config", str(path)]), PromptTrainConfig)
 
 
+def test_yaml_config_values_get_the_field_types_or_a_clear_error(tmp_path):
+    p = argparse.ArgumentParser()
+    add_config_arguments(p, PromptTrainConfig)
+    path = tmp_path / "c.yaml"
+    # PyYAML reads 3e-5 (no dot) as the string "3e-5": it must still be the number.
+    path.write_text("data: d\nout: o\nlr_encoder: 3e-5\nepochs: 1e2\nscales: [1, 1.5]\n")
+    cfg = config_from_args(p.parse_args(["--config", str(path)]), PromptTrainConfig)
+    assert cfg.lr_encoder == pytest.approx(3e-5) and isinstance(cfg.lr_encoder, float)
+    assert cfg.epochs == 100 and isinstance(cfg.epochs, int)
+    assert cfg.scales == [1.0, 1.5]
+    for text, message in [
+        ("lr_decoder: fast\n", "lr_decoder: expected a number"),
+        ("epochs: 2.5\n", "epochs: expected a whole number"),
+        ("flip: 'no'\n", "flip: expected true or false"),
+        ("scales: 1.0\n", "scales: expected a list"),
+        ("scales: [1.0, big]\n", "scales\\[1\\]: expected a number"),
+    ]:
+        path.write_text(text)
+        with pytest.raises(ValueError, match=f"c.yaml: {message}"):
+            config_from_args(p.parse_args(["--config", str(path)]), PromptTrainConfig)
+
+
 def test_train_segmenter_then_prompt_from_run_folder(data, tmp_path):
-    seg_cfg = SegmenterTrainConfig(
-        data=str(data),
-        out=str(tmp_path / "seg"),
-        segmenter="geminifusion_mit_b0",
-        epochs=1,
-        batch_size=2,
-        effective_batch=4,
-        crop="64x64",
-        scales=[1.0],
-        warmup_epochs=0,
-        workers=0,
-        lr=1e-3,
-    )
-    summary = train_segmenter(seg_cfg)
+    summary = train_segmenter(_seg_cfg(data, tmp_path / "seg", segmenter="geminifusion_mit_b0"))
     assert summary["steps"] == 2 and (tmp_path / "seg" / "best" / "model.safetensors").is_file()
     cfg = _cfg(data, tmp_path / "gp", tmp_path / "seg", segmenter="geminifusion_mit_b0", epochs=1)
     assert train_prompt(cfg)["steps"] == 2
+
+
+def test_rgb_only_segmenter_never_sees_the_depth(data, tmp_path):
+    import shutil
+
+    import numpy as np
+    from PIL import Image
+
+    noisy = tmp_path / "noisy"
+    shutil.copytree(data, noisy)
+    rng = np.random.default_rng(1)
+    for png in sorted((noisy / "Depth").glob("*.png")):
+        shape = np.asarray(Image.open(png)).shape
+        Image.fromarray(rng.integers(0, 256, shape, dtype=np.uint8)).save(png)
+
+    def weights(root: Path, depth_input: str) -> dict[str, torch.Tensor]:
+        out = tmp_path / f"{root.name}_{depth_input}"
+        cfg = _seg_cfg(root, out, decoder_channels=32, depth_input=depth_input)
+        train_segmenter(cfg)
+        meta = json.loads((out / "best" / "config.json").read_text())
+        assert meta["depth_input"] == depth_input
+        return load_file(str(out / "last" / "model.safetensors"))
+
+    def same(a, b) -> bool:
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same(weights(data, "zeros"), weights(noisy, "zeros"))  # depth never reaches it
+    assert not same(weights(data, "gt"), weights(noisy, "gt"))  # while an RGB-D one uses it
 
 
 @pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")

@@ -118,7 +118,10 @@ def write_demo_report(out: Path, results: dict[str, Any], all_results: list[dict
         f"on {_machine()}.",
         "The prompt modules use a randomly initialised ViT-Tiny/16 (no pretrained weights can "
         "be downloaded here); the segmenters are trained from scratch on GT depth, then frozen. "
-        "mIoU averages over all classes (DFormer's convention).",
+        "mIoU averages over all classes (DFormer's convention). GeomPrompt has to learn from RGB "
+        "alone what the segmenters took from depth: for how far RGB alone goes with the same "
+        "images and schedule, train an RGB-only segmenter (`geomprompt train-segmenter ... "
+        "--depth-input zeros`, not part of this timed run).",
         "",
         tables_markdown(results),
         "",

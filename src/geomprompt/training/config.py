@@ -100,6 +100,12 @@ class SegmenterTrainConfig(TrainConfig):
         0,
         "decoder width: DFormer LightHam (official 512), GeminiFusion SegFormer head (256); 0: official",
     )
+    depth_input: str = _f(
+        "gt",
+        "depth the segmenter trains and validates on: gt (RGB-D), or zeros (an RGB-only model of "
+        "the same architecture, a reference for what RGB alone teaches)",
+        choices=("gt", "zeros"),
+    )
 
 
 def apply_ablation(cfg: PromptTrainConfig) -> PromptTrainConfig:
@@ -187,11 +193,51 @@ def load_yaml(path: str | Path, cls: type[TrainConfig]) -> dict[str, Any]:
         raise ValueError(f"{path} is not valid YAML: {err}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping of settings, got {type(data).__name__}")
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"{path}: unknown settings {unknown}; valid ones: {sorted(known)}")
-    return data
+    return {k: _typed_value(path, k, v, _kind(known[k].type)) for k, v in data.items()}
+
+
+def _typed_value(path: Path, key: str, value: Any, kind: type) -> Any:
+    """``value`` as the field's type, or a ValueError naming the file and key.
+
+    PyYAML reads ``3e-5`` (no dot) as a string, so numbers written that way are converted.
+    """
+
+    def bad(expected: str) -> ValueError:
+        return ValueError(
+            f"{path}: {key}: expected {expected}, got {value!r} ({type(value).__name__})"
+        )
+
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise bad("true or false")
+        return value
+    if kind in (int, float):
+        if isinstance(value, bool):
+            raise bad(f"a number ({kind.__name__})")
+        try:
+            number = float(value) if isinstance(value, str) else value
+        except ValueError:
+            raise bad(f"a number ({kind.__name__})") from None
+        if not isinstance(number, (int, float)):
+            raise bad(f"a number ({kind.__name__})")
+        if kind is int:
+            if not float(number).is_integer():
+                raise bad("a whole number")
+            return int(number)
+        return float(number)
+    if kind is list:
+        if not isinstance(value, list):
+            raise bad("a list, e.g. [0.75, 1.0, 1.25]")
+        return [_typed_value(path, f"{key}[{i}]", v, float) for i, v in enumerate(value)]
+    if kind is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise bad("a string")
+        return str(value)
+    return value
 
 
 def dump_yaml(cfg: TrainConfig) -> str:

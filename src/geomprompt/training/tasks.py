@@ -171,10 +171,15 @@ class SegmenterTask(_Task):
         self.module = FrozenSegmenter(model, freeze=False).to(device)
         self.transform = _train_transform(cfg)
         self.seed = cfg.seed
+        self.depth_input = cfg.depth_input
         return train, val
 
     def train_view(self, train, epoch):
         return TrainView(train, self.transform, self.seed, epoch)
+
+    def _depth(self, depth: Tensor) -> Tensor:
+        """The depth the segmenter sees: GT, or all zeros for an RGB-only model."""
+        return torch.zeros_like(depth) if self.depth_input == "zeros" else depth
 
     def param_groups(self, cfg: SegmenterTrainConfig):
         return [{"params": [p for p in self.module.parameters() if p.requires_grad], "lr": cfg.lr}]
@@ -183,10 +188,14 @@ class SegmenterTask(_Task):
         return module.model
 
     def metadata(self, cfg) -> dict[str, Any]:
-        return {"task": "segmenter", "class_names": list(self.class_names)}
+        return {
+            "task": "segmenter",
+            "class_names": list(self.class_names),
+            "depth_input": cfg.depth_input,
+        }
 
     def loss(self, net, batch, device, cfg):
-        rgb, depth = batch["rgb"].to(device), batch["depth"].to(device)
+        rgb, depth = batch["rgb"].to(device), self._depth(batch["depth"].to(device))
         label = batch["label"].to(device)
         outputs = net(rgb, depth=depth, all_outputs=True)
         loss = sum(self._seg_loss(o.float(), label, cfg) for o in outputs) / len(outputs)
@@ -194,7 +203,7 @@ class SegmenterTask(_Task):
 
     def predict(self, model, rgb, depth, index):
         h, w = rgb.shape[-2:]
-        logits = model(pad_to_multiple(rgb), depth=pad_to_multiple(depth))
+        logits = model(pad_to_multiple(rgb), depth=pad_to_multiple(self._depth(depth)))
         return logits[..., :h, :w]
 
 
