@@ -65,3 +65,18 @@ def test_jobs_run_after_what_they_need_and_the_sweep_is_split(monkeypatch):
     for i, (stage, name) in enumerate(order):
         for need in demo._NEEDS[stage.split(":")[0]]:
             assert (need, name) in order[:i], (stage, name, order)
+
+
+def test_recovery_trains_at_its_own_learning_rates():
+    """GeomPrompt keeps the plan's rates; Recovery (a few epochs from the identity) gets its own."""
+    from geomprompt.demo import FULL, QUICK, _configs
+
+    for plan in (FULL, QUICK):
+        _, cfg = _configs("dformer_tiny", plan, "data", "out", 0, 0)
+        prompt, recovery = cfg["prompt"], cfg["recovery"]
+        assert (prompt.lr_encoder, prompt.lr_decoder) == (plan.lr_encoder, plan.lr_decoder)
+        assert (recovery.lr_encoder, recovery.lr_decoder) == (
+            plan.recovery_lr_encoder,
+            plan.recovery_lr_decoder,
+        )
+        assert recovery.lr_decoder > prompt.lr_decoder and recovery.method == "recovery"

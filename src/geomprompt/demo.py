@@ -47,6 +47,15 @@ class DemoPlan:
     seg_lr: float = 2e-3
     lr_encoder: float = 5e-4
     lr_decoder: float = 2e-3
+    #: Recovery starts as the identity and has only ``recovery_epochs`` to learn its bounded
+    #: correction: at 3x GeomPrompt's rates its 2 epochs match 4 epochs at 1x (DFormer-Tiny,
+    #: seed 1: clean depth 52.4 -> 54.1, dropout 0.9 30.4 -> 41.0, quantize 0.9 49.7 -> 50.9
+    #: mIoU). GeomPrompt itself keeps the lower rates: at 3x it fell from 22.3 to 15.2.
+    #: What Recovery costs on clean depth still falls with epochs (5-epoch DFormer-Tiny, seed 1,
+    #: GT 53.7: 2 / 3 / 4 epochs give 47.5 / 50.9 / 51.1 on clean depth and 47.3 / 50.5 / 51.2
+    #: at quantize 0.9, where the broken depth gives 49.2), hence 3 in the full plan.
+    recovery_lr_encoder: float = 1.5e-3
+    recovery_lr_decoder: float = 6e-3
     scale_start: float = 40.0
     scale_end: float = 80.0
     warmup_epochs: float = 0.3
@@ -59,7 +68,7 @@ class DemoPlan:
 # Generating scenes is cheap, so the plans favour many images and few epochs (less
 # over-fitting of the randomly initialised ViT than many epochs over few images).
 FULL = DemoPlan(
-    n_train=1000, n_test=100, size=(96, 128), seg_epochs=5, prompt_epochs=4, recovery_epochs=2
+    n_train=1000, n_test=100, size=(96, 128), seg_epochs=5, prompt_epochs=4, recovery_epochs=3
 )
 QUICK = DemoPlan(
     n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=2
@@ -224,7 +233,8 @@ def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, work
     )
     prompts = {}
     for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
-        scale = int(options.get("prompt_input_scale", 1)) if method == "prompt" else 1
+        recovery = method == "recovery"
+        scale = 1 if recovery else int(options.get("prompt_input_scale", 1))
         prompts[method] = PromptTrainConfig(
             segmenter=name,
             segmenter_checkpoint=seg.out,
@@ -234,8 +244,8 @@ def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, work
             encoder=ENCODER,
             image_size=max(h, w) * scale,
             input_scale=scale,
-            lr_encoder=plan.lr_encoder,
-            lr_decoder=plan.lr_decoder,
+            lr_encoder=plan.recovery_lr_encoder if recovery else plan.lr_encoder,
+            lr_decoder=plan.recovery_lr_decoder if recovery else plan.lr_decoder,
             ema_rate=plan.ema_rate,
             scale_start=plan.scale_start,
             scale_end=plan.scale_end,
