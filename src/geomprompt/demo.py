@@ -231,10 +231,18 @@ def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, work
         **{**common, "batch_size": plan.seg_batch_size, "effective_batch": plan.seg_batch_size},
         decoder_channels=options.get("decoder_channels", 0),
     )
+    # What differs between the two prompt modules: (epochs, lr_encoder, lr_decoder, input scale).
+    per_method = {
+        "prompt": (
+            plan.prompt_epochs,
+            plan.lr_encoder,
+            plan.lr_decoder,
+            int(options.get("prompt_input_scale", 1)),
+        ),
+        "recovery": (plan.recovery_epochs, plan.recovery_lr_encoder, plan.recovery_lr_decoder, 1),
+    }
     prompts = {}
-    for method, epochs in (("prompt", plan.prompt_epochs), ("recovery", plan.recovery_epochs)):
-        recovery = method == "recovery"
-        scale = 1 if recovery else int(options.get("prompt_input_scale", 1))
+    for method, (epochs, lr_encoder, lr_decoder, scale) in per_method.items():
         prompts[method] = PromptTrainConfig(
             segmenter=name,
             segmenter_checkpoint=seg.out,
@@ -244,8 +252,8 @@ def _configs(name: str, plan: DemoPlan, data: str, out_dir: str, seed: int, work
             encoder=ENCODER,
             image_size=max(h, w) * scale,
             input_scale=scale,
-            lr_encoder=plan.recovery_lr_encoder if recovery else plan.lr_encoder,
-            lr_decoder=plan.recovery_lr_decoder if recovery else plan.lr_decoder,
+            lr_encoder=lr_encoder,
+            lr_decoder=lr_decoder,
             ema_rate=plan.ema_rate,
             scale_start=plan.scale_start,
             scale_end=plan.scale_end,
