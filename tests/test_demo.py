@@ -206,3 +206,60 @@ def test_demo_command_flags(capsys):
     args = parser.parse_args(["demo", "--out", "o", "--workers", "4"])
     assert "deprecated and ignored" in capsys.readouterr().err
     assert not hasattr(config_from_args(args, DemoConfig), "workers")
+
+
+def test_segmenters_flag_takes_any_registered_segmenter(tmp_path):
+    """``--segmenters`` adds DFormerv2 (the third family) to the same plan; bad names are named."""
+    from geomprompt.cli import build_parser
+    from geomprompt.config import config_from_args
+    from geomprompt.demo.cli import DemoConfig
+    from geomprompt.demo.plan import check_segmenters
+
+    args = build_parser().parse_args(
+        ["demo", "--out", str(tmp_path), "--segmenters", "dformer_tiny,dformerv2_tiny"]
+    )
+    cfg = config_from_args(args, DemoConfig)
+    assert cfg.segmenters == ["dformer_tiny", "dformerv2_tiny"]
+    assert config_from_args(
+        build_parser().parse_args(["demo", "--out", str(tmp_path)]), DemoConfig
+    ).segmenters == list(SEGMENTERS)
+    demo = build_demo_plan(QUICK, tmp_path, "data", segmenters=("dformerv2_tiny",))
+    assert set(demo.segmenters) == {"dformerv2_tiny"}
+    assert set(demo.evaluated("dformerv2_tiny")) == set(DEPTH_SOURCES)
+    assert {r.config.method for r in demo.of("dformerv2_tiny", "train")} == {
+        "geomprompt",
+        "recovery",
+    }
+    assert len(demo.of("dformerv2_tiny", "sweep")) == 1
+    assert demo.segmenters["dformerv2_tiny"].decoder_channels == 128
+    assert all(r.config.segmenter == "dformerv2_tiny" for r in demo.runs)
+    _parse_commands(demo.commands("dformerv2_tiny"))
+    for bad, match in (
+        (("dformer_tiny", "dformerv3"), "'dformerv3' is not a registered.*dformerv2_tiny"),
+        (("geomprompt_vits16",), "not a registered frozen segmenter"),
+        (("dformer_tiny", "dformer_tiny"), "twice"),
+        ((), "empty"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            check_segmenters(bad)
+    with pytest.raises(ValueError, match="dformerv3"):
+        build_demo_plan(QUICK, tmp_path, "data", segmenters=("dformerv3",))
+
+
+def test_demo_runs_fp32_on_a_cpu_without_bf16_hardware(monkeypatch):
+    """bf16 is emulated (about 10x slower) where the CPU lacks AVX512-BF16/AMX: the demo falls
+    back to fp32 there, keeps bf16 where the CPU has it and on CUDA."""
+    import torch
+
+    from geomprompt import runtime
+    from geomprompt.demo.run import demo_precision
+
+    assert QUICK.precision == FULL.precision == "bf16"
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: False)
+    assert demo_precision(QUICK, torch.device("cpu")).precision == "fp32"
+    assert demo_precision(QUICK, torch.device("cpu")).n_train == QUICK.n_train
+    assert demo_precision(QUICK, torch.device("cuda")).precision == "bf16"
+    with pytest.warns(UserWarning, match="emulated"):
+        runtime.autocast(torch.device("cpu"), "bf16")
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: True)
+    assert demo_precision(QUICK, torch.device("cpu")).precision == "bf16"

@@ -299,6 +299,22 @@ def test_registered_family_and_pretrained_refused() -> None:
     assert default_protocol("dformerv2") == "dformer"
 
 
+def test_tiny_is_the_demos_unofficial_variant() -> None:
+    """``dformerv2_tiny``: DFormer-Tiny's widths with DFormerv2's blocks, no official file."""
+    from geomprompt.models import create_model
+
+    model = create_model("dformerv2_tiny", decoder_channels=128)
+    assert model_family("dformerv2_tiny") == "dformerv2"
+    assert [s.blocks[0].Attention.num_heads for s in model.backbone.layers] == [2, 2, 4, 8]
+    feats = model.backbone(torch.randn(1, 3, 64, 96), torch.randn(1, 1, 64, 96))
+    assert [f.shape[1] for f in feats] == [32, 64, 128, 256]
+    assert sum(p.numel() for p in model.parameters()) < 4_000_000  # ~1/9 of DFormerv2-S
+    assert official_filename("dformerv2_tiny") is None
+    assert not any(r.model == "dformerv2_tiny" for r in OFFICIAL_CHECKPOINTS.values())
+    with pytest.raises(ValueError, match="not an official DFormerv2 variant.*train-segmenter"):
+        v2.dformerv2_tiny(pretrained=True)
+
+
 def test_official_checkpoint_records() -> None:
     for variant in VARIANTS:
         for dataset, k, suffix in (("sunrgbd", 37, "SUNRGBD"), ("nyuv2", 40, "NYU")):

@@ -7,8 +7,11 @@ from here.
 
 from __future__ import annotations
 
+import functools
 import os
+import platform
 import random
+import warnings
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
@@ -26,6 +29,7 @@ __all__ = [
     "all_reduce_sum",
     "autocast",
     "barrier",
+    "cpu_has_bf16",
     "eval_seed",
     "is_main_process",
     "process_group",
@@ -92,11 +96,36 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
+@functools.cache
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware: AVX512-BF16 or AMX on x86, the BF16
+    extension on Arm (Linux ``/proc/cpuinfo`` flags). Elsewhere ``False``: without it PyTorch
+    emulates bf16 and a bf16 step costs several times an fp32 one (10x seen on an AVX2 CPU)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
+    except OSError:
+        pass
+    return False
+
+
 def autocast(device: torch.device, precision: str) -> AbstractContextManager:
-    """``torch.autocast`` for ``bf16`` / ``fp16`` (after :func:`resolve_precision`), else nothing."""
+    """``torch.autocast`` for ``bf16`` / ``fp16`` (after :func:`resolve_precision`), else nothing.
+
+    bf16 on a CPU without bf16 hardware (:func:`cpu_has_bf16`) runs, slowly, with a warning."""
     precision = resolve_precision(precision, device)
     if precision == "fp32":
         return nullcontext()
+    if precision == "bf16" and device.type == "cpu" and not cpu_has_bf16():
+        warnings.warn(
+            f"--precision bf16 on this CPU ({platform.processor() or platform.machine()}) is "
+            "emulated: it has no AVX512-BF16/AMX, so bf16 is several times slower than fp32; "
+            "use --precision fp32 (or auto)",
+            stacklevel=2,
+        )
     dtype = torch.bfloat16 if precision == "bf16" else torch.float16
     return torch.autocast(device.type, dtype=dtype)
 

@@ -1,8 +1,8 @@
 """``geomprompt demo``: the paper's effect end to end on generated RGB-D scenes, on a CPU.
 
 Its flags are the fields of :class:`DemoConfig` (:func:`geomprompt.config.add_config_arguments`):
-``--out`` (required), ``--quick``, ``--seed``, ``--data``, ``--device``, ``--sequential`` and
-``--config FILE.yaml``; the resolved config is written to ``OUT/config.yaml``.
+``--out`` (required), ``--quick``, ``--seed``, ``--data``, ``--device``, ``--sequential``,
+``--segmenters A,B,...`` and ``--config FILE.yaml``; the resolved config is written to ``OUT/config.yaml``.
 
 ``--workers`` is gone: every other command's ``--workers`` is its data-loader processes (default
 2), but the demo's jobs are themselves the parallelism (one-thread processes, one per core) and
@@ -28,6 +28,7 @@ from geomprompt.config import (
     seed_field,
     write_config,
 )
+from geomprompt.demo.plan import SEGMENTERS, check_segmenters
 
 __all__ = ["DemoConfig"]
 
@@ -51,6 +52,14 @@ class DemoConfig:
         "run the jobs one after the other in this process, not on one-thread worker "
         "processes (one per core)",
     )
+    segmenters: list[str] = option(
+        list(SEGMENTERS),
+        "frozen segmenters to train and prompt, comma-separated registered names (add "
+        "dformerv2_tiny for the third family; each one adds about half the demo's time)",
+    )
+
+    def check(self) -> None:
+        check_segmenters(self.segmenters)
 
 
 class _DroppedWorkers(argparse.Action):
@@ -76,7 +85,7 @@ def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, DemoConfig)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     write_config(cfg, Path(cfg.out) / "config.yaml")
-    run_demo(**dataclasses.asdict(cfg))
+    run_demo(**{**dataclasses.asdict(cfg), "segmenters": tuple(cfg.segmenters)})
     return 0
 
 

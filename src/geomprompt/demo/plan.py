@@ -25,11 +25,13 @@ __all__ = [
     "FULL",
     "QUICK",
     "SEGMENTERS",
+    "SEGMENTER_OPTIONS",
     "SWEEP_CORRUPTIONS",
     "SWEEP_SEVERITIES",
     "DemoPlan",
     "DemoRuns",
     "build_demo_plan",
+    "check_segmenters",
     "command",
     "overrides",
     "segmenter_config",
@@ -91,13 +93,18 @@ QUICK = DemoPlan(
     n_train=240, n_test=48, size=(96, 128), seg_epochs=5, prompt_epochs=3, recovery_epochs=2
 )
 
-#: The two frozen segmenters: one per fusion family, small enough for a CPU.
+#: The default frozen segmenters: one per fusion family of the paper, small enough for a CPU.
+#: ``--segmenters`` takes any registered segmenters (``dformerv2_tiny`` adds the third family).
+SEGMENTERS: tuple[str, ...] = ("dformer_tiny", "geminifusion_mit_b0")
+#: Per-segmenter demo settings (a segmenter not listed uses the defaults).
 #: ``prompt_input_scale``: GeomPrompt's ViT sees the RGB upsampled by this factor. GeminiFusion
 #: needs finer prompts than DFormer (at 96x128 the /16 token grid is only 6x8): x2 lifts its
 #: GeomPrompt from 14.2 to 17.6 mIoU at the same epochs, while DFormer's does not gain. Recovery
 #: keeps x1: the degraded depth it corrects carries the fine detail.
-SEGMENTERS: dict[str, dict[str, Any]] = {
+#: ``decoder_channels``: the Ham head's width, DFormer-Tiny's 128 for both DFormer families.
+SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
+    "dformerv2_tiny": {"decoder_channels": 128},
     "geminifusion_mit_b0": {"prompt_input_scale": 2},
 }
 
@@ -140,7 +147,7 @@ def segmenter_config(
     the step before the paper's plan, whose segmenters are given."""
     from geomprompt.training.config import SegmenterTrainConfig
 
-    options = SEGMENTERS.get(name, {})
+    options = SEGMENTER_OPTIONS.get(name, {})
     common = {
         **_common(plan, seed, device),
         "batch_size": plan.seg_batch_size,
@@ -172,7 +179,7 @@ def overrides(
     }
     per_segmenter = {}
     for name in segmenters:
-        scale = int(SEGMENTERS.get(name, {}).get("prompt_input_scale", 1))
+        scale = int(SEGMENTER_OPTIONS.get(name, {}).get("prompt_input_scale", 1))
         if scale != 1:
             per_segmenter[name] = {"geomprompt": {"input_scale": scale, "image_size": size * scale}}
     return {
@@ -247,13 +254,38 @@ def _family_key(name: str) -> str:
     return name.split("_", 1)[0]
 
 
+def check_segmenters(names: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """``names`` as a tuple, checked: registered frozen segmenters, each once, at least one.
+
+    Raises:
+        ValueError: naming the bad entry and the registered segmenters to choose from.
+    """
+    from geomprompt.models import list_models, model_family
+    from geomprompt.models.segmenter import SEGMENTER_FAMILIES
+
+    names = tuple(names)
+    choices = [n for n in list_models() if model_family(n) in SEGMENTER_FAMILIES]
+    if not names:
+        raise ValueError(f"--segmenters is empty: name at least one of {', '.join(choices)}")
+    for name in names:
+        if name not in choices:
+            raise ValueError(
+                f"--segmenters: {name!r} is not a registered frozen segmenter; choose from "
+                f"{', '.join(choices)} (the demo's CPU-sized ones: dformer_tiny, "
+                "geminifusion_mit_b0, dformerv2_tiny)"
+            )
+    if len(set(names)) != len(names):
+        raise ValueError(f"--segmenters names a segmenter twice: {','.join(names)}")
+    return names
+
+
 def build_demo_plan(
     plan: DemoPlan,
     out: str | Path,
     data: str | Path,
     seed: int = 0,
     device: str = "auto",
-    segmenters: tuple[str, ...] = tuple(SEGMENTERS),
+    segmenters: tuple[str, ...] = SEGMENTERS,
 ) -> DemoRuns:
     """The demo's runs: the segmenters' trainings and the paper's plan at demo scale on them.
 
@@ -263,6 +295,7 @@ def build_demo_plan(
     """
     from geomprompt.reproduce import Segmenter, build_plan
 
+    segmenters = check_segmenters(segmenters)
     out = Path(out)
     seg_cfgs = {n: segmenter_config(n, plan, str(data), out, seed, device) for n in segmenters}
     frozen = [Segmenter(_family_key(n), n, seg_cfgs[n].out) for n in segmenters]

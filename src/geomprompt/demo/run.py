@@ -41,7 +41,7 @@ def run_demo(
     data: str | os.PathLike | None = None,
     device: str = "auto",
     sequential: bool = False,
-    segmenters: tuple[str, ...] = tuple(SEGMENTERS),
+    segmenters: tuple[str, ...] = SEGMENTERS,
     plan: DemoPlan | None = None,
 ) -> dict[str, Any]:
     """Run the demo into ``out``; returns what ``results.json`` holds.
@@ -64,6 +64,7 @@ def run_demo(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
+    plan = demo_precision(plan, where)
     t0 = time.time()
     timings: dict[str, float] = {}
     commands: list[str] = []
@@ -105,6 +106,20 @@ def run_demo(
     print("\n".join(summary_lines(results, all_results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
     return results
+
+
+def demo_precision(plan: DemoPlan, device: Any) -> DemoPlan:
+    """``plan`` with fp32 instead of bf16 on a CPU that has no bf16 hardware
+    (:func:`geomprompt.runtime.cpu_has_bf16`), where bf16 is emulated and about 10x slower.
+
+    The shipped numbers were made with bf16 (AMX); fp32 changes them slightly (another rounding
+    of every step), not the comparisons."""
+    from geomprompt import runtime
+
+    if plan.precision == "bf16" and device.type == "cpu" and not runtime.cpu_has_bf16():
+        print("[demo] this CPU has no bf16 hardware (AVX512-BF16/AMX): the demo runs in fp32")
+        return dataclasses.replace(plan, precision="fp32")
+    return plan
 
 
 def _synth(data: Path, plan: DemoPlan, seed: int) -> str:

@@ -63,6 +63,18 @@ DFORMERV2_CONFIGS: dict[str, dict] = {
 }
 _SHARED = dict(mlp_ratios=(4, 4, 3, 3), init_values=(2, 2, 2, 2), layer_scale_init=1e-6)
 
+#: Variants that are not the official ones (no official checkpoint exists): ``tiny`` is the
+#: demo's CPU-sized DFormerv2, DFormer-Tiny's widths and depths with DFormerv2's blocks.
+UNOFFICIAL_CONFIGS: dict[str, dict] = {
+    "tiny": dict(
+        dims=(32, 64, 128, 256),
+        depths=(3, 3, 5, 2),
+        num_heads=(2, 2, 4, 8),
+        heads_ranges=(4, 4, 6, 6),
+        layer_scales=(False, False, False, False),
+    ),
+}
+
 #: ``(decoder_embed_dim, drop_path_rate)`` of the official config per (variant, dataset).
 DATASET_CONFIGS: dict[tuple[str, str], tuple[int, float]] = {
     ("small", "sunrgbd"): (1024, 0.1),
@@ -71,6 +83,8 @@ DATASET_CONFIGS: dict[tuple[str, str], tuple[int, float]] = {
     ("small", "nyuv2"): (512, 0.25),
     ("base", "nyuv2"): (512, 0.2),
     ("large", "nyuv2"): (1024, 0.3),
+    ("tiny", "sunrgbd"): (256, 0.1),
+    ("tiny", "nyuv2"): (256, 0.1),
 }
 #: Channel order of the official dataloader for DFormerv2 per dataset.
 RGB_ORDER: dict[str, str] = {"sunrgbd": "RGB", "nyuv2": "BGR"}
@@ -325,6 +339,12 @@ class DFormerv2(nn.Module):
 def _build(
     variant: str, pretrained: bool, num_classes: int, dataset: str | None, **kwargs
 ) -> DFormerv2:
+    if pretrained and variant in UNOFFICIAL_CONFIGS:
+        raise ValueError(
+            f"dformerv2_{variant} is not an official DFormerv2 variant and has no pretrained "
+            "weights: train it with `geomprompt train-segmenter --segmenter "
+            f"dformerv2_{variant}`, or use dformerv2_small/base/large with the official files"
+        )
     if pretrained:
         from geomprompt.models.official import official_filename
 
@@ -342,7 +362,7 @@ def _build(
         raise ValueError(f"dataset must be one of {sorted(RGB_ORDER)}, got {dataset!r}")
     channels, rate = DATASET_CONFIGS[(variant, dataset)]
     config = {
-        **DFORMERV2_CONFIGS[variant],
+        **{**DFORMERV2_CONFIGS, **UNOFFICIAL_CONFIGS}[variant],
         **_SHARED,
         "decoder_channels": channels,
         "drop_path_rate": rate,
@@ -350,6 +370,15 @@ def _build(
         **kwargs,
     }
     return DFormerv2(num_classes=num_classes, dataset=dataset, **config)
+
+
+@register_model
+def dformerv2_tiny(
+    pretrained: bool = False, num_classes: int = 37, dataset: str | None = None, **kwargs
+) -> DFormerv2:
+    """DFormerv2-Tiny: not an official variant (no official checkpoint), the demo's CPU-sized
+    DFormerv2 (DFormer-Tiny's widths and depths, :data:`UNOFFICIAL_CONFIGS`)."""
+    return _build("tiny", pretrained, num_classes, dataset, **kwargs)
 
 
 @register_model
