@@ -311,3 +311,23 @@ def test_config_file_and_run_checks(sun, tmp_path, capsys) -> None:
     assert "unknown experiment 'tables'" in capsys.readouterr().err
     assert main(["reproduce", "--dformer-checkpoint", str(sun["dformer"])]) == 2
     assert "needs --data and --out" in capsys.readouterr().err
+
+
+def test_dformerv2_joins_main_and_controls_only_when_its_file_is_given(sun, tmp_path, capsys):
+    """Beyond the paper: ``--dformerv2-checkpoint`` adds DFormerv2-B to the experiments whose
+    files list ``dformerv2`` (main, controls), not to Recovery or the ablations (DFormer only)."""
+    base = _script(capsys, _argv(sun, tmp_path, "--print"))
+    assert "dformerv2_base" not in base
+    v2 = tmp_path / "DFormerv2_Base_SUNRGBD.pth"
+    v2.write_bytes(b"not a real checkpoint")
+    script = _script(capsys, _argv(sun, tmp_path, "--print", "--dformerv2-checkpoint", str(v2)))
+    (runs, _), _ = _header(script)
+    (base_runs, _), _ = _header(base)
+    # GT, zeros, DA2 x2, Metric3Dv2, GeomPrompt training + eval, four controls
+    assert runs == base_runs + 11
+    lines = [c for c in script.splitlines() if "--segmenter dformerv2_base" in c]
+    assert lines and all(f"--segmenter-checkpoint {v2}" in c for c in lines)
+    sources = {_parse(c.lstrip("# "))[1].depth_source for c in lines if " eval " in c}
+    assert sources == {"gt", "zeros", "da2", "da2-metric-indoor", "metric3d", "geomprompt",
+                       "luminance", "laplacian", "scharr", "canny"}  # fmt: skip
+    assert not any(" sweep " in c or "--method recovery" in c for c in lines)

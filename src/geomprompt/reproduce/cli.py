@@ -42,6 +42,11 @@ class ReproduceConfig:
     geminifusion_checkpoint: str | None = option(
         None, "the official GeminiFusion MiT-B3 SUN RGB-D file mit-b3.pth.tar"
     )
+    dformerv2_checkpoint: str | None = option(
+        None,
+        "beyond the paper: the official DFormerv2_Base_SUNRGBD.pth adds DFormerv2-B (depth as "
+        "an attention prior) to the main and controls experiments",
+    )
     experiments: list[str] = option(
         list(EXPERIMENTS), "experiments to plan (names from --list, or experiment .yaml files)"
     )
@@ -79,7 +84,11 @@ def plan_from_config(cfg: ReproduceConfig, out: str | None = None):
         "sweep": dict(common),
     }
     segmenters = paper_segmenters(
-        {"dformer": cfg.dformer_checkpoint, "geminifusion": cfg.geminifusion_checkpoint}
+        {
+            "dformer": cfg.dformer_checkpoint,
+            "geminifusion": cfg.geminifusion_checkpoint,
+            "dformerv2": cfg.dformerv2_checkpoint,
+        }
     )
     baselines = {
         "da2": cfg.depth_anything_model,

@@ -1,7 +1,7 @@
 """The paper's experiments as YAML files, and the plan built from them.
 
 Each file in ``geomprompt/reproduce/experiments/`` is one experiment of the paper: a description,
-the segmenters it runs on (keys: ``dformer``, ``geminifusion``), the settings that differ from the
+the segmenters it runs on (keys: ``dformer``, ``geminifusion``, ``dformerv2``), the settings that differ from the
 config dataclasses' defaults (which are the paper's recipe) and its runs::
 
     description: one line for `geomprompt reproduce --list`
@@ -51,6 +51,7 @@ from geomprompt.reproduce.plan import (
 __all__ = [
     "BASELINES",
     "EXPERIMENTS",
+    "EXTRA_SEGMENTERS",
     "PAPER_SEGMENTERS",
     "Experiment",
     "Segmenter",
@@ -106,13 +107,23 @@ PAPER_SEGMENTERS: dict[str, tuple[str, str, str]] = {
 }
 
 
+#: Segmenters beyond the paper, planned only when their checkpoint is given (``reproduce
+#: --dformerv2-checkpoint``): the experiment files that list their key run on them too.
+EXTRA_SEGMENTERS: dict[str, tuple[str, str, str]] = {
+    "dformerv2": ("dformerv2_base", "dformerv2_base.sunrgbd", "--dformerv2-checkpoint"),
+}
+
+
 def paper_segmenters(checkpoints: Mapping[str, str | None] | None = None) -> list[Segmenter]:
-    """DFormer-Base and GeminiFusion MiT-B3 with the given official files (``key -> path``)."""
+    """DFormer-Base and GeminiFusion MiT-B3 with the given official files (``key -> path``),
+    then each of :data:`EXTRA_SEGMENTERS` whose file is given (DFormerv2-B)."""
     from geomprompt.models.official import OFFICIAL_CHECKPOINTS
 
     checkpoints = checkpoints or {}
     out = []
-    for key, (model, official, flag) in PAPER_SEGMENTERS.items():
+    for key, (model, official, flag) in {**PAPER_SEGMENTERS, **EXTRA_SEGMENTERS}.items():
+        if key in EXTRA_SEGMENTERS and not checkpoints.get(key):
+            continue
         filename = OFFICIAL_CHECKPOINTS[official].filename
         out.append(Segmenter(key, model, checkpoints.get(key), flag, f"PATH/TO/{filename}"))
     return out

@@ -3,7 +3,7 @@
 description: >-
   naive depth-channel controls: luminance grey, Laplacian, Scharr and Canny against RGB only
   and GeomPrompt on both segmenters
-segmenters: [dformer, geminifusion]
+segmenters: [dformer, geminifusion, dformerv2]   # dformerv2: when its file is given
 settings:
   eval:
     examples: 4          # as in main.yaml, so shared runs are the same run

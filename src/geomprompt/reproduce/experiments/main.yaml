@@ -4,7 +4,7 @@
 description: >-
   main table: GT depth, RGB only (zeros), DA2, DA2 [Hypersim], Metric3Dv2 and GeomPrompt on
   DFormer-Base and GeminiFusion MiT-B3
-segmenters: [dformer, geminifusion]
+segmenters: [dformer, geminifusion, dformerv2]   # dformerv2: when its file is given
 settings:
   eval:
     examples: 4          # images kept for the qualitative figure
