@@ -10,6 +10,7 @@ fails verification) have their own tests below.
 from __future__ import annotations
 
 import json
+import re
 import shlex
 import shutil
 from pathlib import Path
@@ -40,6 +41,12 @@ def world(tmp_path_factory) -> dict[str, str]:
     prompt = create_model("geomprompt_vits16", encoder="vit_tiny_patch16_224", image_size=64)
     paths["prompt"] = save_pretrained(
         prompt, root / "prompt", task="prompt", segmenter="dformer_tiny"
+    )
+    recovery = create_model(
+        "geomprompt_recovery_vits16", encoder="vit_tiny_patch16_224", image_size=64
+    )
+    paths["recovery"] = save_pretrained(
+        recovery, root / "recovery", task="recovery", segmenter="dformer_tiny"
     )
     paths["file"] = root / "a_file"
     paths["file"].write_text("not a folder")
@@ -176,6 +183,31 @@ CASES = [
     ("predict-out-file", PREDICT.replace("{new}", "{file}"), "--out {file} is a file"),
 ]  # fmt: skip
 
+EVAL_GP = EVAL + " --depth-source geomprompt --out {new}"
+EVAL_REC = EVAL + " --depth-source recovery --corruption hole --severity 0.5 --out {new}"
+BENCH_SEG = BENCH.replace("geomprompt", "dformer_base") + " --segmenter dformer_base --out {new}"
+#: A checkpoint of the wrong kind (a segmenter's weights, GeomPrompt, Recovery) for its flag:
+#: the advice names the flag that takes it only where the command has one.
+KIND_CASES = [
+    ("kind-eval-rec-as-prompt", EVAL_GP + " --prompt-checkpoint {recovery}", "--prompt-checkpoint {recovery} holds a GeomPrompt-Recovery checkpoint, but --prompt-checkpoint takes a GeomPrompt module (a `geomprompt train --method geomprompt` run): pass it as --recovery-checkpoint with --depth-source recovery"),
+    ("kind-eval-prompt-as-rec", EVAL_REC + " --recovery-checkpoint {prompt}", "pass it as --prompt-checkpoint with --depth-source geomprompt"),
+    ("kind-eval-prompt-as-seg", EVAL_GP.replace("{seg}", "{prompt}") + " --prompt-checkpoint {prompt}", "--segmenter-checkpoint {prompt} holds a GeomPrompt checkpoint, but --segmenter-checkpoint takes the frozen segmenter's weights"),
+    ("kind-eval-seg-as-prompt", EVAL_GP + " --prompt-checkpoint {seg}", "--prompt-checkpoint {seg} holds a dformer_tiny segmenter checkpoint, but --prompt-checkpoint takes a GeomPrompt module (a `geomprompt train --method geomprompt` run): pass it as --segmenter-checkpoint"),
+    ("kind-sweep-prompt-as-rec", SWEEP.replace("--sources broken", "") + " --recovery-checkpoint {prompt} --out {new}", "holds a GeomPrompt checkpoint, but --recovery-checkpoint takes a GeomPrompt-Recovery module (a `geomprompt train --method recovery` run): `geomprompt sweep` takes no GeomPrompt checkpoint"),
+    ("kind-sweep-rec-as-seg", SWEEP.replace("{seg}", "{recovery}") + " --out {new}", "pass it as --recovery-checkpoint"),
+    ("kind-predict-rec-as-prompt", PREDICT + " --prompt-checkpoint {recovery}", "holds a GeomPrompt-Recovery checkpoint, but --prompt-checkpoint takes a GeomPrompt module (a `geomprompt train --method geomprompt` run): pass it as --recovery-checkpoint"),
+    ("kind-predict-prompt-as-seg", PREDICT.replace("{seg}", "{prompt}"), "--segmenter-checkpoint {prompt} holds a GeomPrompt checkpoint, but --segmenter-checkpoint takes the frozen segmenter's weights (an official file or a `geomprompt train-segmenter` run): pass it as --prompt-checkpoint"),
+    ("kind-predict-prompt-as-rec", PREDICT + " --recovery-checkpoint {prompt}", "pass it as --prompt-checkpoint"),
+    ("kind-export-prompt-as-rec", EXPORT.replace("--prompt-checkpoint", "--recovery-checkpoint") + " --out {new}", "--recovery-checkpoint {prompt} holds a GeomPrompt checkpoint, but --recovery-checkpoint takes a GeomPrompt-Recovery module (a `geomprompt train --method recovery` run): pass it as --prompt-checkpoint"),
+    ("kind-export-seg-as-prompt", EXPORT.replace("{prompt}", "{seg}") + " --out {new}", "pass it as --segmenter-checkpoint"),
+    ("kind-export-rec-as-seg", EXPORT + " --segmenter dformer_tiny --segmenter-checkpoint {recovery} --out {new}", "--segmenter-checkpoint {recovery} holds a GeomPrompt-Recovery checkpoint, but --segmenter-checkpoint takes the frozen segmenter's weights (an official file or a `geomprompt train-segmenter` run): pass it as --recovery-checkpoint"),
+    ("kind-bench-rec-as-prompt", BENCH + " --prompt-checkpoint {recovery} --out {new}", "pass it as --recovery-checkpoint"),
+    ("kind-bench-prompt-as-rec", BENCH + " --recovery-checkpoint {prompt} --out {new}", "pass it as --prompt-checkpoint"),
+    ("kind-bench-prompt-as-seg", BENCH_SEG.replace("--segmenter-checkpoint", "") + " --segmenter-checkpoint {prompt}", "--segmenter-checkpoint {prompt} holds a GeomPrompt checkpoint, but --segmenter-checkpoint takes the frozen segmenter's weights (an official file or a `geomprompt train-segmenter` run): pass it as --prompt-checkpoint"),
+    ("kind-train-prompt-as-seg", TRAIN.replace("{seg}", "{prompt}"), "`geomprompt train` takes no GeomPrompt checkpoint"),
+]  # fmt: skip
+CASES += KIND_CASES
+
 
 def _argv(template: str, world: dict[str, str], new: Path) -> list[str]:
     return shlex.split(template.format(**world, new=new))
@@ -198,6 +230,25 @@ def test_bad_input_is_one_clear_line(world, tmp_path, capsys, monkeypatch, templ
     assert not new.exists() and not new.with_suffix(".onnx").exists()  # checked before writing
 
 
+@pytest.mark.parametrize(
+    ("template", "fragment"), [c[1:] for c in KIND_CASES], ids=[c[0] for c in KIND_CASES]
+)
+def test_wrong_kind_of_checkpoint_advises_only_flags_the_command_has(
+    world, tmp_path, capsys, template, fragment
+):
+    from geomprompt.cli import build_parser
+
+    argv = _argv(template, world, tmp_path / "new")
+    assert main(argv) == 2
+    line = next(x for x in capsys.readouterr().err.splitlines() if ": error: " in x)
+    commands = next(a for a in build_parser()._actions if a.dest == "command").choices
+    own = set(commands[argv[0]]._option_string_actions)
+    advice = re.sub(r"`[^`]*`", "", line)  # a quoted command line is another command's
+    named = set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", advice))
+    assert named and named <= own, f"{argv[0]} has no {sorted(named - own)}: {line}"
+    assert "--segmenter " not in line  # never 'pass --segmenter geomprompt_vits16'
+
+
 # ------------------------------------------------------------------------ warnings, notes
 def test_crop_larger_than_every_image_is_said_with_sizes_in_hxw(world, tmp_path, capsys):
     argv = _argv(TRAIN.replace("--crop 32x32", "--crop 480x480 --scales 1,1.5"), world, tmp_path)
@@ -213,18 +264,47 @@ def test_crop_larger_than_every_image_is_said_with_sizes_in_hxw(world, tmp_path,
 
 
 def test_16_bit_millimetres_are_said_with_the_numbers(world, tmp_path, capsys):
-    note = checks.depth_scale_note(world["mm16"])
-    assert note and "values 0..3825" in note and "d/256 = 0..14" in note
-    assert "round(255 * d / d.max())" in note
+    from geomprompt.data.dataset import depth_scale_note
+
+    def note(path) -> str | None:
+        return depth_scale_note(np.asarray(Image.open(path)), f"depth {path}")
+
+    said = note(world["mm16"])
+    assert said and "values 0..3825" in said and "d/256 = 0..14" in said
+    assert "round(255 * d / d.max())" in said
     full = tmp_path / "full16.png"
     Image.fromarray(np.linspace(0, 65535, 64).reshape(8, 8).astype(np.uint16)).save(full)
-    assert checks.depth_scale_note(full) is None  # 16-bit spanning the range: as the dataset
-    assert checks.depth_scale_note(Path(world["data"]) / "Depth" / "0000.png") is None  # 8-bit
+    assert note(full) is None  # 16-bit spanning the range: as the dataset
+    assert note(Path(world["data"]) / "Depth" / "0000.png") is None  # 8-bit
     # predict warns once, before the models are loaded (here the checkpoint is missing)
     argv = _argv(PREDICT.replace("{seg}", "{new}.pth"), world, tmp_path / "out")
     assert main([*argv, "--depth", world["mm16"], "--trust-depth"]) == 2
     err = capsys.readouterr().err
     assert err.count("geomprompt predict: warning: depth") == 1 and "0..3825" in err
+
+
+def test_16_bit_millimetres_are_said_once_per_command_run_by_the_decoder(world, tmp_path, capfd):
+    """Every depth file of the split is in millimetres: the decoder (in the main process and in
+    the data-loader workers alike) says so once per command run, not once per file or process."""
+    data = tmp_path / "mm"
+    shutil.copytree(world["data"], data)
+    for png in sorted((data / "Depth").glob("*.png")):
+        depth = np.asarray(Image.open(png)).astype(np.uint16) * 15  # 0..3825: millimetres
+        Image.fromarray(depth).save(png)
+    argv = _argv(EVAL.replace("{data}", str(data)), world, tmp_path)
+    argv = [*argv, "--depth-source", "gt", "--workers", "2", "--out", str(tmp_path / "r.json")]
+    for _ in range(2):  # the second run of a command in the same process says it again
+        assert main(argv) == 0
+        err = capfd.readouterr().err
+        assert err.count("warning:") == 1, err
+        assert "geomprompt eval: warning: depth map " in err and "is 16-bit with values" in err
+    from geomprompt.data import RGBDDataset
+    from geomprompt.data.dataset import decode_depth
+
+    with pytest.warns(UserWarning, match="millimetres"):  # library use: a Python warning
+        checks.begin_command(None)
+        RGBDDataset(data, "test")
+    assert decode_depth(np.full((4, 4), 40000, np.uint16)).max() == 156  # no note: full range
 
 
 def test_eval_of_a_killed_run_says_it_uses_last(world, tmp_path, capsys):

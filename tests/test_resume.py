@@ -359,3 +359,30 @@ def test_a_swap_interrupted_twice_keeps_a_checkpoint(tmp_path, monkeypatch):
     monkeypatch.undo()
     save(3)
     assert _last_step(tmp_path) == 3 and not (tmp_path / ".last.old").exists()
+
+
+def test_a_run_killed_mid_swap_still_resolves_its_checkpoint(data, seg_ckpt, tmp_path, capsys):
+    """Wherever a run folder is taken as a checkpoint (``resolve_checkpoint_dir``, and so every
+    command), a kill between the two renames of a swap leaves ``.best.old`` / ``.last.old``
+    holding the checkpoint: it is used, and the command says which."""
+    from geomprompt.models.io import resolve_checkpoint_dir
+
+    model = from_pretrained(seg_ckpt)
+    run = tmp_path / "run"
+    save_checkpoint(run, "last", model, trainer_state={"step": 2})
+    save_checkpoint(run, "best", model)
+    (run / "best").rename(run / ".best.old")  # killed while best/ was being replaced
+    assert resolve_checkpoint_dir(run) == run / ".best.old"
+    (run / "last").rename(run / ".last.old")
+    assert resolve_checkpoint_dir(run) == run / ".best.old"
+    (run / ".best.old").rename(tmp_path / "elsewhere")  # no best at all, last/ mid-swap
+    assert resolve_checkpoint_dir(run) == run / ".last.old"
+    assert set(from_pretrained(run).state_dict()) == set(model.state_dict())
+    argv = ["eval", "--data", str(data), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
+            str(run), "--depth-source", "gt", "--protocol", "single", "--no-progress",
+            "--workers", "0", "--out", str(tmp_path / "r.json")]  # fmt: skip
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert (f"--segmenter-checkpoint {run}: the run has no best/ and was stopped while replacing "
+            f"last/, so its previous last checkpoint {run / '.last.old'} is used") in err  # fmt: skip
+    assert json.loads((tmp_path / "r.json").read_text())["num_images"] == 2

@@ -8,10 +8,13 @@ console script prints as ``geomprompt CMD: error: ...`` (exit 2):
   the message names the flag, the value given and what is expected;
 * checks of paths, called by the commands before they load models or data: an output that
   must be a file or a folder (:func:`output_file`, :func:`output_folder`), the checkpoint a
-  run folder stands for (:func:`checkpoint_in_use`), depth files stored in an unexpected scale
-  (:func:`depth_scale_note`), a training crop larger than every image (:func:`crop_note`).
+  run folder stands for and whether it is the kind of checkpoint its flag takes
+  (:func:`checkpoints_in_use`), a training crop larger than every image (:func:`crop_note`).
 
-Warnings go to stderr as one line, ``geomprompt CMD: warning: ...``.
+Warnings go to stderr as one line, ``geomprompt CMD: warning: ...``; :func:`warn_once` says a
+note at most once per command run (:func:`begin_command`, called by the console script, starts
+a run). The depth-scale note (16-bit depth in millimetres) is said that way by the one place
+that decodes depth, :func:`geomprompt.data.dataset.decode_depth`.
 """
 
 from __future__ import annotations
@@ -27,11 +30,11 @@ from geomprompt.config import flag
 
 __all__ = [
     "at_least",
+    "begin_command",
     "checkpoint_in_use",
+    "checkpoint_kind",
     "checkpoints_in_use",
     "crop_note",
-    "depth_scale_note",
-    "first_depth_note",
     "flag",
     "hw",
     "in_range",
@@ -39,6 +42,7 @@ __all__ = [
     "output_folder",
     "positive",
     "warn",
+    "warn_once",
 ]
 
 
@@ -108,6 +112,32 @@ def warn(command: str, message: str) -> None:
         print(f"geomprompt {command}: warning: {message}", file=sys.stderr, flush=True)
 
 
+#: The command being run (set by :func:`begin_command`) and the notes already said in it.
+_RUN: dict[str, Any] = {"command": None, "said": set()}
+
+
+def begin_command(command: str | None) -> None:
+    """Start a command run: :func:`warn_once` says each of its notes once from here on
+    (``None``: library use, notes become Python warnings)."""
+    _RUN["command"] = command
+    _RUN["said"] = set()
+
+
+def warn_once(key: str, message: str) -> None:
+    """Say ``message`` unless a note under ``key`` was said already in this command run (this
+    process): a warning line naming the command under the console script, else a Python
+    ``UserWarning`` (library use)."""
+    if key in _RUN["said"]:
+        return
+    _RUN["said"].add(key)
+    if _RUN["command"] is None:
+        import warnings
+
+        warnings.warn(message, UserWarning, stacklevel=3)
+    else:
+        warn(_RUN["command"], message)
+
+
 # ---------------------------------------------------------------------------------- paths
 def output_file(flag_name: str, path: str | os.PathLike | None, example: str) -> None:
     """``path`` may be written as a file: not an existing folder, and its parent not a file."""
@@ -161,10 +191,15 @@ def checkpoint_in_use(
     p = Path(path)
     if not p.is_dir():
         return None
-    from geomprompt.models.io import CONFIG_NAME, WEIGHTS_NAME, resolve_checkpoint_dir
+    from geomprompt.models.io import (
+        CONFIG_NAME,
+        RUN_CHECKPOINTS,
+        WEIGHTS_NAME,
+        resolve_checkpoint_dir,
+    )
 
     if not (p / CONFIG_NAME).is_file() and not any(
-        (p / sub / CONFIG_NAME).is_file() for sub in ("best", "last")
+        (p / sub / CONFIG_NAME).is_file() for sub in RUN_CHECKPOINTS
     ):
         if (p / "config.yaml").is_file():
             raise FileNotFoundError(
@@ -177,68 +212,89 @@ def checkpoint_in_use(
             f"{WEIGHTS_NAME} in it, or a run folder with best/ or last/"
         )
     folder = resolve_checkpoint_dir(p)
-    if folder.name == "last" and folder.parent == p:
+    said = {
+        "last": "the run has no best/ checkpoint (it stopped before its first validation), so "
+        "its last/",
+        ".best.old": "the run was stopped while replacing best/, so its previous best",
+        ".last.old": "the run has no best/ and was stopped while replacing last/, so its "
+        "previous last",
+    }
+    if folder.parent == p and folder.name in said:
         warn(
             command or "checkpoint",
-            f"{flag_name} {p}: the run has no best/ checkpoint (it stopped before its first "
-            f"validation), so its last/ checkpoint {folder} is used",
+            f"{flag_name} {p}: {said[folder.name]} checkpoint {folder} is used",
         )
     return folder
 
 
-#: A 16-bit depth whose largest value is below this reads as at most 63 of 0..255 (``d/256``).
-_DIM_16BIT = 64 * 256
-
-
-#: The config fields that name a checkpoint, in the order they are checked.
+#: The config fields that name a checkpoint, in the order they are checked, and the kind of
+#: checkpoint each takes (a segmenter's weights or a prompt method's module).
 CHECKPOINT_FIELDS = ("segmenter_checkpoint", "prompt_checkpoint", "recovery_checkpoint")
+_FIELD_KINDS = {
+    "segmenter_checkpoint": "segmenter",
+    "prompt_checkpoint": "geomprompt",
+    "recovery_checkpoint": "recovery",
+}
+_KIND_LABELS = {
+    "segmenter": "segmenter",
+    "geomprompt": "GeomPrompt",
+    "recovery": "GeomPrompt-Recovery",
+}
+_KIND_SOURCES = {
+    "segmenter": "the frozen segmenter's weights (an official file or a `geomprompt "
+    "train-segmenter` run)",
+    "geomprompt": "a GeomPrompt module (a `geomprompt train --method geomprompt` run)",
+    "recovery": "a GeomPrompt-Recovery module (a `geomprompt train --method recovery` run)",
+}
+#: ``(command, field, kind found)`` a command still accepts, with a deprecation note of its own.
+_ACCEPTED_ELSEWHERE = {("export", "prompt_checkpoint", "recovery")}
 
 
 def checkpoints_in_use(cfg: Any, command: str) -> None:
-    """:func:`checkpoint_in_use` for each checkpoint field ``cfg`` has."""
+    """:func:`checkpoint_in_use` for each checkpoint field ``cfg`` has, then
+    :func:`checkpoint_kind` for each."""
     for name in CHECKPOINT_FIELDS:
         if hasattr(cfg, name):
             checkpoint_in_use(flag(name), getattr(cfg, name), command)
+    for name in CHECKPOINT_FIELDS:
+        if hasattr(cfg, name):
+            checkpoint_kind(cfg, name, command)
 
 
-def depth_scale_note(path: str | os.PathLike) -> str | None:
-    """What is odd about a depth file's scale, or ``None``.
+def checkpoint_kind(cfg: Any, name: str, command: str) -> None:
+    """A checkpoint of ours given to the field ``name`` of ``cfg`` is the kind that field takes
+    (a segmenter's weights, a GeomPrompt or a GeomPrompt-Recovery module); else a
+    ``ValueError`` that advises only a flag ``cfg`` (the command ``command``) has. Official
+    files and paths that cannot be read are left to the loaders."""
+    from geomprompt.models.io import CheckpointError, checkpoint_method, read_config
 
-    16-bit depth is read as ``d/256`` (the dataset's rule); a file whose values stay below
-    16384 (e.g. millimetres, 0..3825 -> 0..14) then feeds the segmenter a nearly black
-    8-bit depth. The note gives the numbers and how to rescale.
-    """
-    import numpy as np
-    from PIL import Image
-
+    path = getattr(cfg, name)
+    if path is None:
+        return
     try:
-        with Image.open(path) as img:
-            if not img.mode.startswith("I"):
-                return None
-            d = np.asarray(img)
-    except Exception:  # unreadable files are reported by the reader itself
-        return None
-    if d.size == 0 or not np.issubdtype(d.dtype, np.integer):
-        return None
-    lo, hi = int(d.min()), int(d.max())
-    if hi >= _DIM_16BIT:
-        return None
-    return (
-        f"depth {path} is 16-bit with values {lo}..{hi} (millimetres?), read as d/256 = "
-        f"{lo // 256}..{hi // 256} of the 0..255 depth the segmenters expect (nearly black); "
-        "store 8-bit grey depth (near = 0), e.g. round(255 * d / d.max()), or 16-bit values "
-        "spanning 0..65535"
+        config = read_config(path)
+    except CheckpointError:
+        return
+    found = checkpoint_method(config) or "segmenter"
+    wanted = _FIELD_KINDS[name]
+    if found == wanted or (command, name, found) in _ACCEPTED_ELSEWHERE:
+        return
+    what = (
+        f"a {config['model']} segmenter checkpoint"
+        if found == "segmenter"
+        else f"a {_KIND_LABELS[found]} checkpoint"
     )
-
-
-def first_depth_note(paths: Iterable[str | os.PathLike]) -> str | None:
-    """:func:`depth_scale_note` of the first of ``paths`` that has one, with how many of them
-    do (one warning for many files)."""
-    notes = [n for n in (depth_scale_note(p) for p in paths) if n]
-    if not notes:
-        return None
-    more = f" (and {len(notes) - 1} more depth file(s) like it)" if len(notes) > 1 else ""
-    return notes[0] + more
+    right = [n for n in CHECKPOINT_FIELDS if hasattr(cfg, n) and _FIELD_KINDS[n] == found]
+    if right:
+        advice = f"pass it as {flag(right[0])}"
+        if found != "segmenter" and hasattr(cfg, "depth_source"):
+            advice += f" with --depth-source {found}"
+    else:
+        advice = f"`geomprompt {command}` takes no {_KIND_LABELS[found]} checkpoint"
+    raise ValueError(
+        f"{flag(name)} {path} holds {what}, but {flag(name)} takes {_KIND_SOURCES[wanted]}: "
+        f"{advice}"
+    )
 
 
 def crop_note(

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, get_worker_info
 
 from geomprompt.constants import IGNORE_INDEX
 from geomprompt.data.classes import NYUV2_CLASSES, SUNRGBD_CLASSES
@@ -170,6 +170,32 @@ def load_rgb(path: Path) -> np.ndarray:
     return np.array(img.convert("RGB"))
 
 
+#: An integer depth wider than 8 bits whose largest value is below this reads as at most 63 of
+#: 0..255 under ``d/256``: most likely millimetres, not depth spanning 0..65535.
+DIM_DEPTH_MAX = 64 * 256
+
+
+def depth_scale_note(depth: np.ndarray, what: str = "depth map") -> str | None:
+    """What is odd about the scale of a stored depth array, or ``None``.
+
+    Integer depth wider than 8 bits is read as ``d/256`` (:func:`decode_depth`); values that
+    stay below :data:`DIM_DEPTH_MAX` (e.g. millimetres, 0..3825 -> 0..14) then feed the
+    segmenter a nearly black 8-bit depth. The note gives the numbers and how to rescale.
+    """
+    d = np.asarray(depth)
+    if d.size == 0 or d.dtype == np.uint8 or not np.issubdtype(d.dtype, np.integer):
+        return None
+    lo, hi = int(d.min()), int(d.max())
+    if hi >= DIM_DEPTH_MAX:
+        return None
+    return (
+        f"{what} is {8 * d.dtype.itemsize}-bit with values {lo}..{hi} (millimetres?), read as "
+        f"d/256 = {lo // 256}..{hi // 256} of the 0..255 depth the segmenters expect (nearly "
+        "black); store 8-bit grey depth (near = 0), e.g. round(255 * d / d.max()), or 16-bit "
+        "values spanning 0..65535"
+    )
+
+
 def decode_depth(depth: np.ndarray, what: str = "depth map") -> np.ndarray:
     """The one depth decoding of the package: a stored depth array -> ``(H, W)`` uint8.
 
@@ -183,6 +209,11 @@ def decode_depth(depth: np.ndarray, what: str = "depth map") -> np.ndarray:
     * wider integers (16-bit PNGs, ...): ``clip(d/256, 0, 255)`` truncated
       (:func:`geomprompt.corruptions.exact.to_uint8_depth`);
     * floats: already on the 8-bit scale, clipped to 0..255 and truncated like the 16-bit case.
+
+    Wide integer depth whose values stay far below the 16-bit range (millimetres) gets the
+    warning of :func:`depth_scale_note`, said here once per command run
+    (:func:`geomprompt.checks.warn_once`; never from a data-loader worker: the dataset decodes
+    its first depth file when it is built, in the main process).
 
     Raises:
         DatasetError: a colour image, a bad shape or dtype, or NaN values.
@@ -218,6 +249,11 @@ def decode_depth(depth: np.ndarray, what: str = "depth map") -> np.ndarray:
         return np.clip(d, 0.0, 255.0).astype(np.uint8)
     from geomprompt.corruptions.exact import to_uint8_depth
 
+    note = depth_scale_note(d, what)
+    if note and get_worker_info() is None:
+        from geomprompt.checks import warn_once
+
+        warn_once("depth-scale", note)
     return to_uint8_depth(d)
 
 
@@ -294,6 +330,10 @@ class RGBDDataset(Dataset):
         self.transform = transform
         self.depth_fn = depth_fn
         self.split = split
+        try:  # decoded now: a note on the depth's scale is said before any long work
+            load_depth(self.entries[0].depth)
+        except DatasetError:
+            pass  # reported with the sample when it is read
 
     @property
     def num_classes(self) -> int:

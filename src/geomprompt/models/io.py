@@ -47,8 +47,16 @@ def save_pretrained(model: nn.Module, directory: str | os.PathLike, **metadata: 
     return directory
 
 
+#: The checkpoints of a training run folder, in the order one stands for the run: ``best/``,
+#: else ``last/``; a run killed between the two renames that swap a new checkpoint in
+#: (:mod:`geomprompt.training.checkpoint`) holds the previous one as ``.best.old`` /
+#: ``.last.old`` instead.
+RUN_CHECKPOINTS = ("best", ".best.old", "last", ".last.old")
+
+
 def resolve_checkpoint_dir(path: str | os.PathLike) -> Path:
-    """A checkpoint folder, its ``model.safetensors``, or a run folder -> the checkpoint folder."""
+    """A checkpoint folder, its ``model.safetensors``, or a run folder -> the checkpoint folder
+    (for a run folder the first complete one of :data:`RUN_CHECKPOINTS`)."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {path} does not exist")
@@ -65,7 +73,7 @@ def resolve_checkpoint_dir(path: str | os.PathLike) -> Path:
                 "the whole folder and pass the folder"
             )
         path = path.parent
-    for candidate in (path, path / "best", path / "last"):
+    for candidate in (path, *(path / name for name in RUN_CHECKPOINTS)):
         if (candidate / CONFIG_NAME).is_file() and (candidate / WEIGHTS_NAME).is_file():
             return candidate
     raise CheckpointError(

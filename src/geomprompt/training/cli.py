@@ -67,9 +67,6 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
         note = checks.crop_note(checks.hw(cfg, "crop"), cfg.scales, (e.rgb for e in entries))
         if note:
             checks.warn(command, note)
-        note = checks.depth_scale_note(entries[0].depth)
-        if note:
-            checks.warn(command, note)
     return force
 
 
@@ -141,13 +138,13 @@ def _check_encoder_weights(path: str, encoder: str, image_size: int) -> None:
 
 def train_prompt(cfg: PromptTrainConfig, resume: bool = False, force: bool = False) -> dict:
     """Train GeomPrompt / GeomPrompt-Recovery; returns the run summary."""
-    from geomprompt.checks import checkpoint_in_use
+    from geomprompt.checks import checkpoints_in_use
     from geomprompt.training.loop import fit
     from geomprompt.training.tasks import PromptTask
 
     force = _check_run(cfg, "train", resume, force)
     _check_encoder(cfg)
-    checkpoint_in_use("--segmenter-checkpoint", cfg.segmenter_checkpoint, "train")
+    checkpoints_in_use(cfg, "train")
     return fit(PromptTask(), apply_ablation(cfg), resume=resume, force=force)
 
 

@@ -1,0 +1,151 @@
+"""``geomprompt demo`` killed for real (``SIGKILL``) and run again with the same ``out``.
+
+The full demo takes minutes, so the test runs :func:`geomprompt.demo.run_demo` on a tiny plan
+(:data:`TINY`: 12 generated 64x64 scenes, one epoch per training, one segmenter), passed with
+``run_demo``'s ``plan`` argument (the demo's own plans are untouched), in a subprocess with
+``--sequential`` jobs. It kills the process inside the job after a number of finished jobs drawn
+by the test (held by :mod:`holding` at the first file that job writes), runs the same demo
+again and checks that the finished jobs are not run again (the log says each one is reused, no
+record of theirs is written again and their outputs are untouched), that the other jobs run,
+and that ``results.json`` equals that of a demo that was never interrupted (apart from what a
+clock measured: :data:`CLOCKED`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+from pathlib import Path
+
+import pytest
+
+from geomprompt.demo import DemoPlan
+from geomprompt.demo.plan import build_demo_plan
+from geomprompt.demo.run import _jobs
+from geomprompt.demo.scheduler import Job, job_call, record_path, run_jobs
+from holding import Held, hooks_folder
+
+TINY = DemoPlan(
+    n_train=8, n_test=4, size=(64, 64), seg_epochs=1, prompt_epochs=1, recovery_epochs=1,
+    batch_size=4, seg_batch_size=4, precision="fp32",
+)  # fmt: skip
+SEGMENTERS = ("dformer_tiny",)
+SCRIPT = (
+    "import sys; from geomprompt.demo import DemoPlan, run_demo; "
+    f"run_demo(sys.argv[1], plan={TINY!r}, segmenters={SEGMENTERS!r}, sequential=True, "
+    "device='cpu')"
+)
+
+
+@pytest.fixture
+def draw():
+    """A random generator whose seed is in every failure message (``GP_TEST_SEED`` replays)."""
+    seed = int(os.environ.get("GP_TEST_SEED", random.randrange(1_000_000)))
+    return random.Random(seed), f"GP_TEST_SEED={seed}"
+
+
+def _demo_jobs(out: Path) -> list[Job]:
+    """The demo's jobs for ``out``, in the order ``--sequential`` runs them."""
+    demo = build_demo_plan(TINY, out, str(out / "data"), 0, "cpu", SEGMENTERS)
+    return _jobs(demo, SEGMENTERS)
+
+
+def _outputs(job: Job) -> list[Path]:
+    """The files a job writes (a sweep job: the cells of its corruption)."""
+    kind, cfg = job.args
+    out = Path(cfg.out)
+    if kind == "eval":
+        return [out, out.with_suffix(".config.yaml")]
+    if kind == "sweep":
+        return sorted((out / "cells").glob(f"*__{cfg.corruptions[0]}__*.json"))
+    return sorted(p for p in out.rglob("*") if p.is_file())
+
+
+def _stamps(paths: list[Path]) -> dict[Path, tuple[int, bytes]]:
+    return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in paths}
+
+
+#: What ``results.json`` holds that was measured with a clock (times, latency ratios).
+CLOCKED = {"seconds", "timings", "latency", "health_cost"}
+
+
+def _without_clocks(value):
+    if isinstance(value, dict):
+        return {k: _without_clocks(v) for k, v in value.items() if k not in CLOCKED}
+    if isinstance(value, list):
+        return [_without_clocks(v) for v in value]
+    return value
+
+
+def _comparable(out: Path) -> dict:
+    """``results.json`` without what a clock measured, with ``out`` written as ``OUT``."""
+    text = (out / "results.json").read_text().replace(str(out), "OUT")
+    return _without_clocks(json.loads(text))
+
+
+@pytest.mark.slow
+def test_demo_killed_inside_a_job_reuses_the_finished_ones(draw, tmp_path):
+    rng, seed = draw
+    jobs = _demo_jobs(tmp_path / "demo")
+    k = rng.randint(1, len(jobs) - 1)  # jobs finished when it is killed inside the next one
+    why = f"(killed inside job {k + 1} of {len(jobs)}, {jobs[k].key}; {seed})"
+    out, ref_out = tmp_path / "demo", tmp_path / "ref"
+    hooks = hooks_folder(tmp_path / "hooks")
+    ref = Held(["-c", SCRIPT, str(ref_out)], tmp_path / "log.ref", hooks, "jobs")
+    runs = [ref]
+    try:
+        first = Held(["-c", SCRIPT, str(out)], tmp_path / "log.first", hooks, "jobs", k, True)
+        runs.append(first)
+        held_at = first.kill_when_held()
+        finished = [j for j in jobs if record_path(out / "jobs", j.key).is_file()]
+        assert [j.key for j in finished] == [j.key for j in jobs[:k]], why
+        assert not held_at.startswith(str(out / "jobs")), why  # inside the next job
+        before = _stamps([p for j in finished for p in _outputs(j)])
+        assert before, why
+
+        second = Held(["-c", SCRIPT, str(out)], tmp_path / "log.second", hooks, "jobs")
+        runs.append(second)
+        said = second.finish()
+        assert "[demo] synth: reused" in said, why
+        for job in jobs:
+            reused = f"[jobs] {job.key}: reused" in said
+            assert reused == (job in finished), f"{job.key} reused: {reused} {why}\n{said}"
+        again = second.files_written()  # the records written by the rerun: the jobs it ran
+        assert sorted(again) == sorted(record_path(out / "jobs", j.key).name for j in jobs[k:]), why
+        assert _stamps(list(before)) == before, f"outputs of finished jobs were touched {why}"
+
+        ref.finish()
+        assert _comparable(out) == _comparable(ref_out), why
+    finally:
+        for run in runs:
+            run.close()
+
+
+def _twice(key: str) -> int:
+    return 2 * len(key)
+
+
+def test_job_records_reuse_only_the_same_call_after_reused_needs(tmp_path):
+    """The scheduler part on its own: a changed call reruns that job and everything after it."""
+    records = tmp_path / "records"
+    jobs = [
+        Job("a", _twice, ("a",)),
+        Job("b", _twice, ("bb",), needs=("a",)),
+        Job("c", _twice, ("ccc",), needs=("b",)),
+        Job("d", _twice, ("dddd",)),
+    ]
+    lines: list[str] = []
+    assert run_jobs(jobs, processes=2, records=records, log=lines.append) == {
+        "a": 2, "b": 4, "c": 6, "d": 8,
+    }  # fmt: skip
+    assert sorted(p.name for p in records.iterdir()) == ["a.json", "b.json", "c.json", "d.json"]
+    record = json.loads(record_path(records, "b").read_text())
+    assert record == {"call": job_call(jobs[1]), "result": 4}  # written by the worker process
+    lines.clear()
+    changed = [jobs[0], Job("b", _twice, ("xyz!",), needs=("a",)), jobs[2], jobs[3]]
+    assert run_jobs(changed, sequential=True, records=records, log=lines.append) == {
+        "a": 2, "b": 8, "c": 6, "d": 8,
+    }  # fmt: skip
+    assert [line.split(":")[0] for line in lines] == ["[jobs] a", "[jobs] d"]
+    assert json.loads(record_path(records, "b").read_text())["result"] == 8
