@@ -149,3 +149,65 @@ def test_job_records_reuse_only_the_same_call_after_reused_needs(tmp_path):
     }  # fmt: skip
     assert [line.split(":")[0] for line in lines] == ["[jobs] a", "[jobs] d"]
     assert json.loads(record_path(records, "b").read_text())["result"] == 8
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux ``/proc``)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_killed_scheduler_takes_its_workers_with_it(tmp_path):
+    """SIGKILL the process running the jobs: its pool workers, busy in a long job, end within
+    seconds instead of training on into the folder a rerun works in."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = (
+        "import time\n"
+        "from geomprompt.demo.scheduler import Job, run_jobs\n"
+        "run_jobs([Job('a', time.sleep, (120,)), Job('b', time.sleep, (120,))], processes=2)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    workers: list[int] = []
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and len(workers) < 2:
+            time.sleep(0.5)
+            workers = [
+                p
+                for p in _children(proc.pid)
+                if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()
+                and b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()
+            ]
+        assert len(workers) == 2, workers
+        time.sleep(2)  # the workers are inside their jobs
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        deadline = time.time() + 15
+        while time.time() < deadline and any(_alive(p) for p in workers):
+            time.sleep(0.5)
+        assert not any(_alive(p) for p in workers), "workers outlived the killed scheduler"
+    finally:
+        proc.kill()
+        for p in workers:
+            if _alive(p):
+                os.kill(p, 9)

@@ -125,6 +125,25 @@ def _reusable(jobs: Sequence[Job], records: Path, log: Callable[[str], None]) ->
     return reused
 
 
+def _exit_with(parent: int, every_s: float = 1.0) -> None:
+    """Worker initializer: end this worker when the process that started the jobs is gone.
+
+    A killed demo (SIGKILL, a closed terminal) must not leave its workers training on: they
+    would hold the cores and write into the folder its rerun works in. The pool only notices a
+    dead parent between jobs, so a daemon thread checks the parent every ``every_s`` seconds
+    and ends the worker at once (``os._exit``: its partial outputs are what a kill leaves)."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while True:
+            time.sleep(every_s)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def run_jobs(
     jobs: Sequence[Job],
     processes: int | None = None,
@@ -176,7 +195,9 @@ def run_jobs(
     n = max(1, min(processes or os.cpu_count() or 1, len(pending)))
     log(f"[jobs] running {len(pending)} jobs on {n} worker processes")
     running: dict[Any, Job] = {}
-    with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(
+        n, mp_context=mp.get_context("spawn"), initializer=_exit_with, initargs=(os.getpid(),)
+    ) as pool:
         while pending or running:
             for job in ready()[: n - len(running)]:
                 pending.remove(job)
