@@ -231,6 +231,11 @@ def test_claims_and_claims_table() -> None:
     missing = claims([_r(DF, "gt", 50.0)], DF)
     assert missing["gap_recovered"] is None and missing["recovery_high_gain"] == {}
     assert claims_table([_r(DF, "gt", 50.0)]).rows[0][2:] == ["–", "–", "–"]
+    # a gap under a point (depth unused, as the demo's DFormerv2: 31.7 vs 31.6) gives no share
+    flat = [_r(DF, "gt", 31.7), _r(DF, "zeros", 31.6), _r(DF, "geomprompt", 31.64)]
+    assert claims(flat, DF)["gap_recovered"] is None
+    edge = [_r(DF, "gt", 31.0), _r(DF, "zeros", 30.0), _r(DF, "geomprompt", 30.5)]
+    assert claims(edge, DF)["gap_recovered"] == pytest.approx(0.5)
 
 
 # ---------------------------------------------- one registry of depth sources and files

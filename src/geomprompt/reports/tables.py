@@ -424,6 +424,10 @@ def robustness_table(results: Sequence[dict[str, Any]], metric: str = "miou") ->
     return table
 
 
+#: Smallest GT-minus-RGB-only gap (points) of which a recovered share is reported.
+MIN_GAP = 1.0
+
+
 def claims(
     results: Sequence[dict[str, Any]],
     segmenter: str,
@@ -434,7 +438,8 @@ def claims(
     missing):
 
     * ``gt_minus_zeros``: what depth is worth to the frozen segmenter;
-    * ``gap_recovered``: the fraction of that gap GeomPrompt closes from RGB alone;
+    * ``gap_recovered``: the fraction of that gap GeomPrompt closes from RGB alone (``None``
+      when the gap is under :data:`MIN_GAP` points: a share of noise is no measurement);
     * ``best_control``, ``geomprompt_minus_best_control``: the best handcrafted control and
       GeomPrompt's margin over it;
     * ``recovery_high_gain``: corruption -> Recovery's gain over the degraded depth at
@@ -450,7 +455,7 @@ def claims(
     controls = [v for v in map(value, source_names("control")) if v is not None]
     gap = None if gt is None or zeros is None else gt - zeros
     recovered = None
-    if gap is not None and gap > 0 and prompt is not None and zeros is not None:
+    if gap is not None and gap >= MIN_GAP and prompt is not None and zeros is not None:
         recovered = (prompt - zeros) / gap
     best = max(controls) if controls else None
     gains = {
