@@ -135,6 +135,7 @@ def test_tiny_bench_run_json_shape():
         warmup=1,
         fast_paths=["channels_last", "bf16_weights"],
         overrides=overrides,
+        frame_threads=[],  # the whole-frame table: tests/test_bench_openvino.py
     )
     json.dumps(report)  # JSON-ready
     assert report["device"].startswith("cpu") and set(report["models"]) == set(keys)

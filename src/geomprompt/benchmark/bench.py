@@ -214,6 +214,10 @@ def run_bench(
     overrides: dict[str, dict[str, Any]] | None = None,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    judge: str | None = None,
+    calibration_frames: int = 300,
+    frame_threads: list[int] | None = None,
+    frame_runs: int = 5,
 ) -> dict[str, Any]:
     """Benchmark the models of :data:`DEFAULT_MODELS` (or a subset) on one device.
 
@@ -236,6 +240,12 @@ def run_bench(
         overrides: per-key changes merged into :data:`DEFAULT_SPECS` (tiny models in tests).
         seed: seed of the random inputs and weights.
         progress: called with short status lines.
+        judge: a ``geomprompt demo --out DIR`` folder: its trained segmenter and GeomPrompt
+            judge each prompt path (agreement, mIoU change; :mod:`.judge`) and pick the fastest.
+        calibration_frames: judge: train frames that calibrate ``openvino_int8``.
+        frame_threads: thread counts of the whole-frame table (:mod:`.frame`; default 1 and
+            all); ``[]`` skips it.
+        frame_runs: timed calls per callable in the whole-frame table.
 
     Returns:
         The JSON-ready report (``device``, ``models``, ``fast_paths``, ``ratios``, ``checks``,
@@ -336,6 +346,11 @@ def run_bench(
             fast_report[name] = info
             if fn is not None:
                 timed[f"fast:{name}"] = lambda fn=fn, x=entries["geomprompt"].inputs[0]: fn(x)
+        if judge:
+            from geomprompt.benchmark.judge import apply_judge
+
+            built = [n for n, (fn, _) in fast_fns.items() if fn is not None]
+            judge_info = apply_judge(judge, fast_report, built, calibration_frames, seed, say)
 
     say(f"timing {len(timed)} callables, {runs} rounds")
     times = time_interleaved(timed, runs, warmup, dev, progress=say)
@@ -348,7 +363,41 @@ def run_bench(
             "label": f"GeomPrompt, fastest path ({fastest['path']})",
             **{k: gp[k] for k in ("input_hw", "weights", "params_m") if k in gp},
             **fastest,
+            **({"judge": fast_report[fastest["path"]]["judge"]} if judge else {}),
         }
+    frame = None
+    frame_segs = {
+        k: entries[k].module for k in ("dformer_base", "geminifusion_mit_b3") if k in entries
+    }
+    if fastest is not None and frame_segs and dev.type == "cpu" and frame_threads != []:
+        from geomprompt.benchmark.frame import run_frame_bench
+
+        all_threads = torch.get_num_threads()
+        counts = sorted(set(frame_threads or [1, all_threads]))
+        prompt_paths = {"eager_fp32": fast_fns["eager_fp32"][0]}
+        prompt_paths[fastest["path"]] = fast_fns[fastest["path"]][0]
+        da2 = (
+            (entries["da2_vitb"].module, entries["da2_vitb"].inputs[0])
+            if "da2_vitb" in entries
+            else None
+        )
+        macs = {
+            k: m["macs_with_attention_g"]
+            for k, m in report_models.items()
+            if "macs_with_attention_g" in m
+        }
+        frame = run_frame_bench(
+            prompt_paths,
+            entries["geomprompt"].inputs[0],
+            frame_segs,
+            da2,
+            counts,
+            frame_runs,
+            warmup,
+            macs,
+            seed,
+            say,
+        )
 
     report = {
         "device": _describe(dev),
@@ -363,9 +412,21 @@ def run_bench(
         "models": report_models,
         "fast_paths": fast_report,
         "agreement_segmenter": agreement_name,
+        "judge": judge_info if judge and fast_report else None,
+        "frame": frame,
         "skipped": skipped,
     }
     report["ratios"] = _ratios(report_models)
+    if frame is not None:
+        from geomprompt.benchmark.frame import frame_summary
+
+        for key in frame_segs:
+            summary = frame_summary(frame, key)
+            frame.setdefault("summary", {})[key] = summary
+            if "da2_over_geomprompt" in summary:
+                report["ratios"][f"e2e_da2_vitb_over_geomprompt_{key}"] = summary[
+                    "da2_over_geomprompt"
+                ]
     report["checks"] = _checks(report)
     report["markdown"] = markdown_table(report)
     return report
@@ -460,7 +521,16 @@ def _checks(report: dict[str, Any]) -> dict[str, Any]:
     fastest = models.get("geomprompt_fastest")
     if fastest:
         checks["fastest_2_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 2.5
+        checks["fastest_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 5.0
         checks["fastest_seg_agreement_99"] = (fastest.get("seg_agreement") or 0.0) >= 0.99
+        judged = fastest.get("judge")
+        if judged and "agreement" in judged:
+            checks["fastest_judged_agreement_99"] = judged["agreement"] >= 0.99
+            checks["fastest_demo_miou_change_at_most_0_5"] = abs(judged["miou_change"]) <= 0.5
+    if "e2e_da2_vitb_over_geomprompt_dformer_base" in r:
+        checks["e2e_geomprompt_dformer_base_faster_than_da2_vitb"] = (
+            r["e2e_da2_vitb_over_geomprompt_dformer_base"] > 1.0
+        )
     return checks
 
 
@@ -493,18 +563,22 @@ def markdown_table(report: dict[str, Any]) -> str:
         lines += [
             "",
             "| prompt path | median (ms) | p90 (ms) | speedup vs eager fp32 | max abs prompt diff | "
-            "seg agreement | max abs logit diff | kept |",
-            "|---|---|---|---|---|---|---|---|",
+            "seg agreement | max abs logit diff | judged agreement | demo mIoU change | kept |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for name, p in report["fast_paths"].items():
             lat = p.get("latency_ms", {})
-            agree = p.get("seg_agreement")
+            agree = p.get("seg_agreement_random", p.get("seg_agreement"))
+            judged = p.get("judge", {})
+            j_agree = judged.get("agreement")
             lines.append(
                 f"| {name} | {_fmt(lat.get('median'))} | {_fmt(lat.get('p90'))} | "
                 f"{_fmt(p.get('speedup_vs_eager_fp32'), '.2f')} | "
                 f"{_fmt(p.get('max_abs_prompt_diff'), '.2e')} | "
                 f"{_fmt(None if agree is None else 100 * agree, '.2f')}% | "
                 f"{_fmt(p.get('max_abs_logit_diff'), '.2e')} | "
+                f"{_fmt(None if j_agree is None else 100 * j_agree, '.2f')}% | "
+                f"{_fmt(judged.get('miou_change'), '+.2f')} | "
                 f"{'yes' if p.get('kept') else ('error: ' + p['error'] if 'error' in p else 'no')} |"
             )
     first = next((p for p in report["fast_paths"].values() if "by_segmenter" in p), None)
@@ -515,6 +589,17 @@ def markdown_table(report: dict[str, Any]) -> str:
             f"N(0, 0.05) noise, agrees on {100 * v['control_noise_agreement']:.2f}% "
             "(100% means this segmenter ignores prompt errors and cannot judge a path)."
         )
+    if report.get("judge"):
+        j = report["judge"]
+        lines.append(
+            f"\nJudged through the trained {j['segmenter']} of {j['folder']} on its "
+            f"{j['frames']} test frames ({j['frame_hw'][0]}x{j['frame_hw'][1]}): the fastest "
+            "path is the fastest kept path with >= 99% judged agreement."
+        )
+    if report.get("frame"):
+        from geomprompt.benchmark.frame import frame_markdown
+
+        lines += frame_markdown(report["frame"])
     for key, why in report.get("skipped", {}).items():
         lines.append(f"\n{key} skipped: {why}")
     return "\n".join(lines) + "\n"

@@ -70,12 +70,28 @@ class BenchConfig:
     da2_small: str | None = option(None, "local transformers folder of Depth-Anything-V2-Small-hf")
     da2_base: str | None = option(None, "local transformers folder of Depth-Anything-V2-Base-hf")
     metric3d_onnx: str | None = option(None, "Metric3Dv2 ViT-S ONNX file (metric3d_vits needs it)")
+    judge: str | None = option(
+        None,
+        "a `geomprompt demo --out DIR` folder: its trained segmenter and GeomPrompt judge each "
+        "prompt path (segmentation agreement, demo mIoU change) and pick the fastest",
+    )
+    calibration_frames: int = option(300, "--judge: its train frames that calibrate INT8")
+    frame_threads: list[str] = option(
+        ["1", "all"], "thread counts of the whole-frame table (1, all, N; none: skip it)"
+    )
+    frame_runs: int = option(5, "timed runs per callable in the whole-frame table")
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
 
-        c.at_least(self, 1, "runs", "threads")
+        c.at_least(self, 1, "runs", "threads", "calibration_frames", "frame_runs")
+        for t in self.frame_threads:
+            if t not in ("all", "none") and not (t.isdigit() and int(t) >= 1):
+                raise ValueError(
+                    f"--frame-threads {','.join(self.frame_threads)}: expected positive thread "
+                    "counts or 'all', e.g. --frame-threads 1,all"
+                )
         c.at_least(self, 0, "warmup", "seed")
         h, w = c.hw(self, "size")
         if min(h, w) < 32:
@@ -115,6 +131,10 @@ def run_bench_config(cfg: BenchConfig) -> dict:
             f"--segmenter-checkpoint needs --segmenter {' or '.join(BENCH_SEGMENTERS)} "
             f"(the segmenters of the efficiency table), got {cfg.segmenter}"
         )
+    if cfg.judge:  # a missing or unfinished judge is said before any long work
+        from geomprompt.benchmark.judge import load_judge
+
+        load_judge(cfg.judge, max_images=1)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     checkpoints = {
@@ -138,6 +158,14 @@ def run_bench_config(cfg: BenchConfig) -> dict:
         checkpoints={k: v for k, v in checkpoints.items() if v},
         metric3d_onnx=cfg.metric3d_onnx,
         seed=cfg.seed,
+        judge=cfg.judge,
+        calibration_frames=cfg.calibration_frames,
+        frame_threads=[
+            torch.get_num_threads() if t == "all" else int(t)
+            for t in cfg.frame_threads
+            if t != "none"
+        ],
+        frame_runs=cfg.frame_runs,
         progress=lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True),
     )
     out = Path(cfg.out)

@@ -11,6 +11,9 @@ is about the prompt module; these paths run the same weights faster:
   (no per-op casts; on CPUs with AMX/avx512_bf16 the matmuls run in bf16 hardware).
 * ``compile_*``: ``torch.compile`` (inductor) of the fp32 or low-precision module.
 * ``onnxruntime``: the exported graph (:mod:`geomprompt.export.onnx`) in onnxruntime, fp32.
+* ``openvino_fp32`` / ``openvino_bf16`` / ``openvino_int8``: the same graph in OpenVINO
+  (:mod:`geomprompt.export.openvino`), static input shape, fp32 or bf16 inference precision
+  (bf16 where the CPU has it), or NNCF post-training INT8 calibrated on ``calibration`` frames.
 
 Each path maps ImageNet-normalised RGB ``(1,3,H,W)`` to the float32 prompt ``(1,3,H,W)``; the
 benchmark compares its latency, its prompt and the segmentation it leads to with eager fp32, and
@@ -75,6 +78,9 @@ FAST_PATHS: dict[str, FastPath] = {
         FastPath("compile_bf16", "torch.compile of the bfloat16 module", ("cpu",), True),
         FastPath("compile_fp16", "torch.compile of the float16 module", ("cuda",), True),
         FastPath("onnxruntime", "exported ONNX graph in onnxruntime (CPU EP), float32", ("cpu",)),
+        FastPath("openvino_fp32", "OpenVINO, float32 inference precision", ("cpu",)),
+        FastPath("openvino_bf16", "OpenVINO, bfloat16 inference precision (AMX/avx512)", ("cpu",)),
+        FastPath("openvino_int8", "OpenVINO, NNCF post-training INT8", ("cpu",)),
     )
 }
 
@@ -109,6 +115,8 @@ def build_fast_path(
     example_rgb: Tensor,
     example_depth: Tensor | None = None,
     workdir: str | Path | None = None,
+    calibration: list[list[Any]] | None = None,
+    threads: int | None = None,
 ) -> PromptFn:
     """A callable ``fn(rgb[, depth_norm]) -> prompt (float32)`` running ``module`` by path
     ``name``. ``module`` is not modified (casts work on copies).
@@ -119,6 +127,9 @@ def build_fast_path(
         example_rgb: ``(1,3,H,W)`` used to export / warm up.
         example_depth: Recovery only: the normalised depth ``(1,3,H,W)`` it takes.
         workdir: where the ``onnxruntime`` path writes its graph (a temp dir if None).
+        calibration: ``openvino_int8``: graph input lists (numpy, at ``example_rgb``'s size;
+            default: 8 frames of the scene generator).
+        threads: ``onnxruntime`` / ``openvino_*``: inference threads (None: all cores).
     """
     if name not in FAST_PATHS:
         raise ValueError(f"unknown fast path {name!r}; choose from {list(FAST_PATHS)}")
@@ -167,11 +178,57 @@ def build_fast_path(
             return _call(compiled, rgb.to(dtype), d).float()
 
         return comp
-    return _onnxruntime_path(module, example_rgb, example_depth, workdir)
+    if name.startswith("openvino_"):
+        return _openvino_path(module, example_rgb, example_depth, name[9:], calibration, threads)
+    return _onnxruntime_path(module, example_rgb, example_depth, workdir, threads)
+
+
+def _openvino_path(
+    module: nn.Module,
+    example_rgb: Tensor,
+    example_depth: Tensor | None,
+    kind: str,
+    calibration: list[list[Any]] | None,
+    threads: int | None,
+) -> PromptFn:
+    from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+    from geomprompt.export import openvino as gov
+    from geomprompt.export.onnx import PromptOnnxModel
+
+    if example_rgb.device.type != "cpu":
+        raise ValueError("the OpenVINO fast paths run on the CPU only")
+    hw = tuple(example_rgb.shape[-2:])
+    wrapper = PromptOnnxModel(module)
+    names = ["rgb", "depth"] if wrapper.is_recovery else ["rgb"]
+    shape = {n: (1, 3 if n == "rgb" else 1, *hw) for n in names}
+    model = gov.to_openvino(wrapper, hw)
+    if kind == "int8":
+        calib = calibration or gov.calibration_inputs(names, None, 8, hw)
+        model = gov.quantize_int8(model, calib, shape=shape)
+    precision = "bf16" if kind == "bf16" else "fp32"
+
+    def make(n_threads: int | None) -> PromptFn:
+        runner = gov.OpenVinoRunner(model, precision, n_threads, shape)
+
+        def run(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+            feed = [rgb.detach().float().numpy()]
+            if depth is not None:  # the graph takes 0..255 depth (B,1,H,W)
+                feed.append(((depth[:, :1].float() * DEPTH_STD + DEPTH_MEAN) * 255.0).numpy())
+            return torch.from_numpy(runner(*feed))
+
+        run.make = make  # type: ignore[attr-defined]  # the same graph at other thread counts
+        run.openvino = model  # type: ignore[attr-defined]
+        return run
+
+    return make(threads)
 
 
 def _onnxruntime_path(
-    module: nn.Module, example_rgb: Tensor, example_depth: Tensor | None, workdir
+    module: nn.Module,
+    example_rgb: Tensor,
+    example_depth: Tensor | None,
+    workdir,
+    threads: int | None = None,
 ) -> PromptFn:
     import tempfile
 
@@ -183,7 +240,7 @@ def _onnxruntime_path(
     folder = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="gp_ort_"))
     hw = tuple(example_rgb.shape[-2:])
     path = export_onnx(PromptOnnxModel(module), folder / "prompt.onnx", example_hw=hw)
-    session = onnx_session(path)
+    session = onnx_session(path, threads)
 
     def run(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
         feed = {"rgb": rgb.detach().float().numpy()}
@@ -264,6 +321,7 @@ def evaluate_fast_paths(
     names: list[str],
     segmenters: dict[str, nn.Module],
     progress: Callable[[str], None] | None = None,
+    calibration: list[list[Any]] | None = None,
 ) -> dict[str, tuple[PromptFn | None, dict[str, Any]]]:
     """Build each path and compare its output with eager fp32 (untimed).
 
@@ -275,6 +333,8 @@ def evaluate_fast_paths(
     strongly each segmenter reacts to prompt errors at all: with random weights DFormer ignores
     the prompt (control 100%, so its agreement says nothing) while GeminiFusion, whose depth
     branch shares the RGB weights, reacts.
+
+    ``calibration`` goes to :func:`build_fast_path` (``openvino_int8``).
 
     Returns:
         ``{name: (fn or None if it failed to build, info)}``.
@@ -302,7 +362,8 @@ def evaluate_fast_paths(
             info: dict[str, Any] = {"description": FAST_PATHS[name].description}
             say(f"building fast path {name}")
             try:
-                fn = build_fast_path(name, module, rgb)
+                threads = torch.get_num_threads()  # every engine on torch's thread count
+                fn = build_fast_path(name, module, rgb, calibration=calibration, threads=threads)
                 prompt = fn(rgb).float()
             except Exception as err:  # a path this machine cannot run (compiler, ORT op...)
                 info["error"] = f"{type(err).__name__}: {str(err).splitlines()[0][:300]}"

@@ -1,4 +1,5 @@
-"""``geomprompt export``: ONNX graphs of the prompt modules (with or without the segmenter).
+"""``geomprompt export``: ONNX / OpenVINO graphs of the prompt modules (with or without the
+segmenter).
 
     geomprompt export --prompt-checkpoint runs/gp --segmenter dformer_base \
         --segmenter-checkpoint SUNRGBD_DFormer_Base.pth --out geomprompt_dformer.onnx
@@ -77,7 +78,8 @@ def run_export(
         raise FileNotFoundError(f"--segmenter-checkpoint {cfg.segmenter_checkpoint} does not exist")
     checks.checkpoints_in_use(cfg, "export")
     ckpt = _prompt_of(cfg)
-    target = Path(str(cfg.out)).with_suffix(".onnx")
+    suffix = ".xml" if cfg.format == "openvino" else ".onnx"
+    target = Path(str(cfg.out)).with_suffix(suffix)
     if target.exists() and not force:
         raise FileExistsError(
             f"--out {target} already exists: pass --force to replace it, or choose another --out"
@@ -92,6 +94,10 @@ def run_export(
     else:
         wrapper = gx.PromptOnnxModel(ckpt.module)
     names = gx._input_names(wrapper)
+    if cfg.format == "openvino":
+        from geomprompt.export.openvino_cli import export_openvino
+
+        return export_openvino(cfg, wrapper, target, hw, say)
     if not cfg.verify:
         path = gx.export_onnx(wrapper, target, example_hw=hw, opset=cfg.opset, dynamo=cfg.dynamo)
         config_path = write_config(cfg, target.with_suffix(".config.yaml"))
@@ -165,7 +171,7 @@ def _run(args: argparse.Namespace) -> int:
 
 COMMANDS = {
     "export": (
-        "export GeomPrompt (optionally with its segmenter) to ONNX",
+        "export GeomPrompt (optionally with its segmenter) to ONNX or OpenVINO",
         _add,
         _run,
     ),

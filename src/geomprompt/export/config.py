@@ -20,7 +20,8 @@ __all__ = ["ExportConfig"]
 @dataclass
 class ExportConfig:
     """``geomprompt export``: GeomPrompt or GeomPrompt-Recovery (optionally with its frozen
-    segmenter) as one ONNX graph, verified in onnxruntime against eager PyTorch."""
+    segmenter) as one ONNX graph verified in onnxruntime, or one OpenVINO IR (fp32 or NNCF INT8)
+    verified in OpenVINO, against eager PyTorch."""
 
     prompt_checkpoint: str | None = prompt_checkpoint_field(
         help="GeomPrompt checkpoint to export (or --recovery-checkpoint; exactly one)"
@@ -35,9 +36,28 @@ class ExportConfig:
         help="the segmenter's weights (official .pth, one of ours or a run folder)"
     )
     out: str | None = out_field(
-        "output .onnx file (the resolved config goes beside it as <out>.config.yaml)"
+        "output .onnx file, or .xml for --format openvino (the resolved config goes beside it "
+        "as <out>.config.yaml)"
     )
-    format: str = option("onnx", "export format", choices=("onnx",))
+    format: str = option(
+        "onnx",
+        "onnx (verified in onnxruntime) or openvino (.xml + .bin IR, verified in OpenVINO)",
+        choices=("onnx", "openvino"),
+    )
+    quantize: str = option(
+        "none",
+        "openvino: int8 = NNCF post-training INT8 quantisation, calibrated on --calibration-data",
+        choices=("none", "int8"),
+    )
+    calibration_data: str | None = option(
+        None, "int8: dataset folder whose train frames calibrate (none: the scene generator's)"
+    )
+    calibration_frames: int = option(300, "int8: frames used to calibrate")
+    max_drop: float | None = option(
+        None,
+        "int8 with --segmenter: accuracy-aware quantisation, layers go back to fp32 until the "
+        "argmax agreement with fp32 drops by at most this (e.g. 0.005)",
+    )
     example_size: str = option("480x640", "tracing size HxW (multiples of 32)")
     opset: int = option(17, "ONNX opset")
     nmf_bases: str = option(
@@ -58,7 +78,19 @@ class ExportConfig:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
 
-        c.at_least(self, 0, "atol", "rtol", "seed")
+        c.at_least(self, 0, "atol", "rtol", "seed", "max_drop")
+        c.at_least(self, 1, "calibration_frames")
+        if self.quantize != "none" and self.format != "openvino":
+            raise ValueError(f"--quantize {self.quantize} needs --format openvino")
+        if self.quantize == "int8" and self.nmf_bases == "input":
+            raise ValueError(
+                "--quantize int8 calibrates fixed inputs: use --nmf-bases fixed (the default)"
+            )
+        if self.max_drop is not None and (self.quantize != "int8" or self.segmenter is None):
+            raise ValueError(
+                "--max-drop (accuracy-aware INT8) needs --quantize int8 and --segmenter: the "
+                "accuracy is the segmentation's argmax agreement with the fp32 graph"
+            )
         h, w = c.hw(self, "example_size")
         if h % 32 or w % 32:
             raise ValueError(

@@ -169,7 +169,10 @@ class PromptOnnxModel(nn.Module):
     def forward(self, rgb: Tensor, depth: Tensor | None = None) -> Tensor:
         """``(B,3,H,W)[, (B,1,H,W)] -> (B,3,H,W)``."""
         m = self.module
-        tokens = self.encoder(rgb)
+        x = rgb
+        if getattr(m, "input_scale", 1) > 1:  # as encode_rgb: the ViT sees the upscaled image
+            x = F.interpolate(rgb, scale_factor=m.input_scale, mode="bilinear", align_corners=False)
+        tokens = self.encoder(x)
         if not self.is_recovery:
             delta = m.decoder(tokens)
             raw = (m.gray_mean + m.residual(delta)).expand(-1, 3, -1, -1)
@@ -251,13 +254,16 @@ class SegmentOnnxModel(nn.Module):
 
     * GeomPrompt: ``rgb (B,3,H,W)`` -> ``logits (B,K,H,W)``.
     * Recovery: ``rgb``, ``depth (B,1,H,W)`` on the 0..255 scale -> ``logits``.
+    * No prompt module (the segmenter alone): ``rgb``, ``prompt (B,3,H,W)`` (normalised, as
+      the prompt modules output it) -> ``logits``.
     * With ``nmf_bases="input"`` (DFormer): one more input ``nmf_bases (1,D,R)``.
 
     H and W must be multiples of 32. The segmenter is deep-copied (its NMF is replaced), the
     prompt module is shared.
 
     Args:
-        prompt_module: a GeomPrompt or GeomPrompt-Recovery module.
+        prompt_module: a GeomPrompt or GeomPrompt-Recovery module, or None for the segmenter
+            alone.
         segmenter: a :class:`~geomprompt.models.segmenter.FrozenSegmenter`.
         nmf_bases: ``"fixed"`` (seeded bases stored in the graph) or ``"input"``.
         seed: seed of the fixed bases.
@@ -273,7 +279,7 @@ class SegmentOnnxModel(nn.Module):
         super().__init__()
         if nmf_bases not in ("fixed", "input"):
             raise ValueError(f"nmf_bases must be 'fixed' or 'input', got {nmf_bases!r}")
-        self.prompt = PromptOnnxModel(prompt_module)
+        self.prompt = PromptOnnxModel(prompt_module) if prompt_module is not None else None
         self.segmenter = copy.deepcopy(segmenter).eval()
         self.nmf: list[_ExplicitBasesNMF] = []
         for parent, name, nmf in _nmf_modules(self.segmenter):
@@ -282,21 +288,25 @@ class SegmentOnnxModel(nn.Module):
             setattr(parent, name, explicit)
             self.nmf.append(explicit)
         self.bases_input = nmf_bases == "input" and bool(self.nmf)
-        self.is_recovery = self.prompt.is_recovery
+        self.is_recovery = self.prompt is not None and self.prompt.is_recovery
+        self.takes_prompt = self.prompt is None
 
     def input_names(self) -> list[str]:
         names = ["rgb"] + (["depth"] if self.is_recovery else [])
+        names += ["prompt"] if self.takes_prompt else []
         return names + (["nmf_bases"] if self.bases_input else [])
 
     def forward(self, rgb: Tensor, *extra: Tensor) -> Tensor:
-        """``(B,3,H,W)[, depth (B,1,H,W)][, nmf_bases (1,D,R)] -> (B,K,H,W)``."""
+        """``(B,3,H,W)[, depth (B,1,H,W) | prompt (B,3,H,W)][, nmf_bases (1,D,R)] ->
+        (B,K,H,W)``."""
         extra = list(extra)
         depth = extra.pop(0) if self.is_recovery else None
+        given = extra.pop(0) if self.takes_prompt else None
         bases = extra.pop(0) if self.bases_input else None
         for nmf in self.nmf:
             nmf.override = bases
         try:
-            prompt = self.prompt(rgb, depth)
+            prompt = given if self.prompt is None else self.prompt(rgb, depth)
             with TraceableOps():
                 return self.segmenter(rgb, prompt=prompt)
         finally:
@@ -310,6 +320,8 @@ def _example_inputs(wrapper: nn.Module, hw: tuple[int, int], batch: int, seed: i
     inputs = [torch.randn((batch, 3, h, w), generator=gen)]
     if getattr(wrapper, "is_recovery", False):
         inputs.append(torch.rand((batch, 1, h, w), generator=gen) * 255.0)
+    if getattr(wrapper, "takes_prompt", False):  # a normalised prompt, as the modules output it
+        inputs.append(torch.randn((batch, 3, h, w), generator=gen))
     if getattr(wrapper, "bases_input", False):
         nmf = wrapper.nmf[0]
         inputs.append(seeded_bases(nmf.fixed_bases.shape[1], nmf.rank, seed + 1))

@@ -1,0 +1,321 @@
+"""What a robot pays per camera frame: prompt, segmenter and both end to end, and a roofline.
+
+Part of the reimplementation of "GeomPrompt" (authors' code kja7/geomprompt, MIT licence). For
+each frozen segmenter of a bench run (DFormer-Base, GeminiFusion MiT-B3):
+
+* depth from GeomPrompt (eager fp32, and its fastest kept path) or from Depth Anything V2 ViT-B
+  (eager fp32, and its fastest path: the alternative a user would build; with random weights its
+  INT8 accuracy cannot be judged, so its fastest path is taken as measured, which can only favour
+  it), each followed by the segmenter on its fastest exact engine (eager fp32 or OpenVINO fp32,
+  equal to 1e-4);
+* the prompt alone, the segmenter alone and the two end to end (the DA2 rows include resizing the
+  frame to DA2's input and turning its inverse depth into the segmenter's depth input), at each
+  thread count (``1`` and all cores by default);
+* the roofline: the machine's matrix-multiply peak measured here (``torch.mm``, fp32 and bf16, at
+  each thread count) and each prompt's achieved multiply-adds per second as a fraction of it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from geomprompt.benchmark.fast import latency_stats, time_interleaved
+
+__all__ = ["matmul_peak", "run_frame_bench"]
+
+#: The DA2 paths tried for its fastest path (timing only: random weights).
+DA2_PATHS: tuple[str, ...] = ("eager_fp32", "openvino_fp32", "openvino_int8")
+
+
+def matmul_peak(dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 8) -> float:
+    """Best measured ``torch.mm`` throughput of two ``(n,n)`` matrices, in GMAC/s."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+        with torch.inference_mode():
+            torch.mm(a, b)
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                torch.mm(a, b)
+                best = min(best, time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(saved)
+    return n**3 / best / 1e9
+
+
+def _rethread(fn: Callable[..., Tensor], threads: int | None) -> Callable[..., Tensor]:
+    """The same path with OpenVINO compiled for ``threads`` (torch paths follow
+    ``torch.set_num_threads``)."""
+    make = getattr(fn, "make", None)
+    return make(threads) if make is not None else fn
+
+
+def _da2_path(name: str, model: nn.Module, x: Tensor, threads: int | None):
+    """DA2 as ``fn(pixels) -> (1,h,w)`` inverse depth by ``name`` (OpenVINO converts the
+    PyTorch model directly: timing only)."""
+    if name == "eager_fp32":
+        return lambda p: model(pixel_values=p).predicted_depth
+    import openvino as ov
+
+    from geomprompt.export import openvino as gov
+
+    class _Wrap(nn.Module):
+        def __init__(self, m: nn.Module) -> None:
+            super().__init__()
+            self.m = m
+
+        def forward(self, p: Tensor) -> Tensor:
+            return self.m(pixel_values=p).predicted_depth
+
+    with torch.no_grad():
+        om = ov.convert_model(_Wrap(model).eval(), example_input=x)
+    om.reshape(list(x.shape))  # one input: its static shape
+    if name == "openvino_int8":
+        calib = [[torch.randn(x.shape, generator=torch.Generator().manual_seed(i)).numpy()]
+                 for i in range(8)]  # fmt: skip
+        om = gov.quantize_int8(om, calib)
+
+    def make(t: int | None):
+        runner = gov.OpenVinoRunner(om, "fp32", t)
+        return lambda p: torch.from_numpy(runner(p.detach().float().numpy()))
+
+    fn = make(threads)
+    fn.make = make  # type: ignore[attr-defined]
+    return fn
+
+
+def _da2_to_prompt(inv: Tensor, hw: tuple[int, int]) -> Tensor:
+    """DA2 inverse depth ``(1,h,w)`` -> the segmenter's depth input ``(1,3,H,W)``: resized,
+    inverted and min-max scaled to 0..255 as the da2 depth source does, then normalised."""
+    from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+
+    x = F.interpolate(inv.float()[:, None], size=hw, mode="bilinear", align_corners=True)
+    x = (x - x.amin()) / (x.amax() - x.amin()).clamp_min(1e-6)
+    depth = 1.0 / x.clamp_min(0.01)
+    depth = (depth - depth.amin()) / (depth.amax() - depth.amin()).clamp_min(1e-6)
+    return (depth.expand(-1, 3, -1, -1) - DEPTH_MEAN) / DEPTH_STD
+
+
+def _segmenter_engines(seg: nn.Module, rgb: Tensor, threads: int | None, seed: int):
+    """``{"torch": fn, "openvino": fn}``: ``fn(rgb, prompt) -> logits`` at fp32."""
+    from geomprompt import runtime
+    from geomprompt.export import openvino as gov
+    from geomprompt.export.onnx import SegmentOnnxModel
+    from geomprompt.models.segmenter import FrozenSegmenter
+
+    frozen = seg if isinstance(seg, FrozenSegmenter) else FrozenSegmenter(seg)
+    frozen = frozen.eval()
+
+    def eager(x: Tensor, prompt: Tensor) -> Tensor:
+        torch.manual_seed(runtime.eval_seed(seed))
+        return frozen(x, prompt=prompt)
+
+    engines: dict[str, Any] = {"torch": eager}
+    wrapper = SegmentOnnxModel(None, frozen, seed=runtime.eval_seed(seed))
+    om = gov.to_openvino(wrapper, tuple(rgb.shape[-2:]))
+    shape = {"rgb": tuple(rgb.shape), "prompt": tuple(rgb.shape)}
+
+    def make(t: int | None):
+        runner = gov.OpenVinoRunner(om, "fp32", t, shape)
+        return lambda x, p: torch.from_numpy(runner(x.numpy(), p.float().numpy()))
+
+    engines["openvino"] = make(threads)
+    engines["openvino"].make = make  # type: ignore[attr-defined]
+    return engines
+
+
+def run_frame_bench(
+    prompt_paths: dict[str, Callable[..., Tensor]],
+    rgb: Tensor,
+    segmenters: dict[str, nn.Module],
+    da2: tuple[nn.Module, Tensor] | None,
+    thread_counts: list[int],
+    runs: int,
+    warmup: int,
+    macs: dict[str, float],
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Time the whole frame (see the module docstring).
+
+    Args:
+        prompt_paths: ``{"eager_fp32": fn, <fastest>: fn}``: GeomPrompt paths ``rgb -> prompt``.
+        rgb: the frame ``(1,3,H,W)`` (normalised, padded to 32).
+        segmenters: ``{key: segmenter module}`` (random or given weights).
+        da2: ``(model, pixels (1,3,h,w))`` of DA2 ViT-B, or None.
+        thread_counts: e.g. ``[1, 2]``.
+        runs, warmup: timed and untimed calls per callable.
+        macs: GMACs (with attention) per stage key (``geomprompt``, ``da2_vitb``, segmenters).
+        seed: DFormer's NMF seed.
+        progress: status lines.
+
+    Returns:
+        ``{"threads": {t: {"stages": {...}, "frames": [...]}}, "roofline": {...}}``.
+    """
+    say = progress or (lambda _msg: None)
+    hw = tuple(rgb.shape[-2:])
+    saved = torch.get_num_threads()
+    say("building the segmenters' OpenVINO graphs and DA2's paths")
+    engines = {k: _segmenter_engines(m, rgb, None, seed) for k, m in segmenters.items()}
+    da2_fns = {}
+    if da2 is not None:
+        for name in DA2_PATHS:
+            try:
+                da2_fns[name] = _da2_path(name, da2[0], da2[1], None)
+            except Exception as err:  # a path this machine cannot run
+                say(f"DA2 {name} unavailable: {type(err).__name__}: {str(err)[:120]}")
+    out: dict[str, Any] = {"threads": {}, "roofline": {}}
+    for t in thread_counts:
+        say(f"whole frame at {t} thread(s)")
+        torch.set_num_threads(t)
+        try:
+            out["threads"][str(t)] = _time_threads(
+                t, prompt_paths, rgb, hw, engines, da2_fns, da2, runs, warmup, say
+            )
+        finally:
+            torch.set_num_threads(saved)
+        peaks = {
+            "fp32": matmul_peak(torch.float32, t),
+            "bf16": matmul_peak(torch.bfloat16, t),
+        }
+        out["roofline"][str(t)] = {"peak_gmacs": peaks, "paths": {}}
+        stages = out["threads"][str(t)]["stages"]
+        for key, info in stages.items():
+            model = key.split(":")[0]
+            if model not in macs or "latency_ms" not in info:
+                continue
+            path = key.split(":")[-1]
+            peak = peaks["bf16"] if "bf16" in path else peaks["fp32"]
+            achieved = macs[model] / (info["latency_ms"]["median"] / 1e3)
+            out["roofline"][str(t)]["paths"][key] = {
+                "achieved_gmacs": achieved,
+                "fraction_of_peak": achieved / peak,
+                "peak": "bf16" if "bf16" in path else "fp32",
+            }
+    return out
+
+
+def _time_threads(t, prompt_paths, rgb, hw, engines, da2_fns, da2, runs, warmup, say):
+    fns: dict[str, Callable[[], Any]] = {}
+    prompt_at = {n: _rethread(fn, t) for n, fn in prompt_paths.items()}
+    seg_at = {k: {e: _rethread(f, t) for e, f in eng.items()} for k, eng in engines.items()}
+    da2_at = {n: _rethread(f, t) for n, f in da2_fns.items()}
+    with torch.inference_mode():
+        prompt0 = prompt_paths["eager_fp32"](rgb).float()
+    for n, fn in prompt_at.items():
+        fns[f"geomprompt:{n}"] = lambda fn=fn: fn(rgb)
+    for n, fn in da2_at.items():
+        fns[f"da2_vitb:{n}"] = lambda fn=fn: fn(da2[1])
+    for k, eng in seg_at.items():
+        for e, fn in eng.items():
+            fns[f"{k}:{e}"] = lambda fn=fn: fn(rgb, prompt0)
+    times = time_interleaved(fns, runs, warmup, torch.device("cpu"), progress=say)
+    stages = {k: {"latency_ms": latency_stats(v)} for k, v in times.items()}
+
+    def med(key: str) -> float:
+        return stages[key]["latency_ms"]["median"]
+
+    fast_prompt = next((n for n in prompt_at if n != "eager_fp32"), "eager_fp32")
+    da2_fast = min(da2_at, key=lambda n: med(f"da2_vitb:{n}")) if da2_at else None
+    combos: dict[str, Callable[[], Any]] = {}
+    meta: dict[str, dict[str, Any]] = {}
+    pixels = da2[1] if da2 is not None else None
+    for k, eng in seg_at.items():
+        seg_fast = min(eng, key=lambda e: med(f"{k}:{e}"))
+        rows = [("geomprompt", "eager_fp32", "torch"), ("geomprompt", fast_prompt, seg_fast)]
+        if da2_fast is not None:
+            rows += [("da2_vitb", "eager_fp32", "torch"), ("da2_vitb", da2_fast, seg_fast)]
+        for depth, path, engine in rows:
+            name = f"{depth}:{path}+{k}:{engine}"
+            seg_fn = eng[engine]
+            if depth == "geomprompt":
+                p_fn = prompt_at[path]
+                combos[name] = lambda p_fn=p_fn, seg_fn=seg_fn: seg_fn(rgb, p_fn(rgb).float())
+            else:
+                d_fn = da2_at[path]
+
+                def e2e(d_fn=d_fn, seg_fn=seg_fn):
+                    return seg_fn(rgb, _da2_to_prompt(d_fn(_resize(rgb, pixels)), hw))
+
+                combos[name] = e2e
+            meta[name] = {"depth": depth, "path": path, "segmenter": k, "engine": engine}
+    say(f"timing {len(combos)} end-to-end frames at {t} thread(s)")
+    times = time_interleaved(combos, runs, warmup, torch.device("cpu"), progress=say)
+    frames = []
+    for name, m in meta.items():
+        frames.append(
+            {
+                **m,
+                "prompt_ms": med(f"{m['depth']}:{m['path']}"),
+                "segmenter_ms": med(f"{m['segmenter']}:{m['engine']}"),
+                "end_to_end_ms": latency_stats(times[name]),
+            }
+        )
+    return {"stages": stages, "frames": frames, "da2_fastest": da2_fast}
+
+
+def _resize(rgb: Tensor, like: Tensor) -> Tensor:
+    """The frame resized to DA2's input size (bicubic, as its processor)."""
+    return F.interpolate(rgb, size=like.shape[-2:], mode="bicubic", align_corners=False)
+
+
+def frame_summary(frame: dict[str, Any], segmenter: str = "dformer_base") -> dict[str, Any]:
+    """The must-show numbers at the most threads: GeomPrompt (fastest path) + ``segmenter``
+    end to end, DA2 ViT-B (its fastest path) + ``segmenter``, and their ratio."""
+    threads = max(frame["threads"], key=int)
+    rows = [r for r in frame["threads"][threads]["frames"] if r["segmenter"] == segmenter]
+    gp = [r for r in rows if r["depth"] == "geomprompt" and r["path"] != "eager_fp32"]
+    gp = gp or [r for r in rows if r["depth"] == "geomprompt"]
+    da2 = [r for r in rows if r["depth"] == "da2_vitb" and r["path"] != "eager_fp32"]
+    da2 = da2 or [r for r in rows if r["depth"] == "da2_vitb"]
+    out: dict[str, Any] = {"threads": int(threads), "segmenter": segmenter}
+    if gp:
+        out["geomprompt_ms"] = gp[0]["end_to_end_ms"]["median"]
+        out["geomprompt_path"] = f"{gp[0]['path']} + {gp[0]['engine']}"
+    if da2:
+        out["da2_vitb_ms"] = da2[0]["end_to_end_ms"]["median"]
+        out["da2_vitb_path"] = f"{da2[0]['path']} + {da2[0]['engine']}"
+    if gp and da2:
+        out["da2_over_geomprompt"] = out["da2_vitb_ms"] / out["geomprompt_ms"]
+    return out
+
+
+def frame_markdown(frame: dict[str, Any]) -> list[str]:
+    """The whole-frame table and the roofline lines."""
+    lines = [
+        "",
+        "Whole frame (batch 1; prompt and segmenter timed alone, then end to end):",
+        "",
+        "| depth from | path | segmenter (engine) | threads | prompt (ms) | segmenter (ms) | "
+        "end to end (ms) | p90 (ms) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for t, block in frame["threads"].items():
+        for r in block["frames"]:
+            e2e = r["end_to_end_ms"]
+            lines.append(
+                f"| {r['depth']} | {r['path']} | {r['segmenter']} ({r['engine']}) | {t} | "
+                f"{r['prompt_ms']:.1f} | {r['segmenter_ms']:.1f} | {e2e['median']:.1f} | "
+                f"{e2e['p90']:.1f} |"
+            )
+    for t, roof in frame["roofline"].items():
+        peaks = roof["peak_gmacs"]
+        parts = [
+            f"{k} {v['achieved_gmacs']:.1f} GMAC/s = {100 * v['fraction_of_peak']:.1f}% of "
+            f"{v['peak']}"
+            for k, v in roof["paths"].items()
+        ]
+        lines.append(
+            f"\nRoofline, {t} thread(s): measured torch.mm peak {peaks['fp32']:.1f} GMAC/s fp32, "
+            f"{peaks['bf16']:.1f} GMAC/s bf16 (INT8 paths are compared with the fp32 peak); "
+            "achieved (multiply-adds with attention / median latency): " + "; ".join(parts) + "."
+        )
+    return lines

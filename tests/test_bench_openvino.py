@@ -1,0 +1,132 @@
+"""Bench's OpenVINO paths, the trained-judge agreement and mIoU change, the whole-frame table and
+the roofline (nothing is timed: latencies are only checked for shape and sign)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from geomprompt.benchmark.fast import build_fast_path
+from geomprompt.benchmark.frame import frame_markdown, frame_summary, matmul_peak, run_frame_bench
+from geomprompt.benchmark.judge import judge_paths, load_judge
+from geomprompt.models import create_model
+from geomprompt.models.io import save_pretrained
+from helpers import write_tiny_dataset
+
+pytest.importorskip("openvino")
+
+TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
+
+
+def _tiny_prompt():
+    model = create_model("geomprompt_vits16", **TINY).eval()
+    gen = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for p in model.parameters():
+            if not p.any():
+                p.copy_(0.05 * torch.randn(p.shape, generator=gen))
+    return model
+
+
+def test_openvino_paths_agree_with_eager():
+    model, rgb = _tiny_prompt(), torch.randn(1, 3, 64, 96)
+    with torch.inference_mode():
+        ref = model(rgb)[0]
+        fp32 = build_fast_path("openvino_fp32", model, rgb)
+        assert (fp32(rgb) - ref).abs().max() < 1e-4
+        assert (fp32.make(1)(rgb) - ref).abs().max() < 1e-4  # the same graph on one thread
+        calib = [[torch.randn(1, 3, 64, 96).numpy()] for _ in range(3)]
+        int8 = build_fast_path("openvino_int8", model, rgb, calibration=calib)(rgb)
+        assert int8.shape == ref.shape and 0 < (int8 - ref).abs().max() < 0.5
+
+
+@pytest.fixture(scope="module")
+def judge_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("judge")
+    write_tiny_dataset(root / "data", n_train=4, n_test=3, size=(64, 64))
+    torch.manual_seed(0)
+    runs = root / "runs" / "dformer_tiny"
+    save_pretrained(create_model("dformer_tiny", num_classes=4), runs / "segmenter")
+    save_pretrained(_tiny_prompt(), runs / "geomprompt", task="prompt", segmenter="dformer_tiny")
+    return root
+
+
+def test_judge_scores_paths_against_eager(judge_dir, tmp_path):
+    judge = load_judge(judge_dir)
+    assert judge.segmenter_name == "dformer_tiny" and len(judge.frames) == 3
+    res = judge_paths(judge, ["eager_fp32", "bf16_weights"], calibration_frames=2)
+    exact = res["eager_fp32"]
+    assert exact["agreement"] == 1.0 and exact["miou_change"] == 0.0
+    assert exact["max_abs_prompt_diff"] == 0.0 and 0 <= exact["miou_fp32"] <= 100
+    low = res["bf16_weights"]
+    assert low["max_abs_prompt_diff"] > 0 and 0.0 <= low["agreement"] <= 1.0
+    assert low["miou_change"] == pytest.approx(low["miou"] - low["miou_fp32"])
+    with pytest.raises(FileNotFoundError, match="geomprompt demo --out"):
+        load_judge(tmp_path)
+
+
+def test_frame_bench_times_stages_end_to_end_and_roofline():
+    model, rgb = _tiny_prompt(), torch.randn(1, 3, 64, 64)
+    paths = {"eager_fp32": build_fast_path("eager_fp32", model, rgb)}
+    paths["openvino_fp32"] = build_fast_path("openvino_fp32", model, rgb)
+    seg = create_model("dformer_tiny", num_classes=4).eval()
+    frame = run_frame_bench(paths, rgb, {"dformer_base": seg}, None, [1], 1, 0, {"geomprompt": 1.0})
+    block = frame["threads"]["1"]
+    assert {"geomprompt:eager_fp32", "dformer_base:torch", "dformer_base:openvino"} <= set(
+        block["stages"]
+    )
+    rows = {(r["depth"], r["path"]) for r in block["frames"]}
+    assert rows == {("geomprompt", "eager_fp32"), ("geomprompt", "openvino_fp32")}
+    assert all(r["end_to_end_ms"]["median"] > 0 for r in block["frames"])
+    roof = frame["roofline"]["1"]
+    assert roof["peak_gmacs"]["fp32"] > 0 and roof["peak_gmacs"]["bf16"] > 0
+    assert 0 < roof["paths"]["geomprompt:eager_fp32"]["fraction_of_peak"]
+    summary = frame_summary(frame)
+    assert summary["geomprompt_path"] == "openvino_fp32 + " + block["frames"][1]["engine"]
+    assert "Roofline, 1 thread(s)" in "\n".join(frame_markdown(frame))
+    assert matmul_peak(torch.float32, 1, n=128, repeats=2) > 0
+
+
+def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
+    from geomprompt.benchmark.bench import run_bench
+
+    tiny_da2 = {"hidden_size": 32, "heads": 2, "neck": [8, 16, 32, 32], "fusion": 8}
+    tiny_da2.update(input_side=42, hf_id=None)
+    overrides = {
+        "geomprompt": {"kwargs": TINY},
+        "da2_vits": tiny_da2,
+        "da2_vitb": tiny_da2,
+        "dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}},
+    }
+    report = run_bench(
+        models=["geomprompt", "geomprompt_fastest", "da2_vitb", "dformer_base"],
+        size=(64, 64),
+        runs=1,
+        warmup=0,
+        fast_paths=["openvino_fp32"],
+        overrides=overrides,
+        judge=str(judge_dir),
+        frame_threads=[1],
+        frame_runs=1,
+    )
+    assert report["judge"]["segmenter"] == "dformer_tiny"
+    ov = report["fast_paths"]["openvino_fp32"]
+    assert ov["judge"]["agreement"] > 0.99 and abs(ov["judge"]["miou_change"]) < 0.5
+    assert ov["seg_agreement"] == ov["judge"]["agreement"] and "seg_agreement_random" in ov
+    stages = report["frame"]["threads"]["1"]["stages"]
+    assert {f"da2_vitb:{n}" for n in ("eager_fp32", "openvino_fp32", "openvino_int8")} <= set(
+        stages
+    )
+    summary = report["frame"]["summary"]["dformer_base"]
+    assert summary["da2_over_geomprompt"] == pytest.approx(
+        summary["da2_vitb_ms"] / summary["geomprompt_ms"]
+    )
+    assert report["ratios"]["e2e_da2_vitb_over_geomprompt_dformer_base"] > 0
+    checks = report["checks"]
+    assert {
+        "fastest_5x_faster_than_eager_fp32",
+        "e2e_geomprompt_dformer_base_faster_than_da2_vitb",
+    } <= set(checks)
+    assert {"fastest_judged_agreement_99", "fastest_demo_miou_change_at_most_0_5"} <= set(checks)
+    md = report["markdown"]
+    assert "Whole frame" in md and "Roofline" in md and "judged agreement" in md
