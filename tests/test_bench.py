@@ -187,3 +187,27 @@ def test_da2_plain_attention_variant_switches_kernel_not_weights():
     with torch.no_grad():
         a, b = sdpa(pixel_values=x).predicted_depth, plain(pixel_values=x).predicted_depth
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_dformerv2_is_a_bench_row():
+    """DFormerv2-B (issue 19) is a default row and a segmenter the fast paths are judged by."""
+    from geomprompt.benchmark import DEFAULT_MODELS
+    from geomprompt.benchmark.bench import input_sizes, run_bench
+    from geomprompt.benchmark.cli import BENCH_SEGMENTERS
+
+    assert "dformerv2_base" in DEFAULT_MODELS and "dformerv2_base" in BENCH_SEGMENTERS
+    assert input_sizes(480, 640)["dformerv2_base"] == (480, 640)
+    tiny = {"model": "dformerv2_tiny", "kwargs": {"num_classes": 4, "decoder_channels": 32}}
+    report = run_bench(
+        models=["dformerv2_base"],
+        size=(64, 64),
+        runs=1,
+        warmup=0,
+        fast_paths=[],
+        overrides={"dformerv2_base": tiny},
+        frame_threads=[],
+    )
+    row = report["models"]["dformerv2_base"]
+    assert row["label"].startswith("DFormerv2-B") and row["input_hw"] == [64, 64]
+    model = create_model("dformerv2_tiny", num_classes=4, decoder_channels=32)
+    assert row["params_m"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6)

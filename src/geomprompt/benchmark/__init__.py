@@ -22,6 +22,7 @@ DEFAULT_MODELS: tuple[str, ...] = (
     "metric3d_vits",
     "dformer_base",
     "geminifusion_mit_b3",
+    "dformerv2_base",
 )
 
 _WHERE = {

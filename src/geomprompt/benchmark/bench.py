@@ -72,12 +72,16 @@ DEFAULT_SPECS: dict[str, dict[str, Any]] = {
     "da2_vitb_plain_attn": {**_DA2_VITB, "attention": "eager"},
     "metric3d_vits": {"canvas": [616, 1064]},
     "dformer_base": {"model": "dformer_base", "kwargs": {"num_classes": 37}},
+    "dformerv2_base": {"model": "dformerv2_base", "kwargs": {"num_classes": 37}},
     "geminifusion_mit_b3": {
         "model": "geminifusion_mit_b3",
         "kwargs": {"num_classes": 37},
         "short_side": 480,
     },
 }
+
+#: The bench rows that are frozen segmenters (judges of the fast paths, whole-frame rows).
+SEGMENTER_ROWS = ("dformer_base", "geminifusion_mit_b3", "dformerv2_base")
 
 _LABELS = {
     "geomprompt": "GeomPrompt (ViT-S/16)",
@@ -87,6 +91,7 @@ _LABELS = {
     "da2_vitb_plain_attn": "Depth Anything V2 ViT-B, plain attention (official code on CPU)",
     "metric3d_vits": "Metric3Dv2 ViT-S (onnxruntime)",
     "dformer_base": "DFormer-Base (segmenter)",
+    "dformerv2_base": "DFormerv2-B (segmenter, not in the paper)",
     "geminifusion_mit_b3": "GeminiFusion MiT-B3 (segmenter)",
 }
 
@@ -113,6 +118,7 @@ def input_sizes(
         "da2_vitb_plain_attn": da2,
         "metric3d_vits": tuple(canvas),
         "dformer_base": pad,
+        "dformerv2_base": pad,
         "geminifusion_mit_b3": gf,
     }
 
@@ -366,9 +372,7 @@ def run_bench(
             **({"judge": fast_report[fastest["path"]]["judge"]} if judge else {}),
         }
     frame = None
-    frame_segs = {
-        k: entries[k].module for k in ("dformer_base", "geminifusion_mit_b3") if k in entries
-    }
+    frame_segs = {k: entries[k].module for k in SEGMENTER_ROWS if k in entries}
     if fastest is not None and frame_segs and dev.type == "cpu" and frame_threads != []:
         from geomprompt.benchmark.frame import run_frame_bench
 
@@ -482,7 +486,7 @@ def _agreement_segmenters(specs, checkpoints, dev, entries) -> dict[str, nn.Modu
     run (DFormer-Base, GeminiFusion MiT-B3 or their ``overrides``), else DFormer-Base alone."""
     from geomprompt.models.segmenter import FrozenSegmenter
 
-    keys = [k for k in ("dformer_base", "geminifusion_mit_b3") if k in entries]
+    keys = [k for k in SEGMENTER_ROWS if k in entries]
     if keys:
         return {k: FrozenSegmenter(entries[k].module).to(dev) for k in keys}
     model, _ = _segmenter(specs["dformer_base"], checkpoints.get("dformer_base"), dev)

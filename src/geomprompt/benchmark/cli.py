@@ -25,7 +25,7 @@ from geomprompt.config import (
 )
 
 #: The segmenters of the efficiency table (random weights unless a checkpoint is given).
-BENCH_SEGMENTERS = ("dformer_base", "geminifusion_mit_b3")
+BENCH_SEGMENTERS = ("dformer_base", "geminifusion_mit_b3", "dformerv2_base")
 
 
 def _segmenter_alias(flag: str, name: str) -> Alias:
