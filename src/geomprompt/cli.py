@@ -18,6 +18,7 @@ _COMMAND_MODULES = (
     "geomprompt.data.cli",
     "geomprompt.training.cli",
     "geomprompt.evaluation.cli",
+    "geomprompt.evaluation.routing_cli",
     "geomprompt.reports.cli",
     "geomprompt.benchmark.cli",
     "geomprompt.export.cli",
@@ -60,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 0
+    from geomprompt.checks import begin_command
+
+    begin_command(args.command)  # each warning of a note at most once in this run
     try:
         return int(args._run(args) or 0)
     except _USER_ERRORS as err:

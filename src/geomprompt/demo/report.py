@@ -49,6 +49,7 @@ def write_demo_report(
     results: dict[str, Any],
     all_results: Sequence[dict[str, Any]],
     device: str = "cpu",
+    streams: Sequence[dict[str, Any]] | None = None,
 ) -> Path:
     """Write ``out/report.md`` and the figures (with ``tables.md`` / ``tables.tex``) under
     ``out/figures``.
@@ -58,6 +59,8 @@ def write_demo_report(
         results: what ``results.json`` holds (data, seed, seconds, timings, commands).
         all_results: the result dicts of every evaluation and sweep cell.
         device: where the jobs ran, for the header.
+        streams: ``stream-eval`` results (one per segmenter): their tables and
+            ``figures/stream.png`` (per-frame route and mIoU) join the report.
     """
     from geomprompt.reports import write_report
     from geomprompt.utils import atomic_write
@@ -79,6 +82,12 @@ def write_demo_report(
     ]
     for heading, table in demo_tables(all_results):
         parts += [f"### {heading}", "", table.to_markdown()]
+    if streams:
+        commands = {
+            name: seg.get("stream", {}).get("commands", [])
+            for name, seg in results["segmenters"].items()
+        }
+        parts += _stream_section(out, streams, commands)
     parts += ["## Figures", ""]
     for name, path in figures.items():
         if str(path).endswith(".png"):
@@ -102,6 +111,33 @@ def write_demo_report(
     ]
     text = "\n".join(parts)
     return atomic_write(out / "report.md", lambda p: p.write_text(text))
+
+
+def _stream_section(
+    out: Path, streams: Sequence[dict[str, Any]], results_commands: dict[str, list[str]]
+) -> list[str]:
+    """The routing section: each segmenter's mixed-failure stream table and the commands behind
+    it, and the figure."""
+    from geomprompt.evaluation.stream_eval import stream_markdown
+    from geomprompt.routing.figure import stream_figure
+
+    figure = stream_figure(list(streams), out / "figures" / "stream.png")
+    parts = [
+        "## Depth-failure-aware routing: the mixed-failure stream",
+        "",
+        "Each test frame gets a condition drawn with a fixed seed (clean 0.3, depth missing 0.15, "
+        "else one of the seven corruptions at a severity in [0.1, 1.0]); the router (fitted on "
+        "validation scenes by `geomprompt fit-router`) picks the sensor depth, Recovery or "
+        "GeomPrompt per frame (docs/routing.md).",
+        "",
+    ]
+    for result in streams:
+        parts += [f"### {result['segmenter']}", "", stream_markdown(result), ""]
+        commands = results_commands.get(result["segmenter"], [])
+        if commands:
+            parts += ["```bash", *commands, "```", ""]
+    parts += [f"![stream]({figure.relative_to(out)})", ""]
+    return parts
 
 
 def _machine() -> str:

@@ -5,7 +5,14 @@ process, see :mod:`geomprompt.demo.scheduler`): per segmenter ``train-segmenter`
 GeomPrompt and Recovery trainings; after GeomPrompt every evaluation; after Recovery the sweep, as
 one job per corruption so that every core stays busy to the end. The whole sweep is then run once
 more here: it finds every cell cached and writes ``sweep.json``, ``sweep.csv`` and
-``robustness.png`` as ``geomprompt sweep`` does.
+``robustness.png`` as ``geomprompt sweep`` does. Last, per segmenter, the routing step
+(:mod:`geomprompt.routing.demo`): ``fit-router`` on validation scenes, then ``stream-eval`` on
+the test split, whose table and figure go into the report.
+
+A demo run again with the same ``out`` resumes: the generated scenes are reused when
+``data/config.yaml`` holds the same settings, and every job finished by the earlier run with
+the same config is reused from its record in ``out/jobs/`` (see
+:mod:`~geomprompt.demo.scheduler`); the rest run again.
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ def run_demo(
 
     Args:
         out: output folder (``data/``, ``runs/``, ``results/``, ``sweeps/``, ``figures/``,
-            ``report.md``, ``results.json``).
+            ``data_val/``, ``stream/``, ``report.md``, ``results.json``).
         quick: the :data:`QUICK` plan instead of :data:`FULL`.
         seed: seed of the generated data and of every training (evaluation draws use the
             evaluation commands' default seed, the authors').
@@ -69,6 +76,7 @@ def run_demo(
     timings: dict[str, float] = {}
     commands: list[str] = []
     print(f"[demo] {'quick' if quick else 'full'} plan on {where}: {dataclasses.asdict(plan)}")
+    generated = data is None
     if data is None:
         data = out / "data"
         start = time.time()
@@ -82,7 +90,7 @@ def run_demo(
         "data": str(data),
     }
     jobs = _jobs(demo, segmenters)
-    done = run_jobs(jobs, sequential=sequential)
+    done = run_jobs(jobs, sequential=sequential, records=out / "jobs")  # reuses finished jobs
     all_results: list[dict[str, Any]] = []
     for name in segmenters:
         for job in jobs:
@@ -95,17 +103,104 @@ def run_demo(
         results["segmenters"][name] = _summary(name, evaluated, cells)
         all_results += evaluated + cells
         commands += demo.commands(name)
+    from geomprompt.routing.demo import stream_summary  # the late routing step
+
+    streams, stream_commands, stream_timings = _streams(
+        out, demo, segmenters, plan, seed, device, generated
+    )
+    for name, stream, cmds in zip(segmenters, streams, stream_commands):
+        results["segmenters"][name]["stream"] = {**stream_summary(stream), "commands": cmds}
+    timings.update(stream_timings)
     results["seconds"] = round(time.time() - t0, 1)
     results["timings"] = timings
     results["commands"] = commands
     from geomprompt.demo.report import summary_lines, write_demo_report
     from geomprompt.utils import write_json
 
-    write_demo_report(out, results, all_results, device=str(where))
+    write_demo_report(out, results, all_results, device=str(where), streams=streams)
     write_json(out / "results.json", results)
     print("\n".join(summary_lines(results, all_results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
     return results
+
+
+# ------------------------------------------------------------------------- routing
+def _streams(
+    out: str | os.PathLike,
+    demo: Any,
+    segmenters: tuple[str, ...],
+    plan: Any,
+    seed: int,
+    device: str,
+    generated: bool,
+) -> tuple[list[dict[str, Any]], list[list[str]], dict[str, float]]:
+    """The routing step: per segmenter ``fit-router`` on validation scenes (generated first when
+    the demo generated its data, :mod:`geomprompt.routing.demo`), then ``stream-eval`` on the
+    test split; returns ``(stream results, their commands per segmenter, timings)``."""
+    from geomprompt.routing.demo import validation_scenes
+
+    out = Path(out)
+    first: list[str] = []
+    timings: dict[str, float] = {}
+    val_data = None
+    if generated:
+        start = time.time()
+        val_data, cmd = validation_scenes(out, tuple(plan.size), 2 * plan.n_test, seed)
+        first.append(cmd)
+        timings["synth-validation"] = round(time.time() - start, 1)
+    results, commands = [], []
+    for name in segmenters:
+        result, cmds, seconds = _stream(name, demo, out, val_data, device)
+        results.append(result)
+        commands.append(first + cmds)
+        timings[f"{name}/routing"] = seconds
+    return results, commands, timings
+
+
+def _stream(
+    name: str,
+    demo: Any,
+    out: str | os.PathLike,
+    val_data: str | None,
+    device: str = "auto",
+) -> tuple[dict[str, Any], list[str], float]:
+    """``fit-router`` then ``stream-eval`` for segmenter ``name`` of the demo plan ``demo``.
+
+    Returns:
+        ``(stream.json's content, the two commands, seconds)``.
+    """
+    from geomprompt.evaluation.router_fit import fit_router
+    from geomprompt.evaluation.stream_eval import run_stream_eval
+    from geomprompt.routing.config import FitRouterConfig, StreamEvalConfig
+
+    start = time.time()
+    out = Path(out)
+    train = {r.config.method: r.config.out for r in demo.of(name, "train")}
+    evaluation = demo.of(name, "eval")[0].config
+    common = {
+        "data": evaluation.data,
+        "segmenter": name,
+        "segmenter_checkpoint": demo.segmenters[name].out,
+        "prompt_checkpoint": train["geomprompt"],
+        "recovery_checkpoint": train["recovery"],
+        "protocol": evaluation.protocol,
+        "device": device,
+        "progress": False,
+    }
+    fit = FitRouterConfig(
+        **common,
+        val_data=val_data,
+        val_split="test" if val_data else "auto",
+        passes=1 if val_data else 4,  # 96 fresh scenes, or the few carved from train 4 times
+        out=str(out / "runs" / name / "router"),
+    )
+    print(f"[demo] {name}: fit-router", flush=True)
+    fit_router(fit)
+    stream = StreamEvalConfig(**common, router=fit.out, out=str(out / "stream" / name))
+    print(f"[demo] {name}: stream-eval", flush=True)
+    result = run_stream_eval(stream)
+    cmds = [command("fit-router", fit), command("stream-eval", stream)]
+    return result, cmds, round(time.time() - start, 1)
 
 
 def demo_precision(plan: DemoPlan, device: Any) -> DemoPlan:
@@ -124,7 +219,7 @@ def demo_precision(plan: DemoPlan, device: Any) -> DemoPlan:
 
 def _synth(data: Path, plan: DemoPlan, seed: int) -> str:
     """Generate the scenes as ``geomprompt synth`` does; returns that command."""
-    from geomprompt.config import write_config
+    from geomprompt.config import dump_yaml, write_config
     from geomprompt.data.cli import SynthConfig
     from geomprompt.data.synth import generate_dataset
     from geomprompt.utils import parse_hw
@@ -133,6 +228,10 @@ def _synth(data: Path, plan: DemoPlan, seed: int) -> str:
     cfg = SynthConfig(
         out=str(data), train=plan.n_train, test=plan.n_test, size=f"{h}x{w}", seed=seed, jobs=2
     )
+    done = data / "config.yaml"  # written last: the scenes of an earlier run are complete
+    if done.is_file() and done.read_text() == dump_yaml(cfg):
+        print(f"[demo] synth: reused {data} (generated by an earlier run with the same settings)")
+        return command("synth", cfg)
     generate_dataset(
         cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs
     )

@@ -16,21 +16,23 @@ from geomprompt.config import add_config_arguments, check_config, config_from_ar
 from geomprompt.evaluation.config import EvalConfig, EvalOptions, SweepConfig, evaluate_kwargs
 
 #: Depth sources that feed the dataset's own depth files to the segmenter.
-_READS_DEPTH = ("gt", "broken", "recovery")
+_READS_DEPTH = ("gt", "broken", "recovery", "auto")
 
 
 def _add_eval(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, EvalConfig)
-    from geomprompt.evaluation.depth_sources import DEPTH_SOURCES
+    from geomprompt.evaluation.depth_sources import DEPTH_SOURCES, ROUTED_SOURCES
 
+    sources = {**DEPTH_SOURCES, **ROUTED_SOURCES}
     action = next(a for a in p._actions if a.dest == "depth_source")
-    action.choices = tuple(DEPTH_SOURCES)
-    action.help = "; ".join(f"{k}: {v}" for k, v in DEPTH_SOURCES.items()) + " (required)"
+    action.choices = tuple(sources)
+    action.help = "; ".join(f"{k}: {v}" for k, v in sources.items()) + " (required)"
 
 
 def _check_inputs(cfg: EvalOptions, command: str, reads_depth: bool) -> None:
-    """What can be checked before the segmenter is loaded: the settings, the checkpoints a run
-    folder stands for (said aloud when it is ``last/``) and the scale of the depth files."""
+    """What can be checked before the segmenter is loaded: the settings, the checkpoints (a run
+    folder's said aloud when it is not ``best/``; each the kind its flag takes) and the split
+    (building the dataset decodes its first depth file, which says a note on its scale)."""
     from geomprompt import checks
 
     check_config(cfg)
@@ -38,10 +40,7 @@ def _check_inputs(cfg: EvalOptions, command: str, reads_depth: bool) -> None:
     if reads_depth and isinstance(cfg.data, str) and Path(cfg.data).is_dir():
         from geomprompt.data import RGBDDataset
 
-        entries = RGBDDataset(cfg.data, cfg.split).entries
-        note = checks.depth_scale_note(entries[0].depth)
-        if note:
-            checks.warn(command, note)
+        RGBDDataset(cfg.data, cfg.split)
 
 
 def run_eval(cfg: EvalConfig) -> dict[str, Any]:
@@ -67,6 +66,7 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
             focal=cfg.focal,
             examples=cfg.examples if info.is_main else 0,
             label=cfg.label,
+            **({"router": cfg.router} if cfg.depth_source == "auto" else {}),
             **options,
         )
         if info.is_main:

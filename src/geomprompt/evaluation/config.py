@@ -80,7 +80,12 @@ class EvalConfig(EvalOptions):
     )
     prompt_checkpoint: str | None = prompt_checkpoint_field()
     recovery_checkpoint: str | None = recovery_checkpoint_field()
-    corruption: str | None = option(None, "broken / recovery: the corruption (e.g. quantize)")
+    corruption: str | None = option(
+        None, "broken / recovery / auto: the corruption (e.g. quantize); auto: also stream"
+    )
+    router: str | None = option(
+        None, "auto: router folder or router.json of `geomprompt fit-router` (none: default rules)"
+    )
     severity: float | None = option(None, "broken / recovery: severity in [0, 1]")
     depth_model: str | None = option(
         None, "da2*: local model folder or cached HF id; metric3d: the ONNX file"
@@ -99,6 +104,8 @@ class EvalConfig(EvalOptions):
         super().check()
         c.in_range(self, 0, 1, "severity")
         c.at_least(self, 0, "examples")
+        if self.router is not None and self.depth_source != "auto":
+            raise ValueError("--router is read by --depth-source auto only: drop it or use auto")
         c.positive(self, "focal")
 
 

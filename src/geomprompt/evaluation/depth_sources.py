@@ -31,6 +31,7 @@ from geomprompt.baselines.sources import SOURCES
 __all__ = [
     "CORRUPTED_SOURCES",
     "DEPTH_SOURCES",
+    "ROUTED_SOURCES",
     "PROMPT_SOURCES",
     "DepthSource",
     "build_depth_source",
@@ -39,6 +40,13 @@ __all__ = [
 #: Every ``--depth-source``, with a one-line description (from the registry,
 #: :mod:`geomprompt.baselines.sources`).
 DEPTH_SOURCES: dict[str, str] = {s.name: s.description for s in SOURCES}
+#: Sources beyond the paper's that ``--depth-source`` also takes: ``auto``
+#: (:mod:`geomprompt.evaluation.routed`): per image, the router picks the depth as it is,
+#: Recovery or GeomPrompt (needs both checkpoints; ``--router``; ``--corruption stream``).
+ROUTED_SOURCES: dict[str, str] = {
+    "auto": "per image, the router judges the depth and picks it as is, Recovery or GeomPrompt "
+    "(--prompt-checkpoint, --recovery-checkpoint, --router; --corruption NAME|stream)"
+}
 PROMPT_SOURCES = ("geomprompt", "recovery")
 CORRUPTED_SOURCES = ("broken", "recovery")
 _FLAGS = {"geomprompt": "--prompt-checkpoint", "recovery": "--recovery-checkpoint"}
@@ -184,8 +192,10 @@ def build_depth_source(
     da2_input_size: int = 518,
     focal: float | None = None,
     amp: bool = True,
+    router: Any = None,
 ) -> DepthSource:
-    """Build the depth source ``name`` (one of :data:`DEPTH_SOURCES`) for a frozen segmenter.
+    """Build the depth source ``name`` (one of :data:`DEPTH_SOURCES`, or ``auto``) for a frozen
+    segmenter.
 
     Args:
         name: the source.
@@ -203,7 +213,15 @@ def build_depth_source(
         da2_input_size: Depth Anything V2's resize target (518).
         focal: Metric3D focal length in pixels (default: the Kinect's 518.86).
         amp: float16 autocast for Depth Anything on CUDA.
+        router: ``auto``: the router (``router.json``, its folder, or ``None``: default rules).
     """
+    if name == "auto":
+        from geomprompt.evaluation.routed import build_auto_source
+
+        return build_auto_source(
+            segmenter, prompt_checkpoint, recovery_checkpoint, router, corruption, severity,
+            device, seed,
+        )  # fmt: skip
     if name not in DEPTH_SOURCES:
         raise ValueError(f"unknown depth source {name!r}; choose one of {', '.join(DEPTH_SOURCES)}")
     if name in CORRUPTED_SOURCES:

@@ -111,6 +111,7 @@ def evaluate(
     label: str | None = None,
     workers: int = 0,
     progress: bool = True,
+    router: Any = None,
 ) -> dict[str, Any]:
     """Evaluate ``segmenter`` fed by ``depth_source`` on ``data``'s ``split``.
 
@@ -140,6 +141,7 @@ def evaluate(
         label: a free tag stored in the result (e.g. an ablation name).
         workers: DataLoader processes that read the images.
         progress: show a progress bar (first process only).
+        router: ``auto``: the router from ``geomprompt fit-router`` (``None``: default rules).
 
     Returns:
         ``{"miou", "pixel_accuracy", "mean_accuracy", "iou_per_class", "num_images",
@@ -176,6 +178,11 @@ def evaluate(
             depth_source,
             seg,
             prompt_checkpoint=recovery_checkpoint if name == "recovery" else prompt_checkpoint,
+            **(
+                {"recovery_checkpoint": recovery_checkpoint, "router": router}
+                if name == "auto"
+                else {}
+            ),
             corruption=corruption,
             severity=severity,
             depth_model=depth_model,

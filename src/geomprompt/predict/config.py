@@ -42,11 +42,33 @@ class PredictConfig:
         None, "one depth per INPUT: a depth image, or a folder matched by file name"
     )
     trust_depth: bool = option(False, "feed --depth to the segmenter as it is (no Recovery)")
+    route: str | None = option(
+        None,
+        "auto: judge each frame's depth and route it to the sensor depth, Recovery or "
+        "GeomPrompt (docs/routing.md); sensor, recovery or geomprompt: that route for every "
+        "frame; none: from the checkpoints and flags given",
+        choices=("auto", "sensor", "recovery", "geomprompt"),
+    )
+    router: str | None = option(
+        None,
+        "--route auto: the folder (or router.json) of `geomprompt fit-router` (none: "
+        "default rules)",
+    )
     strict: bool = option(False, "error when a depth map's size differs from its image")
     every: int = option(1, "video: process every N-th frame")
     max_frames: int | None = option(None, "video: stop after N frames (none: all)")
     device: str = device_field()
     precision: str = precision_field()
+    backend: str = option(
+        "torch",
+        "torch, or onnxruntime / openvino (CPU): the modules run as exported graphs, same labels",
+        choices=("torch", "onnxruntime", "openvino"),
+    )
+    prompt_graph: str | None = option(
+        None,
+        "with --backend onnxruntime/openvino: a graph run as GeomPrompt instead of the exported "
+        "module (e.g. the INT8 .xml of geomprompt export --format openvino --quantize int8)",
+    )
     seed: int = seed_field(
         "DFormer's NMF bases: torch seed 12345 + seed per image, as in eval and export "
         "(0: the authors')"
@@ -59,3 +81,14 @@ class PredictConfig:
 
         c.at_least(self, 1, "every", "max_frames")
         c.at_least(self, 0, "seed")
+        if self.prompt_graph is not None and self.backend == "torch":
+            raise ValueError("--prompt-graph needs --backend onnxruntime or openvino")
+        if self.route is not None:
+            from geomprompt.routing.inference import check_route
+
+            check_route(self.route, self.prompt_checkpoint is not None,
+                        self.recovery_checkpoint is not None)  # fmt: skip
+            if self.route == "sensor" and not self.depth:
+                raise ValueError("--route sensor feeds the depth as it is: add --depth")
+        if self.router is not None and self.route != "auto":
+            raise ValueError("--router is read by --route auto only: add --route auto")

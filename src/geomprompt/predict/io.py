@@ -15,8 +15,10 @@ import numpy as np
 __all__ = [
     "IMAGE_EXTS",
     "VIDEO_EXTS",
+    "DepthFrames",
     "iter_video",
     "read_depth",
+    "read_depth_array",
     "read_image",
 ]
 
@@ -44,6 +46,49 @@ def read_depth(path: str | Path) -> np.ndarray:
     from geomprompt.data.dataset import load_depth
 
     return load_depth(Path(path))
+
+
+def read_depth_array(path: str | Path) -> np.ndarray:
+    """A depth image as stored (uint8, uint16, ...), not yet decoded: what ``--route auto``
+    judges (:func:`geomprompt.routing.health.prepare_depth` decodes it as the dataset does)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as img:
+            return np.array(img)
+    except Exception as err:  # PIL raises several types for unreadable files
+        raise ValueError(f"cannot read depth {path}: {err}") from None
+
+
+class DepthFrames:
+    """The depth of each frame of a video: ``frames(index) -> array or None``.
+
+    ``path`` is a folder of depth images, frame ``i`` being the ``i``-th in name order (``None``
+    past the last one), or a depth video (channel 0 of its frames; lossless codecs only keep
+    the values). ``raw`` gives the stored arrays (:func:`read_depth_array`), else the decoded
+    8-bit depth (:func:`read_depth`).
+    """
+
+    def __init__(self, path: str | Path, raw: bool = False) -> None:
+        self.path, self.raw = Path(path), raw
+        self.files = _images_in(self.path) if self.path.is_dir() else None
+        self._video: Iterator[tuple[int, np.ndarray]] | None = None
+        self._last: tuple[int, np.ndarray] | None = None
+
+    def __call__(self, index: int) -> np.ndarray | None:
+        if self.files is not None:
+            if index >= len(self.files):
+                return None
+            file = self.files[index]
+            return read_depth_array(file) if self.raw else read_depth(file)
+        if self._video is None:
+            self._video = iter_video(self.path)
+        while self._last is None or self._last[0] < index:
+            nxt = next(self._video, None)
+            if nxt is None:
+                return None
+            self._last = nxt
+        return np.ascontiguousarray(self._last[1][..., 0]) if self._last[0] == index else None
 
 
 def iter_video(
@@ -101,8 +146,11 @@ def _jobs(inputs: list[str], depths: list[str] | None) -> Iterator[tuple[str, Pa
             kind = "folder"
         elif path.suffix.lower() in VIDEO_EXTS:
             kind = "video"
-            if depth is not None:
-                raise ValueError(f"{path}: depth for videos is not supported; drop its --depth")
+            if depth is not None and not depth.is_dir() and depth.suffix.lower() not in VIDEO_EXTS:
+                raise ValueError(
+                    f"{path} is a video, so its --depth {depth} must be a folder of depth images "
+                    "(one per frame, in name order) or a depth video"
+                )
         else:
             kind = "image"
         if kind == "folder" and depth is not None and not depth.is_dir():

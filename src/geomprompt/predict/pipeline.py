@@ -59,6 +59,9 @@ class PipelineResult:
         class_names: names of the ``K`` classes.
         timings_ms: ``{"prompt", "segmenter", "total"}``.
         warnings: problems that were handled (e.g. a depth map resized to the image).
+        route: with ``route=`` set, the route taken: ``sensor``, ``recovery`` or ``geomprompt``.
+        health: with ``route=`` set, the depth's health and each route's expected mIoU
+            (:meth:`geomprompt.routing.router.RouteDecision.to_dict`).
     """
 
     labels: np.ndarray
@@ -68,6 +71,8 @@ class PipelineResult:
     class_names: list[str]
     timings_ms: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    route: str | None = None
+    health: dict[str, Any] | None = None
 
     @property
     def probabilities(self) -> Tensor:
@@ -92,6 +97,7 @@ class PipelineResult:
             "prompt_std": float(self.prompt.std()),
             "timings_ms": self.timings_ms,
             "warnings": self.warnings,
+            **({"route": self.route, "routing": self.health} if self.route is not None else {}),
         }
 
 
@@ -129,6 +135,18 @@ class Pipeline:
             and as ``geomprompt export --seed`` fixes them in the graph.
         precision: ``auto`` (float16 autocast on CUDA, fp32 on a CPU), ``fp32``, ``bf16`` or
             ``fp16`` autocast of the prompt module and the segmenter.
+        route: ``None`` (the route follows from the arguments: GeomPrompt without depth,
+            Recovery or ``trust_depth`` with it); ``"auto"``: judge each frame's depth and route
+            it (:mod:`geomprompt.routing`); ``"sensor"``, ``"recovery"``, ``"geomprompt"``:
+            that route for every frame. With a route, results carry ``route`` and ``health``.
+        router: ``route="auto"``: a :class:`~geomprompt.routing.router.Router` or the folder /
+            ``router.json`` written by ``geomprompt fit-router`` (``None``: the default rules).
+        backend: ``torch``, or ``onnxruntime`` / ``openvino`` (CPU): the prompt modules and
+            the segmenter run as graphs exported when the pipeline is built
+            (:mod:`geomprompt.export.backends`; same labels as ``torch``); OpenVINO runs
+            ``precision`` fp32 or bf16 (where the CPU has it).
+        prompt_graph: a graph file to run as GeomPrompt instead of the exported module (e.g.
+            the INT8 IR of ``geomprompt export --format openvino --quantize int8``).
     """
 
     def __init__(
@@ -142,7 +160,14 @@ class Pipeline:
         strict: bool = False,
         seed: int = 0,
         precision: str = "auto",
+        route: str | None = None,
+        router: Any = None,
+        backend: str = "torch",
+        prompt_graph: str | os.PathLike | None = None,
     ) -> None:
+        from geomprompt.routing.inference import check_route
+
+        check_route(route, prompt is not None, recovery is not None)
         self.device = runtime.resolve_device(device)
         self.precision = runtime.resolve_precision(precision, self.device)
         self.segmenter = segmenter.to(self.device).eval()
@@ -160,7 +185,14 @@ class Pipeline:
         self.trust_depth = trust_depth
         self.strict = strict
         self.seed = int(seed)
+        self.route = route
+        self.router = None
+        if route is not None:
+            from geomprompt.routing.router import load_router
+
+            self.router = load_router(router)
         self.info: dict[str, Any] = {}
+        self._init_backend(backend, prompt_graph)
 
     @classmethod
     def from_checkpoints(
@@ -218,7 +250,15 @@ class Pipeline:
             "device": str(pipe.device),
             "precision": pipe.precision,
             "seed": pipe.seed,
+            "backend": pipe.backend,
         }
+        if pipe.route is not None:
+            router = kwargs.get("router")
+            pipe.info["route"] = pipe.route
+            pipe.info["router"] = (
+                str(router) if isinstance(router, (str, os.PathLike)) else
+                "default rules" if router is None else "a Router object"
+            )  # fmt: skip
         return pipe
 
     # ------------------------------------------------------------------------------ inputs
@@ -255,9 +295,58 @@ class Pipeline:
         """``(H,W,3)`` uint8 -> ``(1,3,H,W)`` ImageNet-normalised, as the data transforms do."""
         return normalize_rgb(rgb)[None].to(self.device)
 
+    # ---------------------------------------------------------------------------- backends
+    def _init_backend(self, backend: str, prompt_graph: str | os.PathLike | None) -> None:
+        """Graphs of the prompt modules and the segmenter for a non-torch ``backend``."""
+        from geomprompt.export.backends import GraphRunner, check_backend
+
+        check_backend(backend, self.device, self.precision)
+        self.backend = backend
+        self._graphs: dict[str, GraphRunner] = {}
+        if backend == "torch":
+            if prompt_graph is not None:
+                raise ValueError(
+                    "prompt_graph (--prompt-graph) needs --backend onnxruntime or openvino"
+                )
+            return
+        from geomprompt.export.onnx import PromptOnnxModel, SegmentOnnxModel
+
+        precision = "fp32" if self.precision == "auto" else self.precision
+        seg = SegmentOnnxModel(None, self.segmenter, seed=runtime.eval_seed(self.seed))
+        self._graphs["segmenter"] = GraphRunner(seg, backend, precision)
+        if self.prompt is not None or prompt_graph is not None:
+            wrapper = None if prompt_graph is not None else PromptOnnxModel(self.prompt)
+            self._graphs["prompt"] = GraphRunner(wrapper, backend, precision, prompt_graph)
+        if self.recovery is not None:
+            self._graphs["recovery"] = GraphRunner(
+                PromptOnnxModel(self.recovery), backend, precision
+            )
+
+    def _run_prompt(self, x: Tensor) -> Tensor:
+        """``(1,3,H,W) -> (1,3,H,W)`` GeomPrompt's prompt."""
+        graph = self._graphs.get("prompt")
+        return graph(x) if graph is not None else self.prompt(x)[0]
+
+    def _run_recovery(self, x: Tensor, d: Tensor) -> Tensor:
+        """``(1,3,H,W), (1,1,H,W) 0..255 -> (1,3,H,W)`` Recovery's prompt."""
+        graph = self._graphs.get("recovery")
+        return graph(x, d) if graph is not None else self.recovery.forward_u8(x, d)[0]
+
+    def _run_segmenter(self, x: Tensor, prompt: Tensor) -> Tensor:
+        """``(1,3,H,W), (1,3,H,W) -> (1,K,H,W)`` logits (NMF bases seeded by the caller)."""
+        graph = self._graphs.get("segmenter")
+        return graph(x, prompt) if graph is not None else self.segmenter(x, prompt=prompt)
+
     # ------------------------------------------------------------------------------- call
+    def reset_sequence(self) -> None:
+        """Start a new video: forget the routing hysteresis of the previous one."""
+        if self.router is not None:
+            self.router.reset()
+
     @torch.inference_mode()
-    def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None) -> PipelineResult:
+    def __call__(
+        self, rgb: np.ndarray, depth: np.ndarray | None = None, sequence: bool = False
+    ) -> PipelineResult:
         """Segment one image.
 
         Args:
@@ -265,11 +354,21 @@ class Pipeline:
             depth: optional depth as stored (near = 0): ``(H,W)`` uint8, 16-bit (``/256``) or
                 float on the 8-bit scale, or grey stored as ``(H,W,C)``; decoded by
                 :func:`~geomprompt.data.dataset.decode_depth` and resized to the image with a
-                warning unless ``strict``.
+                warning unless ``strict``. With ``route="auto"`` anything may come (NaN,
+                all zero, another size, ...): it is judged, never refused.
+            sequence: the frame continues a video (``route="auto"``: hysteresis; call
+                :meth:`reset_sequence` before a new video).
         """
         self._check_rgb(rgb)
         notes: list[str] = []
         h, w = rgb.shape[:2]
+        trust, decision = self.trust_depth, None
+        if self.route is not None:
+            from geomprompt.routing.inference import route_frame
+
+            decision = route_frame(self, depth, (h, w), sequence)
+            trust = decision.route == "sensor"
+            depth = None if decision.route == "geomprompt" else decision.depth_u8
         x = pad_to_multiple(self._to_tensor(rgb), 32, value=0.0)
         d = None
         if depth is not None:
@@ -281,7 +380,7 @@ class Pipeline:
                 "no depth was given and no GeomPrompt checkpoint is loaded: pass "
                 "--prompt-checkpoint, or --depth (with --recovery-checkpoint or --trust-depth)"
             )
-        if d is not None and not self.trust_depth and self.recovery is None:
+        if d is not None and not trust and self.recovery is None:
             raise ValueError(
                 "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
                 "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
@@ -290,16 +389,16 @@ class Pipeline:
         with runtime.autocast(self.device, self.precision):
             t0 = time.perf_counter()
             if d is None:
-                source, prompt = "geomprompt", self.prompt(x)[0]
-            elif self.trust_depth:
+                source, prompt = "geomprompt", self._run_prompt(x)
+            elif trust:
                 prompt = (d.expand(-1, 3, -1, -1) / 255.0 - DEPTH_MEAN) / DEPTH_STD
                 source = "depth"
             else:
-                source, prompt = "recovery", self.recovery.forward_u8(x, d)[0]
+                source, prompt = "recovery", self._run_recovery(x, d)
             t1 = time.perf_counter()
             with torch.random.fork_rng(devices=fork):
                 torch.manual_seed(runtime.eval_seed(self.seed))
-                logits = self.segmenter(x, prompt=prompt)
+                logits = self._run_segmenter(x, prompt)
         logits = logits[0, :, :h, :w].float().cpu()
         t2 = time.perf_counter()
         grey = ((prompt[0, 0, :h, :w].float() * DEPTH_STD + DEPTH_MEAN) * 255.0).clamp(0, 255)
@@ -313,8 +412,11 @@ class Pipeline:
                 "prompt": (t1 - t0) * 1e3,
                 "segmenter": (t2 - t1) * 1e3,
                 "total": (t2 - t0) * 1e3,
+                **({"health": decision.health.ms} if decision is not None else {}),
             },
             warnings=notes,
+            route=None if decision is None else decision.route,
+            health=None if decision is None else decision.to_dict(),
         )
 
 
@@ -376,7 +478,12 @@ def save_result(
     if len(result.class_names) > 254:
         raise ValueError("label PNGs hold at most 254 classes")
     Image.fromarray((result.labels + 1).astype(np.uint8)).save(paths["labels"])
-    Image.fromarray(colour_overlay(rgb, result.labels, result.class_names)).save(paths["overlay"])
+    overlay = colour_overlay(rgb, result.labels, result.class_names)
+    if result.route is not None:
+        from geomprompt.routing.overlay import route_banner
+
+        overlay = route_banner(overlay, result.route, (result.health or {}).get("health"))
+    Image.fromarray(overlay).save(paths["overlay"])
     Image.fromarray(result.prompt).save(paths["prompt"])
     if write_json:
         from geomprompt.utils import write_json as dump

@@ -1,0 +1,168 @@
+"""``geomprompt fit-router``: the health head from free labels, the thresholds from a validation
+stream (the routing of :mod:`geomprompt.routing`, docs/routing.md; corruptions of "GeomPrompt",
+authors' code kja7/geomprompt, MIT).
+
+1. The health head learns the condition of the train split's depth maps, each made clean,
+   missing or corrupted many times over (:func:`~geomprompt.routing.head.labelled_features`);
+   the statistics' thresholds are calibrated on the same maps left clean.
+2. A validation stream (the mixed-failure stream of :mod:`geomprompt.routing.stream` over
+   validation images) runs every route on every frame; for each health estimator the policy's
+   thresholds are fitted to maximise the stream's mIoU (:func:`~.policy.fit_policy`).
+3. ``OUT/router.json`` keeps both estimators and their policies (the one with the higher
+   validation mIoU is the default), ``OUT/fit.json`` the validation scores.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geomprompt.routing.config import FitRouterConfig
+
+__all__ = ["fit_router", "validation_images"]
+
+
+def _run_settings(checkpoint: str | os.PathLike) -> dict[str, Any]:
+    """``val_fraction`` and ``seed`` of the training run a checkpoint came from, if known."""
+    import yaml
+
+    from geomprompt.models.io import resolve_checkpoint_dir
+
+    folder = resolve_checkpoint_dir(checkpoint)
+    for candidate in (folder / "config.yaml", folder.parent / "config.yaml"):
+        if candidate.is_file():
+            try:
+                data = yaml.safe_load(candidate.read_text()) or {}
+            except yaml.YAMLError:
+                return {}
+            return {k: data[k] for k in ("val_fraction", "seed", "val_split") if k in data}
+    return {}
+
+
+def validation_images(cfg: FitRouterConfig):
+    """``(dataset, image indices, description)`` of the validation stream."""
+    from geomprompt.data import RGBDDataset
+
+    if cfg.val_split != "auto":
+        root = cfg.val_data or cfg.data
+        dataset = RGBDDataset(root, cfg.val_split)
+        return dataset, list(range(len(dataset))), f"{root} split {cfg.val_split}"
+    if cfg.val_data is not None:
+        raise ValueError(
+            "--val-data needs --val-split NAME (a split file of that folder); --val-split "
+            "auto carves the validation images from --data's train split"
+        )
+    dataset = RGBDDataset(cfg.data, "train")
+    run = _run_settings(cfg.recovery_checkpoint)
+    fraction = cfg.val_fraction if cfg.val_fraction is not None else run.get("val_fraction", 0.1)
+    fraction = float(fraction)
+    seed = int(run.get("seed", cfg.seed))
+    n = len(dataset)
+    n_val = max(1, int(round(fraction * n)))
+    if n_val >= n:
+        raise ValueError(f"{cfg.data}: the train split has {n} images, too few to carve from")
+    images = sorted(np.random.default_rng(seed).permutation(n)[:n_val].tolist())
+    return (
+        dataset,
+        images,
+        f"{cfg.data} train, {n_val} images carved (fraction {fraction}, seed {seed})",
+    )
+
+
+def _head_maps(data: str, count: int) -> list[np.ndarray]:
+    from geomprompt.data import RGBDDataset
+    from geomprompt.data.dataset import load_depth
+
+    entries = RGBDDataset(data, "train").entries
+    step = max(1, len(entries) // count)
+    return [load_depth(e.depth) for e in entries[::step][:count]]
+
+
+def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
+    """Fit a router as ``cfg`` says; writes ``OUT/router.json``, ``OUT/fit.json`` and
+    ``OUT/config.yaml``; returns what ``fit.json`` holds."""
+    from geomprompt import checks, runtime
+    from geomprompt.config import check_config, write_config
+    from geomprompt.evaluation.protocols import default_protocol, make_protocol
+    from geomprompt.evaluation.routed import load_modules, run_routes
+    from geomprompt.routing.features import depth_features
+    from geomprompt.routing.head import labelled_features, train_head
+    from geomprompt.routing.health import KINDS, StatsHealth
+    from geomprompt.routing.policy import ROUTES, RouteSmoother, fit_policy
+    from geomprompt.routing.router import Router
+    from geomprompt.routing.scoring import (
+        health_of_frames,
+        health_scores,
+        oracle_routes,
+        policy_routes,
+        stream_miou,
+    )
+    from geomprompt.routing.stream import draw_conditions
+    from geomprompt.utils import write_json
+
+    start = time.time()
+    check_config(cfg)
+    checks.output_folder("--out", cfg.out)
+    checks.checkpoints_in_use(cfg, "fit-router")
+    dev = runtime.resolve_device(cfg.device)
+    precision = runtime.resolve_precision(cfg.precision, dev)
+    seg, prompt, recovery = load_modules(cfg, dev)
+    protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
+
+    maps = _head_maps(cfg.data, cfg.head_maps)
+    stats = StatsHealth.calibrate(np.stack([depth_features(d) for d in maps]))
+    feats, kinds, sevs = labelled_features(maps, cfg.head_per_map, cfg.seed)
+    head = train_head(feats, kinds, sevs, steps=cfg.head_steps, seed=cfg.seed)
+
+    dataset, images, where = validation_images(cfg)
+    if cfg.max_images is not None:
+        images = images[: cfg.max_images]
+    images = images * cfg.passes
+    conditions = draw_conditions(len(images), cfg.seed, cfg.burst)
+    frames = run_routes(
+        dataset, seg, prompt, recovery, protocol, conditions=conditions, images=images,
+        seed=cfg.seed, device=dev, precision=precision, progress=cfg.progress,
+    )  # fmt: skip
+    policies, scores = {}, {}
+    for name, estimator in (("stats", stats), ("head", head)):
+        health = health_of_frames(frames, estimator)
+        k = np.array([KINDS.index(h.kind) for h in health])
+        s = np.array([h.severity for h in health])
+        policies[name] = fit_policy(k, s, frames.cms)
+        scores[name] = {
+            "auto_miou": round(stream_miou(frames.cms, policy_routes(health, policies[name])), 2),
+            **health_scores(frames, health),
+        }
+    best = max(scores, key=lambda n: (scores[n]["auto_miou"], n == "head"))
+    fixed = {
+        f"always-{r}": round(stream_miou(frames.cms, [i] * len(images)), 2)
+        for i, r in enumerate(ROUTES)
+    }
+    fit = {
+        "segmenter": cfg.segmenter,
+        "validation": where,
+        "frames": len(images),
+        "protocol": protocol.name,
+        "estimator": best,
+        "validation_miou": {**fixed, **{f"auto-{n}": v["auto_miou"] for n, v in scores.items()}},
+        "oracle_miou": round(stream_miou(frames.cms, oracle_routes(frames.cms)), 2),
+        "health": scores,
+        "head_training": {"maps": len(maps), "samples": int(len(kinds))},
+        "seconds": round(time.time() - start, 1),
+    }
+    router = Router(
+        {"stats": stats, "head": head},
+        policies,
+        best,
+        RouteSmoother(),
+        {k: fit[k] for k in ("segmenter", "validation", "frames", "protocol", "validation_miou")},
+    )
+    out = Path(cfg.out)
+    router.save(out)
+    write_json(out / "fit.json", fit)
+    write_config(cfg, out / "config.yaml")
+    return fit

@@ -1,0 +1,225 @@
+"""``geomprompt stream-eval``: fixed policies, auto and the oracle on the mixed-failure stream.
+
+For the routing of :mod:`geomprompt.routing` (docs/routing.md) between the frozen segmenter's
+sensor depth, GeomPrompt-Recovery and GeomPrompt ("GeomPrompt", authors' code kja7/geomprompt,
+MIT). Every route runs on every frame of the stream
+(:func:`~geomprompt.evaluation.routed.run_routes`); each policy's mIoU is then that
+of one confusion matrix over the whole stream. Writes ``OUT/stream.json`` (the table, the
+routing and health confusion matrices, the latency, one record per frame), ``OUT/stream.md``
+and ``OUT/stream.png`` (per-frame route and mIoU).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geomprompt.routing.config import StreamEvalConfig
+
+__all__ = ["ROW_LABELS", "run_stream_eval", "stream_markdown"]
+
+#: Rows of the stream table, in order.
+ROW_LABELS = {
+    "always-sensor": "always sensor depth",
+    "always-recovery": "always GeomPrompt-Recovery",
+    "always-geomprompt": "always GeomPrompt",
+    "auto": "auto (router)",
+    "auto-stats": "auto, statistics only",
+    "auto-head": "auto, learned health head",
+    "auto-hysteresis": "auto with hysteresis (video)",
+    "oracle": "oracle (best route per frame, in hindsight)",
+}
+
+
+def _frame_records(frames, health, routes, oracle) -> list[dict[str, Any]]:
+    from geomprompt.routing.policy import ROUTES
+    from geomprompt.routing.scoring import frame_miou
+
+    out = []
+    for i, cond in enumerate(frames.conditions):
+        out.append(
+            {
+                "frame": i,
+                "image": frames.names[i],
+                "condition": cond.kind,
+                "severity": cond.severity,
+                "health": health[i].to_dict(),
+                "route": ROUTES[int(routes[i])],
+                "oracle": ROUTES[int(oracle[i])],
+                "miou": {r: round(frame_miou(frames.cms[i, j]), 2) for j, r in enumerate(ROUTES)},
+            }
+        )
+    return out
+
+
+def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
+    """Run the stream evaluation ``cfg`` describes and write its files; returns
+    ``stream.json``'s content."""
+    from geomprompt import checks, runtime
+    from geomprompt.config import check_config, write_config
+    from geomprompt.data import RGBDDataset
+    from geomprompt.evaluation.protocols import default_protocol, make_protocol
+    from geomprompt.evaluation.routed import load_modules, run_routes
+    from geomprompt.routing.policy import ROUTES, RouteSmoother
+    from geomprompt.routing.router import load_router
+    from geomprompt.routing.scoring import (
+        health_of_frames,
+        health_scores,
+        oracle_routes,
+        policy_routes,
+        routing_confusion,
+        stream_miou,
+    )
+    from geomprompt.routing.stream import P_CLEAN, P_MISSING, SEVERITY_RANGE
+    from geomprompt.utils import write_json
+
+    start = time.time()
+    check_config(cfg)
+    checks.output_folder("--out", cfg.out)
+    checks.checkpoints_in_use(cfg, "stream-eval")
+    router = load_router(cfg.router)
+    dev = runtime.resolve_device(cfg.device)
+    precision = runtime.resolve_precision(cfg.precision, dev)
+    seg, prompt, recovery = load_modules(cfg, dev)
+    protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
+    dataset = RGBDDataset(cfg.data, cfg.split)
+    images = list(range(len(dataset)))[: cfg.max_images] * cfg.passes
+    frames = run_routes(
+        dataset, seg, prompt, recovery, protocol, images=images, seed=cfg.seed,
+        burst=cfg.burst, device=dev, precision=precision, progress=cfg.progress,
+    )  # fmt: skip
+    n = len(images)
+    oracle = oracle_routes(frames.cms)
+    rows: dict[str, float] = {
+        f"always-{r}": stream_miou(frames.cms, [i] * n) for i, r in enumerate(ROUTES)
+    }
+    per_estimator: dict[str, Any] = {}
+    for name in router.estimators:
+        health = health_of_frames(frames, router.estimators[name])
+        routes = policy_routes(health, router.policies[name])
+        rows[f"auto-{name}"] = stream_miou(frames.cms, routes)
+        per_estimator[name] = {
+            "health": health_scores(frames, health),
+            "routing_confusion": routing_confusion(oracle, routes),
+            "_health": health,
+            "_routes": routes,
+        }
+    used = per_estimator[router.estimator]
+    rows["auto"] = rows[f"auto-{router.estimator}"]
+    if cfg.burst > 1:
+        smoother = RouteSmoother(router.smoother.to_safer, router.smoother.to_riskier)
+        smooth = policy_routes(used["_health"], router.policies[router.estimator], smoother)
+        rows["auto-hysteresis"] = stream_miou(frames.cms, smooth)
+        switches = {
+            "auto": int((np.diff(used["_routes"]) != 0).sum()),
+            "auto-hysteresis": int((np.diff(smooth) != 0).sum()),
+        }
+    else:
+        switches = None
+    rows["oracle"] = stream_miou(frames.cms, oracle)
+    fixed_best = max(rows[f"always-{r}"] for r in ROUTES)
+    gap = rows["oracle"] - fixed_best
+    result: dict[str, Any] = {
+        "segmenter": cfg.segmenter,
+        "data": str(cfg.data),
+        "split": cfg.split,
+        "frames": n,
+        "protocol": protocol.name,
+        "seed": cfg.seed,
+        "burst": cfg.burst,
+        "stream": {"p_clean": P_CLEAN, "p_missing": P_MISSING, "severity": list(SEVERITY_RANGE)},
+        "conditions": _condition_counts(frames.conditions),
+        "miou": {k: round(v, 2) for k, v in rows.items()},
+        "estimator": router.estimator,
+        "auto_minus_best_fixed": round(rows["auto"] - fixed_best, 2),
+        "gap_closed": round((rows["auto"] - fixed_best) / gap, 3) if gap > 1e-9 else None,
+        "route_share": {
+            r: round(float((used["_routes"] == i).mean()), 3) for i, r in enumerate(ROUTES)
+        },
+        "routing_confusion": used["routing_confusion"],
+        "routing_confusion_axes": "rows: oracle route, columns: auto route; order "
+        + ", ".join(ROUTES),
+        "route_switches": switches,
+        "health": {k: v["health"] for k, v in per_estimator.items()},
+        "router": str(cfg.router) if cfg.router else "default rules (no --router)",
+        "seconds_per_route": frames.seconds,
+    }
+    if cfg.latency:
+        from geomprompt.routing.bench import health_latency
+
+        size = checks.hw(cfg, "latency_size")
+        result["latency"] = {
+            "checkpoint_geomprompt": health_latency(
+                size, prompt=prompt, router=router, device=dev, runs=5
+            ),
+            "paper_geomprompt": health_latency(size, router=router, device=dev, runs=5),
+        }
+    result["seconds"] = round(time.time() - start, 1)
+    result["frames_detail"] = _frame_records(frames, used["_health"], used["_routes"], oracle)
+    out = Path(cfg.out)
+    write_json(out / "stream.json", result)
+    (out / "stream.md").write_text(stream_markdown(result) + "\n")
+    if cfg.figure:
+        from geomprompt.routing.figure import stream_figure
+
+        stream_figure(result, out / "stream.png")
+    write_config(cfg, out / "config.yaml")
+    return result
+
+
+def _condition_counts(conditions) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for c in conditions:
+        counts[c.kind] = counts.get(c.kind, 0) + 1
+    return counts
+
+
+def stream_markdown(result: dict[str, Any]) -> str:
+    """The stream table, the routing confusion, the health scores and the latency (Markdown)."""
+    from geomprompt.routing.policy import ROUTES
+
+    lines = [
+        f"Mixed-failure stream: {result['segmenter']}, {result['frames']} frames of "
+        f"{result['data']} ({result['split']}), protocol {result['protocol']}, seed "
+        f"{result['seed']}, burst {result['burst']:g}; mIoU over one confusion matrix.",
+        "",
+        "| policy | mIoU |",
+        "|---|---|",
+    ]
+    for key, label in ROW_LABELS.items():
+        if key in result["miou"]:
+            lines.append(f"| {label} | {result['miou'][key]:.2f} |")
+    closed = result["gap_closed"]
+    lines += [
+        "",
+        f"auto - best fixed policy: {result['auto_minus_best_fixed']:+.2f} mIoU; share of the "
+        f"gap to the oracle closed: {'–' if closed is None else f'{100 * closed:.0f}%'}.",
+        "",
+        "Routing confusion (rows: oracle, columns: auto):",
+        "",
+        "| oracle \\ auto | " + " | ".join(ROUTES) + " |",
+        "|---" * (len(ROUTES) + 1) + "|",
+    ]
+    for route, row in zip(ROUTES, result["routing_confusion"]):
+        lines.append(f"| {route} | " + " | ".join(str(v) for v in row) + " |")
+    lines += ["", "| health estimator | 3-way accuracy | kind accuracy | severity MAE |"]
+    lines.append("|---|---|---|---|")
+    for name, h in result["health"].items():
+        mae = "–" if h["severity_mae"] is None else f"{h['severity_mae']:.3f}"
+        lines.append(
+            f"| {name} | {h['accuracy_3way']:.1f}% ({h['frames_3way']} frames) | "
+            f"{h['kind_accuracy']:.1f}% | {mae} |"
+        )
+    if "latency" in result:
+        lines += ["", "| GeomPrompt model | health check (ms) | GeomPrompt (ms) | ratio |"]
+        lines.append("|---|---|---|---|")
+        what = {"checkpoint_geomprompt": "this GeomPrompt", "paper_geomprompt": "paper ViT-S/16"}
+        for key, lat in result["latency"].items():
+            lines.append(
+                f"| {what.get(key, key)}: {lat['prompt_model']} | {lat['health_check_ms']:.2f} | "
+                f"{lat['geomprompt_ms']:.1f} | {100 * lat['ratio']:.2f}% |"
+            )
+    return "\n".join(lines)
