@@ -211,3 +211,27 @@ def test_dformerv2_is_a_bench_row():
     assert row["label"].startswith("DFormerv2-B") and row["input_hw"] == [64, 64]
     model = create_model("dformerv2_tiny", num_classes=4, decoder_channels=32)
     assert row["params_m"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6)
+
+
+def test_bench_reports_the_health_check_next_to_geomprompt():
+    """``bench`` times issue 20's per-frame depth health check against its GeomPrompt row."""
+    report = run_bench(
+        models=["geomprompt"],
+        size=(64, 64),
+        runs=1,
+        warmup=0,
+        fast_paths=[],
+        overrides={"geomprompt": {"kwargs": TINY}},
+        frame_threads=[],
+    )
+    health = report["health_check"]
+    assert health["size"] == [64, 64] and health["health_check_ms"] > 0
+    assert health["ratio"] == pytest.approx(
+        health["health_check_ms"] / health["geomprompt_ms"], rel=1e-3
+    )
+    assert "health_check_at_most_5pct_of_geomprompt" in report["checks"]
+    assert "Depth health check" in report["markdown"]
+    assert run_bench(models=["dformer_base"], size=(64, 64), runs=1, warmup=0, fast_paths=[],
+                     overrides={"dformer_base": {"model": "dformer_tiny",
+                                                 "kwargs": {"num_classes": 4}}},
+                     frame_threads=[])["health_check"] is None  # fmt: skip

@@ -224,6 +224,7 @@ def run_bench(
     calibration_frames: int = 300,
     frame_threads: list[int] | None = None,
     frame_runs: int = 5,
+    router: str | None = None,
 ) -> dict[str, Any]:
     """Benchmark the models of :data:`DEFAULT_MODELS` (or a subset) on one device.
 
@@ -419,7 +420,20 @@ def run_bench(
         "judge": judge_info if judge and fast_report else None,
         "frame": frame,
         "skipped": skipped,
+        "health_check": None,
     }
+    if "geomprompt" in entries:  # what routing (issue 20) adds per frame, next to GeomPrompt
+        from geomprompt.routing.bench import health_latency
+
+        say("timing the depth health check against GeomPrompt")
+        report["health_check"] = health_latency(
+            sizes["geomprompt"],
+            prompt=entries["geomprompt"].module,
+            router=router,
+            runs=runs,
+            warmup=warmup,
+            device=dev,
+        )
     report["ratios"] = _ratios(report_models)
     if frame is not None:
         from geomprompt.benchmark.frame import frame_summary
@@ -531,6 +545,9 @@ def _checks(report: dict[str, Any]) -> dict[str, Any]:
         if judged and "agreement" in judged:
             checks["fastest_judged_agreement_99"] = judged["agreement"] >= 0.99
             checks["fastest_demo_miou_change_at_most_0_5"] = abs(judged["miou_change"]) <= 0.5
+    health = report.get("health_check")
+    if health and health.get("ratio") is not None:
+        checks["health_check_at_most_5pct_of_geomprompt"] = health["ratio"] <= 0.05
     if "e2e_da2_vitb_over_geomprompt_dformer_base" in r:
         checks["e2e_geomprompt_dformer_base_faster_than_da2_vitb"] = (
             r["e2e_da2_vitb_over_geomprompt_dformer_base"] > 1.0
@@ -604,6 +621,13 @@ def markdown_table(report: dict[str, Any]) -> str:
         from geomprompt.benchmark.frame import frame_markdown
 
         lines += frame_markdown(report["frame"])
+    health = report.get("health_check")
+    if health and health.get("ratio") is not None:
+        lines.append(
+            f"\nDepth health check (routing, per frame): {health['health_check_ms']:.1f} ms, "
+            f"{100 * health['ratio']:.2f}% of GeomPrompt's {health['geomprompt_ms']:.1f} ms "
+            f"({health['size'][0]}x{health['size'][1]})."
+        )
     for key, why in report.get("skipped", {}).items():
         lines.append(f"\n{key} skipped: {why}")
     return "\n".join(lines) + "\n"

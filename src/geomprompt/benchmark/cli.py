@@ -70,6 +70,11 @@ class BenchConfig:
     da2_small: str | None = option(None, "local transformers folder of Depth-Anything-V2-Small-hf")
     da2_base: str | None = option(None, "local transformers folder of Depth-Anything-V2-Base-hf")
     metric3d_onnx: str | None = option(None, "Metric3Dv2 ViT-S ONNX file (metric3d_vits needs it)")
+    router: str | None = option(
+        None,
+        "router folder of `geomprompt fit-router` whose health check is timed (none: the "
+        "statistics)",
+    )
     judge: str | None = option(
         None,
         "a `geomprompt demo --out DIR` folder: its trained segmenter and GeomPrompt judge each "
@@ -166,6 +171,7 @@ def run_bench_config(cfg: BenchConfig) -> dict:
             if t != "none"
         ],
         frame_runs=cfg.frame_runs,
+        router=cfg.router,
         progress=lambda msg: print(f"[bench] {msg}", file=sys.stderr, flush=True),
     )
     out = Path(cfg.out)
