@@ -22,7 +22,7 @@ import pytest
 
 from geomprompt.demo import DemoPlan
 from geomprompt.demo.plan import build_demo_plan
-from geomprompt.demo.run import _jobs
+from geomprompt.demo.run import _jobs, with_routing_jobs
 from geomprompt.demo.scheduler import Job, job_call, record_path, run_jobs
 from holding import Held, hooks_folder
 
@@ -48,11 +48,16 @@ def draw():
 def _demo_jobs(out: Path) -> list[Job]:
     """The demo's jobs for ``out``, in the order ``--sequential`` runs them."""
     demo = build_demo_plan(TINY, out, str(out / "data"), 0, "cpu", SEGMENTERS)
-    return _jobs(demo, SEGMENTERS)
+    return with_routing_jobs(
+        _jobs(demo, SEGMENTERS), demo, SEGMENTERS, out, str(out / "data_val"), "cpu"
+    )
 
 
 def _outputs(job: Job) -> list[Path]:
     """The files a job writes (a sweep job: the cells of its corruption)."""
+    if job.key.endswith("/routing"):
+        fit, stream = job.args
+        return sorted(p for d in (fit.out, stream.out) for p in Path(d).rglob("*") if p.is_file())
     kind, cfg = job.args
     out = Path(cfg.out)
     if kind == "eval":

@@ -262,7 +262,7 @@ def test_demo_routing_step_adds_the_stream_table_and_figure(ckpt, tmp_path, monk
 
     import geomprompt.routing.bench as bench
     from geomprompt.demo.report import _stream_section
-    from geomprompt.demo.run import _streams
+    from geomprompt.demo.run import _routing_configs, routing_job
     from geomprompt.routing.demo import stream_summary
 
     lat = {"prompt_model": "m", "health_check_ms": 1.0, "geomprompt_ms": 100.0, "ratio": 0.01}
@@ -274,9 +274,9 @@ def test_demo_routing_step_adds_the_stream_table_and_figure(ckpt, tmp_path, monk
         of=lambda name, kind: train if kind == "train" else evals,
         segmenters={"dformer_tiny": NS(out=str(ckpt / "seg"))},
     )
-    streams, commands, timings = _streams(
-        tmp_path, demo, ("dformer_tiny",), None, 0, "cpu", generated=False
-    )
+    fit, stream = _routing_configs("dformer_tiny", demo, tmp_path, None, "cpu")
+    job = routing_job(fit, stream)  # the demo's routing job (run by the scheduler there)
+    streams, commands, timings = [job["result"]], [job["commands"]], job["timings"]
     assert (tmp_path / "runs" / "dformer_tiny" / "router" / "router.json").is_file()
     assert [c.split()[1] for c in commands[0]] == ["fit-router", "stream-eval"]
     assert "dformer_tiny/routing" in timings

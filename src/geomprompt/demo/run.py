@@ -90,6 +90,15 @@ def run_demo(
         "data": str(data),
     }
     jobs = _jobs(demo, segmenters)
+    val_data, first = None, []
+    if generated:  # fresh validation scenes for fit-router (routing, per frame)
+        from geomprompt.routing.demo import validation_scenes
+
+        start = time.time()
+        val_data, cmd = validation_scenes(out, tuple(plan.size), 2 * plan.n_test, seed)
+        first.append(cmd)
+        timings["synth-validation"] = round(time.time() - start, 1)
+    jobs = with_routing_jobs(jobs, demo, segmenters, out, val_data, device)
     done = run_jobs(jobs, sequential=sequential, records=out / "jobs")  # reuses finished jobs
     all_results: list[dict[str, Any]] = []
     for name in segmenters:
@@ -103,14 +112,12 @@ def run_demo(
         results["segmenters"][name] = _summary(name, evaluated, cells)
         all_results += evaluated + cells
         commands += demo.commands(name)
-    from geomprompt.routing.demo import stream_summary  # the late routing step
+    from geomprompt.routing.demo import stream_summary
 
-    streams, stream_commands, stream_timings = _streams(
-        out, demo, segmenters, plan, seed, device, generated
-    )
-    for name, stream, cmds in zip(segmenters, streams, stream_commands):
+    streams = [done[f"{name}/routing"]["result"] for name in segmenters]
+    for name, stream in zip(segmenters, streams):
+        cmds = first + done[f"{name}/routing"]["commands"]
         results["segmenters"][name]["stream"] = {**stream_summary(stream), "commands": cmds}
-    timings.update(stream_timings)
     results["seconds"] = round(time.time() - t0, 1)
     results["timings"] = timings
     results["commands"] = commands
@@ -125,55 +132,36 @@ def run_demo(
 
 
 # ------------------------------------------------------------------------- routing
-def _streams(
-    out: str | os.PathLike,
+def with_routing_jobs(
+    jobs: list[Job],
     demo: Any,
     segmenters: tuple[str, ...],
-    plan: Any,
-    seed: int,
-    device: str,
-    generated: bool,
-) -> tuple[list[dict[str, Any]], list[list[str]], dict[str, float]]:
-    """The routing step: per segmenter ``fit-router`` on validation scenes (generated first when
-    the demo generated its data, :mod:`geomprompt.routing.demo`), then ``stream-eval`` on the
-    test split; returns ``(stream results, their commands per segmenter, timings)``."""
-    from geomprompt.routing.demo import validation_scenes
-
-    out = Path(out)
-    first: list[str] = []
-    timings: dict[str, float] = {}
-    val_data = None
-    if generated:
-        start = time.time()
-        val_data, cmd = validation_scenes(out, tuple(plan.size), 2 * plan.n_test, seed)
-        first.append(cmd)
-        timings["synth-validation"] = round(time.time() - start, 1)
-    results, commands = [], []
-    for name in segmenters:
-        result, cmds, seconds = _stream(name, demo, out, val_data, device)
-        results.append(result)
-        commands.append(first + cmds)
-        timings[f"{name}/routing"] = seconds
-    return results, commands, timings
+    out: str | os.PathLike,
+    val_data: str | None,
+    device: str = "auto",
+) -> list[Job]:
+    """``jobs`` with each segmenter's routing step (:func:`routing_job`): a job once its
+    GeomPrompt and Recovery exist, placed before the sweeps (the longest jobs left by then)."""
+    jobs = list(jobs)
+    first_sweep = next((i for i, j in enumerate(jobs) if "/sweep" in j.key), len(jobs))
+    for name in reversed(segmenters):
+        fit, stream = _routing_configs(name, demo, out, val_data, device)
+        needs = (f"{name}/geomprompt", f"{name}/recovery")
+        jobs.insert(first_sweep, Job(f"{name}/routing", routing_job, (fit, stream), needs))
+    return jobs
 
 
-def _stream(
+def _routing_configs(
     name: str,
     demo: Any,
     out: str | os.PathLike,
     val_data: str | None,
     device: str = "auto",
-) -> tuple[dict[str, Any], list[str], float]:
-    """``fit-router`` then ``stream-eval`` for segmenter ``name`` of the demo plan ``demo``.
-
-    Returns:
-        ``(stream.json's content, the two commands, seconds)``.
-    """
-    from geomprompt.evaluation.router_fit import fit_router
-    from geomprompt.evaluation.stream_eval import run_stream_eval
+) -> tuple[Any, Any]:
+    """The ``fit-router`` and ``stream-eval`` configs of segmenter ``name`` of the demo plan
+    ``demo`` (router fitted on ``val_data``, else on scenes carved from train)."""
     from geomprompt.routing.config import FitRouterConfig, StreamEvalConfig
 
-    start = time.time()
     out = Path(out)
     train = {r.config.method: r.config.out for r in demo.of(name, "train")}
     evaluation = demo.of(name, "eval")[0].config
@@ -194,13 +182,30 @@ def _stream(
         passes=1 if val_data else 4,  # 96 fresh scenes, or the few carved from train 4 times
         out=str(out / "runs" / name / "router"),
     )
+    stream = StreamEvalConfig(**common, router=fit.out, out=str(out / "stream" / name))
+    return fit, stream
+
+
+def routing_job(fit: Any, stream: Any) -> dict[str, Any]:
+    """One segmenter's routing step as a demo job (one thread): ``fit-router`` then
+    ``stream-eval``. Returns ``{"timings", "result" (stream.json's content), "commands"}``."""
+    import torch
+
+    from geomprompt.evaluation.router_fit import fit_router
+    from geomprompt.evaluation.stream_eval import run_stream_eval
+
+    torch.set_num_threads(1)
+    start = time.time()
+    name = fit.segmenter
     print(f"[demo] {name}: fit-router", flush=True)
     fit_router(fit)
-    stream = StreamEvalConfig(**common, router=fit.out, out=str(out / "stream" / name))
     print(f"[demo] {name}: stream-eval", flush=True)
     result = run_stream_eval(stream)
-    cmds = [command("fit-router", fit), command("stream-eval", stream)]
-    return result, cmds, round(time.time() - start, 1)
+    return {
+        "timings": {f"{name}/routing": round(time.time() - start, 1)},
+        "result": result,
+        "commands": [command("fit-router", fit), command("stream-eval", stream)],
+    }
 
 
 def demo_precision(plan: DemoPlan, device: Any) -> DemoPlan:
