@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -27,6 +24,7 @@ from geomprompt.training.loop import TrainingError, fit
 from geomprompt.training.schedule import lr_factor, residual_scale
 from geomprompt.training.tasks import PromptTask
 from helpers import write_tiny_dataset
+from test_distributed import one_and_two_processes
 
 
 @pytest.fixture(scope="module")
@@ -257,30 +255,9 @@ def test_torchrun_two_processes_match_one(data, seg_ckpt, tmp_path, method):
         # wrong gradient scale (DDP or accumulation averaging) from the optimizer state too.
         "--grad-clip", "1000",
     ]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # One process with accumulation 2 (in the background) against two with accumulation 1.
-    one = subprocess.Popen(
-        [sys.executable, "-m", "geomprompt", "train", *common, "--out", str(tmp_path / "one")],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
     port = 29517 + (method == "recovery")
-    two = subprocess.run(
-        [
-            sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
-            "--master_port", str(port), "-m", "geomprompt", "train", *common,
-            "--out", str(tmp_path / "two"),
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )  # fmt: skip
-    _, err = one.communicate(timeout=300)
-    assert one.returncode == 0, err[-3000:]
-    assert two.returncode == 0, two.stderr[-3000:]
+    one_and_two_processes(["train", *common], tmp_path, port)
     h1 = json.loads((tmp_path / "one" / "summary.json").read_text())["history"]
     h2 = json.loads((tmp_path / "two" / "summary.json").read_text())["history"]
     l1 = [h["loss"] for h in h1 if "loss" in h]
