@@ -140,6 +140,8 @@ CASES = [
     ("crop-text", TRAIN + " --crop 48", "--crop: expected a size like 480x640 (HxW)"),
     ("severity-range", TRAIN + " --method recovery --severity-min 0.8 --severity-max 0.2", "--severity-min 0.8 is above"),
     ("drop-path", SEGTRAIN + " --out {new} --drop-path-rate 2", "--drop-path-rate 2.0: expected a rate in [0, 1)"),
+    ("prior-weight-family", SEGTRAIN + " --out {new} --depth-prior-weight 10", "only DFormerv2 has a geometry prior"),
+    ("prior-weight-0", SEGTRAIN + " --out {new} --depth-prior-weight 0", "--depth-prior-weight 0.0: expected a positive value"),
     # train: the encoder, its weights, the segmenter's run folder
     ("encoder-nonsense", TRAIN + " --encoder vit_nonsense", "--encoder vit_nonsense is not a timm ViT"),
     ("encoder-resnet", TRAIN + " --encoder resnet18", "--encoder resnet18 is not a timm ViT"),

@@ -400,8 +400,16 @@ def test_cli_train_segmenter_then_eval(tmp_path: Path) -> None:
         "--decoder-channels", "32", "--epochs", "1", "--warmup-epochs", "1",
         "--batch-size", "2", "--effective-batch", "2", "--crop", "48x64", "--scales", "1.0",
         "--workers", "0", "--val-fraction", "0.25", "--device", "cpu", "--out", str(run),
+        "--depth-prior-weight", "5",
     ])  # fmt: skip
     assert code == 0
+    from safetensors.torch import load_file
+
+    # every block's geometry prior started with depth weighted 5 (one step moves it by ~lr)
+    state = load_file(str(run / "last" / "model.safetensors"))
+    geo = [v for k, v in state.items() if k.endswith(".Geo.weight")]
+    assert len(geo) >= 4
+    assert all(abs(float(w[1]) - 5.0) < 0.01 and abs(float(w[0]) - 1.0) < 0.01 for w in geo)
     out = tmp_path / "gt.json"
     code = main([
         "eval", "--data", str(data), "--segmenter", "dformerv2_small",

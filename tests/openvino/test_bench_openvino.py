@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from geomprompt.benchmark.fast import build_fast_path
-from geomprompt.benchmark.frame import frame_markdown, frame_summary, matmul_peak, run_frame_bench
+from geomprompt.benchmark.frame import frame_markdown, matmul_peak
 from geomprompt.benchmark.judge import judge_paths, load_judge
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
@@ -65,25 +65,7 @@ def test_judge_scores_paths_against_eager(judge_dir, tmp_path):
         load_judge(tmp_path)
 
 
-def test_frame_bench_times_stages_end_to_end_and_roofline():
-    model, rgb = _tiny_prompt(), torch.randn(1, 3, 64, 64)
-    paths = {"eager_fp32": build_fast_path("eager_fp32", model, rgb)}
-    paths["openvino_fp32"] = build_fast_path("openvino_fp32", model, rgb)
-    seg = create_model("dformer_tiny", num_classes=4).eval()
-    frame = run_frame_bench(paths, rgb, {"dformer_base": seg}, None, [1], 1, 0, {"geomprompt": 1.0})
-    block = frame["threads"]["1"]
-    assert {"geomprompt:eager_fp32", "dformer_base:torch", "dformer_base:openvino"} <= set(
-        block["stages"]
-    )
-    rows = {(r["depth"], r["path"]) for r in block["frames"]}
-    assert rows == {("geomprompt", "eager_fp32"), ("geomprompt", "openvino_fp32")}
-    assert all(r["end_to_end_ms"]["median"] > 0 for r in block["frames"])
-    roof = frame["roofline"]["1"]
-    assert roof["peak_gmacs"]["fp32"] > 0 and roof["peak_gmacs"]["bf16"] > 0
-    assert 0 < roof["paths"]["geomprompt:eager_fp32"]["fraction_of_peak"]
-    summary = frame_summary(frame)
-    assert summary["geomprompt_path"] == "openvino_fp32 + " + block["frames"][1]["engine"]
-    assert "Roofline, 1 thread(s)" in "\n".join(frame_markdown(frame))
+def test_matmul_peak_is_measured():
     assert matmul_peak(torch.float32, 1, n=128, repeats=2) > 0
 
 
@@ -117,6 +99,19 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
     assert {f"da2_vitb:{n}" for n in ("eager_fp32", "openvino_fp32", "openvino_int8")} <= set(
         stages
     )
+    # the whole frame: each stage alone, prompt + segmenter end to end, the roofline
+    frame = report["frame"]
+    block = frame["threads"]["1"]
+    assert {"geomprompt:eager_fp32", "dformer_base:torch", "dformer_base:openvino"} <= set(
+        block["stages"]
+    )
+    gp_rows = [r for r in block["frames"] if r["depth"] == "geomprompt"]
+    assert {r["path"] for r in gp_rows} >= {"eager_fp32"} and len(gp_rows) >= 2
+    assert all(r["end_to_end_ms"]["median"] > 0 for r in block["frames"])
+    roof = frame["roofline"]["1"]
+    assert roof["peak_gmacs"]["fp32"] > 0 and roof["peak_gmacs"]["bf16"] > 0
+    assert 0 < roof["paths"]["geomprompt:eager_fp32"]["fraction_of_peak"]
+    assert "Roofline, 1 thread(s)" in "\n".join(frame_markdown(frame))
     summary = report["frame"]["summary"]["dformer_base"]
     assert summary["da2_over_geomprompt"] == pytest.approx(
         summary["da2_vitb_ms"] / summary["geomprompt_ms"]

@@ -104,7 +104,7 @@ SEGMENTERS: tuple[str, ...] = ("dformer_tiny", "geminifusion_mit_b0")
 #: ``decoder_channels``: the Ham head's width, DFormer-Tiny's 128 for both DFormer families.
 SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
-    "dformerv2_tiny": {"decoder_channels": 128},
+    "dformerv2_tiny": {"decoder_channels": 128, "depth_prior_weight": 10.0},
     "geminifusion_mit_b0": {"prompt_input_scale": 2},
 }
 
@@ -160,6 +160,7 @@ def segmenter_config(
         epochs=plan.seg_epochs,
         lr=plan.seg_lr,
         decoder_channels=options.get("decoder_channels", 0),
+        depth_prior_weight=options.get("depth_prior_weight", 1.0),
         **common,
     )
 

@@ -145,6 +145,11 @@ class SegmenterTrainConfig(TrainConfig):
         0,
         "decoder width: DFormer LightHam (official 512), GeminiFusion SegFormer head (256); 0: official",
     )
+    depth_prior_weight: float = _f(
+        1.0,
+        "DFormerv2 only: initial weight of the depth distance in every block's geometry prior "
+        "(official 1; larger makes attention follow depth from the first step)",
+    )
     depth_input: str = _f(
         "gt",
         "depth the segmenter trains and validates on: gt (RGB-D), or zeros (an RGB-only model of "
@@ -158,6 +163,12 @@ class SegmenterTrainConfig(TrainConfig):
         super().check()
         c.positive(self, "lr")
         c.at_least(self, 0, "decoder_channels")
+        c.positive(self, "depth_prior_weight")
+        if self.depth_prior_weight != 1.0 and not self.segmenter.startswith("dformerv2"):
+            raise ValueError(
+                f"--depth-prior-weight {self.depth_prior_weight}: only DFormerv2 has a geometry "
+                f"prior, --segmenter {self.segmenter} has none: drop the flag (or leave it at 1)"
+            )
         if self.drop_path_rate != -1 and not 0 <= self.drop_path_rate < 1:
             raise ValueError(
                 f"--drop-path-rate {self.drop_path_rate}: expected a rate in [0, 1), or -1 for "

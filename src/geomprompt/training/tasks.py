@@ -184,6 +184,21 @@ class Task(abc.ABC):
         return F.cross_entropy(logits, label, ignore_index=IGNORE_INDEX)
 
 
+def _set_depth_prior_weight(model: nn.Module, value: float) -> None:
+    """Start every DFormerv2 geometry prior's depth weight (``weight[1]``) at ``value``."""
+    from geomprompt.models.geometry_attention import GeoPriorGen
+
+    priors = [m for m in model.modules() if isinstance(m, GeoPriorGen)]
+    if not priors:
+        raise ValueError(
+            f"--depth-prior-weight {value}: {type(model).__name__} has no geometry prior "
+            "(only DFormerv2 has one): drop the flag"
+        )
+    with torch.no_grad():
+        for prior in priors:
+            prior.weight[1].fill_(value)
+
+
 class SegmenterTask(Task):
     """Train a DFormer, DFormerv2 or GeminiFusion on RGB + GT depth (``train-segmenter``)."""
 
@@ -200,6 +215,8 @@ class SegmenterTask(Task):
         if cfg.decoder_channels:
             kwargs["decoder_channels"] = cfg.decoder_channels
         model = create_model(cfg.segmenter, **kwargs)
+        if cfg.depth_prior_weight != 1.0:
+            _set_depth_prior_weight(model, cfg.depth_prior_weight)
         self.module = FrozenSegmenter(model, freeze=False).to(device)
         self.transform = _train_transform(cfg)
         self.seed = cfg.seed
