@@ -27,7 +27,7 @@ DEFAULT_MODELS: tuple[str, ...] = (
 
 _WHERE = {
     "input_sizes": "bench",
-    "markdown_table": "bench",
+    "markdown_table": "report",
     "run_bench": "bench",
     "FAST_PATHS": "fast",
     "build_fast_path": "fast",
