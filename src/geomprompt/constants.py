@@ -17,3 +17,6 @@ DEPTH_STD: float = 0.28
 
 #: Label value that every loss and metric ignores.
 IGNORE_INDEX: int = 255
+
+#: The evaluation protocols (``geomprompt.data.transforms.eval_views``; docs/protocols.md).
+EVAL_PROTOCOLS: tuple[str, ...] = ("dformer", "authors", "geminifusion", "single")

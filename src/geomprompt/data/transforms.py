@@ -25,13 +25,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geomprompt.constants import IGNORE_INDEX, IMAGENET_MEAN, IMAGENET_STD
+from geomprompt.constants import EVAL_PROTOCOLS, IGNORE_INDEX, IMAGENET_MEAN, IMAGENET_STD
 
 _MEAN = np.asarray(IMAGENET_MEAN, np.float32) * 255
 _INV_STD = 1.0 / (np.asarray(IMAGENET_STD, np.float32) * 255)
 
 TRAIN_SCALES: tuple[float, ...] = (0.5, 0.75, 1.0, 1.25, 1.5, 1.75)
-EVAL_PROTOCOLS: tuple[str, ...] = ("dformer", "authors", "single", "geminifusion")
 
 
 def normalize_rgb(rgb: np.ndarray) -> torch.Tensor:

@@ -25,10 +25,10 @@ from geomprompt.config import (
     segmenter_field,
     workers_field,
 )
+from geomprompt.constants import EVAL_PROTOCOLS
 
-__all__ = ["DEFAULT_SEVERITIES", "EvalConfig", "EvalOptions", "SweepConfig", "PROTOCOL_NAMES"]
+__all__ = ["DEFAULT_SEVERITIES", "EvalConfig", "EvalOptions", "SweepConfig"]
 
-PROTOCOL_NAMES = ("dformer", "authors", "geminifusion", "single")
 DEFAULT_SEVERITIES: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 _PRECISION_ALIASES = (Alias("--no-amp", value="fp32"),)
 
@@ -44,7 +44,7 @@ class EvalOptions:
         None,
         "inference protocol: dformer, authors, geminifusion or single (none: the segmenter "
         "family's protocol in the paper)",
-        choices=PROTOCOL_NAMES,
+        choices=EVAL_PROTOCOLS,
     )
     scales: list[float] | None = option(None, "test-time scales, e.g. 0.5,1,1.5 (none: protocol's)")
     flip: bool | None = option(None, "add flipped passes (none: the protocol's choice)")

@@ -17,10 +17,9 @@ from geomprompt.config import (
     segmenter_checkpoint_field,
     segmenter_field,
 )
+from geomprompt.constants import EVAL_PROTOCOLS
 
 __all__ = ["FitRouterConfig", "RoutingOptions", "StreamEvalConfig"]
-
-_PROTOCOLS = ("dformer", "authors", "geminifusion", "single")
 
 
 @dataclass
@@ -40,7 +39,7 @@ class RoutingOptions:
         None,
         "inference protocol: dformer, authors, geminifusion or single (none: the segmenter "
         "family's protocol in the paper)",
-        choices=_PROTOCOLS,
+        choices=EVAL_PROTOCOLS,
     )
     max_images: int | None = option(None, "use only the first N images (none: all)")
     passes: int = option(1, "frames per image: the stream goes over the images this many times")
