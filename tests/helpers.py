@@ -37,3 +37,44 @@ def write_tiny_dataset(
     (root / "test.txt").write_text("".join(f"RGB/{n}.jpg\n" for n in names[n_train:]))
     (root / "classes.txt").write_text("".join(f"class{k}\n" for k in range(num_classes)))
     return root
+
+
+#: A prompt module small enough for export tests (ViT-Tiny at 64x64).
+TINY_PROMPT = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
+
+
+def tiny_prompt(name: str = "geomprompt_vits16", seed: int = 3):
+    """A tiny prompt module whose zero-initialised layers are drawn (seeded) instead: zeros
+    would hide half of an exported graph."""
+    import torch
+
+    from geomprompt.models import create_model
+
+    model = create_model(name, **TINY_PROMPT).eval()
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            if not p.any():
+                p.copy_(0.05 * torch.randn(p.shape, generator=gen))
+    return model
+
+
+def write_tiny_checkpoints(root: Path) -> Path:
+    """``root/prompt`` (GeomPrompt), ``root/rec`` (Recovery), ``root/seg`` (DFormer-Tiny, 4
+    classes): run folders as ``geomprompt train``/``train-segmenter`` write them."""
+    from geomprompt.models import create_model
+    from geomprompt.models.io import save_pretrained
+
+    names = ["a", "b", "c", "d"]
+    save_pretrained(
+        tiny_prompt(), root / "prompt", task="prompt", segmenter="dformer_tiny", class_names=names
+    )
+    save_pretrained(
+        tiny_prompt("geomprompt_recovery_vits16"),
+        root / "rec",
+        method="recovery",
+        segmenter="dformer_tiny",
+        class_names=names,
+    )
+    save_pretrained(create_model("dformer_tiny", num_classes=4), root / "seg")
+    return root

@@ -23,17 +23,7 @@ from geomprompt.export.onnx import (
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
 from geomprompt.models.segmenter import FrozenSegmenter
-
-TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
-
-
-def _tiny_prompt(name: str = "geomprompt_vits16"):
-    model = create_model(name, **TINY).eval()
-    with torch.no_grad():  # zero-initialised layers would hide half of the graph
-        for p in model.parameters():
-            if not p.any():
-                p.normal_(0, 0.05)
-    return model
+from helpers import tiny_prompt, write_tiny_checkpoints
 
 
 @pytest.mark.parametrize("n_in,n_out", [(4, 4), (4, 6), (4, 2), (30, 46), (30, 16), (14, 37)])
@@ -56,7 +46,7 @@ def test_traceable_adaptive_pool_equals_torch(hw):
 
 @pytest.mark.parametrize("hw", [(64, 64), (64, 96), (32, 48), (128, 80)])
 def test_traceable_vit_equals_timm(hw):
-    model = _tiny_prompt()
+    model = tiny_prompt()
     x = torch.randn(1, 3, *hw)
     with torch.no_grad():
         torch.testing.assert_close(
@@ -65,7 +55,7 @@ def test_traceable_vit_equals_timm(hw):
 
 
 def test_prompt_graph_matches_eager_at_other_sizes(tmp_path):
-    model = _tiny_prompt()
+    model = tiny_prompt()
     wrapper = PromptOnnxModel(model)
     path = export_onnx(wrapper, tmp_path / "prompt.onnx", example_hw=(64, 64))
     result = verify_onnx(path, wrapper, [(64, 64), (96, 128), (32, 48)])
@@ -79,7 +69,7 @@ def test_prompt_graph_matches_eager_at_other_sizes(tmp_path):
 
 
 def test_recovery_graph_takes_u8_depth(tmp_path):
-    model = _tiny_prompt("geomprompt_recovery_vits16")
+    model = tiny_prompt("geomprompt_recovery_vits16")
     wrapper = PromptOnnxModel(model)
     path = export_onnx(wrapper, tmp_path / "rec.onnx", example_hw=(64, 64))
     assert [i.name for i in onnx_session(path).get_inputs()] == ["rgb", "depth"]
@@ -93,7 +83,7 @@ def test_recovery_graph_takes_u8_depth(tmp_path):
 
 def test_segment_wrapper_equals_official_dformer_with_same_bases():
     """Fixed seeded bases = the official forward after torch.manual_seed(seed)."""
-    model = _tiny_prompt()
+    model = tiny_prompt()
     seg = FrozenSegmenter(create_model("dformer_tiny", num_classes=4))
     wrapper = SegmentOnnxModel(model, seg, seed=7)
     x = torch.randn(1, 3, 64, 96)
@@ -108,7 +98,7 @@ def test_segment_wrapper_equals_official_dformer_with_same_bases():
 def test_prompt_plus_geminifusion_graph_matches_eager(tmp_path):
     # (DFormer's graph is checked by test_cli_export_prompt_and_segmenter)
     wrapper = SegmentOnnxModel(
-        _tiny_prompt(), FrozenSegmenter(create_model("geminifusion_mit_b0", num_classes=4))
+        tiny_prompt(), FrozenSegmenter(create_model("geminifusion_mit_b0", num_classes=4))
     )
     path = export_onnx(wrapper, tmp_path / "seg.onnx", example_hw=(64, 64))
     result = verify_onnx(path, wrapper, [(64, 64), (96, 128)])
@@ -118,7 +108,7 @@ def test_prompt_plus_geminifusion_graph_matches_eager(tmp_path):
 
 def test_recovery_dformer_graph_with_bases_input(tmp_path):
     wrapper = SegmentOnnxModel(
-        _tiny_prompt("geomprompt_recovery_vits16"),
+        tiny_prompt("geomprompt_recovery_vits16"),
         FrozenSegmenter(create_model("dformer_tiny", num_classes=4)),
         nmf_bases="input",
     )
@@ -129,20 +119,7 @@ def test_recovery_dformer_graph_with_bases_input(tmp_path):
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    names = ["a", "b", "c", "d"]
-    save_pretrained(
-        _tiny_prompt(), root / "prompt", task="prompt", segmenter="dformer_tiny", class_names=names
-    )
-    save_pretrained(
-        _tiny_prompt("geomprompt_recovery_vits16"),
-        root / "rec",
-        method="recovery",
-        segmenter="dformer_tiny",
-        class_names=names,
-    )
-    save_pretrained(create_model("dformer_tiny", num_classes=4), root / "seg")
-    return root
+    return write_tiny_checkpoints(tmp_path_factory.mktemp("ckpt"))
 
 
 def test_cli_export_prompt_and_segmenter(checkpoints, tmp_path, capsys):

@@ -11,25 +11,13 @@ from geomprompt.benchmark.frame import frame_markdown, matmul_peak
 from geomprompt.benchmark.judge import judge_paths, load_judge
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
-from helpers import write_tiny_dataset
+from helpers import TINY_PROMPT, tiny_prompt, write_tiny_dataset
 
 pytest.importorskip("openvino")
 
-TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
-
-
-def _tiny_prompt():
-    model = create_model("geomprompt_vits16", **TINY).eval()
-    gen = torch.Generator().manual_seed(3)
-    with torch.no_grad():
-        for p in model.parameters():
-            if not p.any():
-                p.copy_(0.05 * torch.randn(p.shape, generator=gen))
-    return model
-
 
 def test_openvino_paths_agree_with_eager():
-    model, rgb = _tiny_prompt(), torch.randn(1, 3, 64, 96)
+    model, rgb = tiny_prompt(), torch.randn(1, 3, 64, 96)
     with torch.inference_mode():
         ref = model(rgb)[0]
         fp32 = build_fast_path("openvino_fp32", model, rgb)
@@ -47,7 +35,7 @@ def judge_dir(tmp_path_factory):
     torch.manual_seed(0)
     runs = root / "runs" / "dformer_tiny"
     save_pretrained(create_model("dformer_tiny", num_classes=4), runs / "segmenter")
-    save_pretrained(_tiny_prompt(), runs / "geomprompt", task="prompt", segmenter="dformer_tiny")
+    save_pretrained(tiny_prompt(), runs / "geomprompt", task="prompt", segmenter="dformer_tiny")
     return root
 
 
@@ -75,7 +63,7 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
     tiny_da2 = {"hidden_size": 32, "heads": 2, "neck": [8, 16, 32, 32], "fusion": 8}
     tiny_da2.update(input_side=42, hf_id=None)
     overrides = {
-        "geomprompt": {"kwargs": TINY},
+        "geomprompt": {"kwargs": TINY_PROMPT},
         "da2_vits": tiny_da2,
         "da2_vitb": tiny_da2,
         "dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}},

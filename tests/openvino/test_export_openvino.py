@@ -5,28 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from geomprompt.cli import main
 from geomprompt.export import openvino as gov
 from geomprompt.export.onnx import PromptOnnxModel, SegmentOnnxModel, _example_inputs
 from geomprompt.models import create_model
-from geomprompt.models.io import save_pretrained
 from geomprompt.models.segmenter import FrozenSegmenter
+from helpers import tiny_prompt, write_tiny_checkpoints, write_tiny_dataset
 
 pytest.importorskip("openvino")
-
-TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
-
-
-def _tiny_prompt(name: str = "geomprompt_vits16"):
-    model = create_model(name, **TINY).eval()
-    gen = torch.Generator().manual_seed(3)
-    with torch.no_grad():  # zero-initialised layers would hide half of the graph
-        for p in model.parameters():
-            if not p.any():
-                p.copy_(0.05 * torch.randn(p.shape, generator=gen))
-    return model
 
 
 def _inputs(wrapper, sizes):
@@ -37,7 +24,7 @@ def _inputs(wrapper, sizes):
 
 @pytest.mark.parametrize("name", ["geomprompt_vits16", "geomprompt_recovery_vits16"])
 def test_prompt_graph_equals_eager_at_other_sizes(name):
-    wrapper = PromptOnnxModel(_tiny_prompt(name))
+    wrapper = PromptOnnxModel(tiny_prompt(name))
     model = gov.to_openvino(wrapper, (64, 64))
     result = gov.verify_openvino(model, wrapper, _inputs(wrapper, [(64, 96), (96, 64)]))
     assert result["passed"], result
@@ -46,7 +33,7 @@ def test_prompt_graph_equals_eager_at_other_sizes(name):
 
 def test_prompt_plus_geminifusion_graph_equals_eager():
     seg = FrozenSegmenter(create_model("geminifusion_mit_b0", num_classes=4))
-    wrapper = SegmentOnnxModel(_tiny_prompt(), seg)
+    wrapper = SegmentOnnxModel(tiny_prompt(), seg)
     result = gov.verify_openvino(
         gov.to_openvino(wrapper, (64, 64)), wrapper, _inputs(wrapper, [(64, 96)])
     )
@@ -54,7 +41,6 @@ def test_prompt_plus_geminifusion_graph_equals_eager():
 
 
 def test_calibration_inputs_from_data_or_the_generator(tmp_path):
-    from helpers import write_tiny_dataset
 
     data = write_tiny_dataset(tmp_path / "d", n_train=2, n_test=1, size=(40, 50))
     frames = gov.calibration_inputs(["rgb", "depth"], data, 3, (64, 64))  # cycles the 2 frames
@@ -69,27 +55,14 @@ def test_calibration_inputs_from_data_or_the_generator(tmp_path):
 
 def test_bf16_is_refused_on_a_cpu_without_it(monkeypatch):
     monkeypatch.setattr(gov, "cpu_supports_bf16", lambda: False)
-    model = gov.to_openvino(PromptOnnxModel(_tiny_prompt()), (64, 64))
+    model = gov.to_openvino(PromptOnnxModel(tiny_prompt()), (64, 64))
     with pytest.raises(ValueError, match="needs a CPU with bf16 support"):
         gov.OpenVinoRunner(model, "bf16")
 
 
 @pytest.fixture(scope="module")
 def checkpoints(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ov_ckpt")
-    names = ["a", "b", "c", "d"]
-    save_pretrained(
-        _tiny_prompt(), root / "prompt", task="prompt", segmenter="dformer_tiny", class_names=names
-    )
-    save_pretrained(
-        _tiny_prompt("geomprompt_recovery_vits16"),
-        root / "rec",
-        method="recovery",
-        segmenter="dformer_tiny",
-        class_names=names,
-    )
-    save_pretrained(create_model("dformer_tiny", num_classes=4), root / "seg")
-    return root
+    return write_tiny_checkpoints(tmp_path_factory.mktemp("ov_ckpt"))
 
 
 def test_cli_export_openvino_int8_and_bad_flags(checkpoints, tmp_path, capsys):
@@ -102,7 +75,7 @@ def test_cli_export_openvino_int8_and_bad_flags(checkpoints, tmp_path, capsys):
     assert (tmp_path / "gp.config.yaml").is_file() and "not judged" in text
     ir = out.read_text()  # quantised, with the fused attention kept in floating point
     assert 'type="FakeQuantize"' in ir and 'type="ScaledDotProductAttention"' in ir
-    fp32 = gov.to_openvino(PromptOnnxModel(_tiny_prompt()), (64, 64))
+    fp32 = gov.to_openvino(PromptOnnxModel(tiny_prompt()), (64, 64))
     x = gov.calibration_inputs(["rgb"], None, 1, (64, 64))[0][0]
     ref, q = gov.OpenVinoRunner(fp32)(x), gov.OpenVinoRunner(out)(x)
     assert 0 < float(np.abs(q - ref).max()) < 0.5 * float(np.abs(ref).max())  # 4 calibration frames
