@@ -102,6 +102,9 @@ SEGMENTERS: tuple[str, ...] = ("dformer_tiny", "geminifusion_mit_b0")
 #: GeomPrompt from 14.2 to 17.6 mIoU at the same epochs, while DFormer's does not gain. Recovery
 #: keeps x1: the degraded depth it corrects carries the fine detail.
 #: ``decoder_channels``: the Ham head's width, DFormer-Tiny's 128 for both DFormer families.
+#: ``depth_prior_weight``: DFormerv2's geometry prior starts weighted toward depth (10, official
+#: 1): at 1 the from-scratch model ignores depth (full plan, seed 0: GT 31.7 vs zeros 31.6); at
+#: 10 it relies on it (42.6 vs 15.7) and GeomPrompt recovers 46% of that gap (docs/segmenters.md).
 SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
     "dformerv2_tiny": {"decoder_channels": 128, "depth_prior_weight": 10.0},
