@@ -21,7 +21,7 @@ import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -32,15 +32,36 @@ from geomprompt.evaluation.depth_sources import DepthSource
 from geomprompt.routing.policy import ROUTES
 from geomprompt.routing.stream import Condition, StreamFrames, apply_condition, draw_conditions
 
-__all__ = ["STREAM", "AutoDepthSource", "build_auto_source", "load_modules", "run_routes"]
+__all__ = [
+    "STREAM",
+    "AutoDepthSource",
+    "build_auto_source",
+    "RoutingModules",
+    "load_routing",
+    "run_routes",
+]
 
 
-def load_modules(cfg: Any, device: torch.device) -> tuple[nn.Module, nn.Module, nn.Module]:
-    """``(frozen segmenter, GeomPrompt, GeomPrompt-Recovery)`` of ``cfg``, each checked by the
-    package's one loader for its kind."""
+class RoutingModules(NamedTuple):
+    """What ``fit-router`` and ``stream-eval`` run with (:func:`load_routing`)."""
+
+    device: torch.device
+    precision: str
+    segmenter: nn.Module
+    prompt: nn.Module
+    recovery: nn.Module
+    protocol: Any
+
+
+def load_routing(cfg: Any) -> RoutingModules:
+    """The device, precision, frozen segmenter, GeomPrompt, GeomPrompt-Recovery (each checked by
+    the package's one loader for its kind) and evaluation protocol of ``cfg``."""
     from geomprompt.evaluation.evaluate import load_frozen_segmenter
+    from geomprompt.evaluation.protocols import default_protocol, make_protocol
     from geomprompt.models.io import load_prompt_checkpoint
 
+    device = runtime.resolve_device(cfg.device)
+    precision = runtime.resolve_precision(cfg.precision, device)
     if not Path(cfg.segmenter_checkpoint).exists():
         raise FileNotFoundError(
             f"--segmenter-checkpoint {cfg.segmenter_checkpoint} does not exist (an official "
@@ -49,7 +70,10 @@ def load_modules(cfg: Any, device: torch.device) -> tuple[nn.Module, nn.Module, 
     prompt = load_prompt_checkpoint(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter).module
     recovery = load_prompt_checkpoint(cfg.recovery_checkpoint, "recovery", cfg.segmenter).module
     seg = load_frozen_segmenter(cfg.segmenter, cfg.segmenter_checkpoint, device)
-    return seg, prompt.to(device).eval(), recovery.to(device).eval()
+    protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
+    return RoutingModules(
+        device, precision, seg, prompt.to(device).eval(), recovery.to(device).eval(), protocol
+    )
 
 
 def _sources(seg: nn.Module, prompt: nn.Module, recovery: nn.Module) -> dict[str, Any]:

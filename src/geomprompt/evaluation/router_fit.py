@@ -85,16 +85,16 @@ def _head_maps(data: str, count: int) -> list[np.ndarray]:
 def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     """Fit a router as ``cfg`` says; writes ``OUT/router.json``, ``OUT/fit.json`` and
     ``OUT/config.yaml``; returns what ``fit.json`` holds."""
-    from geomprompt import checks, runtime
+    from geomprompt import checks
     from geomprompt.config import check_config, write_config
-    from geomprompt.evaluation.protocols import default_protocol, make_protocol
-    from geomprompt.evaluation.routed import load_modules, run_routes
+    from geomprompt.evaluation.routed import load_routing, run_routes
     from geomprompt.routing.features import depth_features
     from geomprompt.routing.head import labelled_features, train_head
     from geomprompt.routing.health import KINDS, StatsHealth
-    from geomprompt.routing.policy import ROUTES, RouteSmoother, fit_policy
+    from geomprompt.routing.policy import RouteSmoother, fit_policy
     from geomprompt.routing.router import Router
     from geomprompt.routing.scoring import (
+        fixed_mious,
         health_of_frames,
         health_scores,
         oracle_routes,
@@ -108,10 +108,7 @@ def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     check_config(cfg)
     checks.output_folder("--out", cfg.out)
     checks.checkpoints_in_use(cfg, "fit-router")
-    dev = runtime.resolve_device(cfg.device)
-    precision = runtime.resolve_precision(cfg.precision, dev)
-    seg, prompt, recovery = load_modules(cfg, dev)
-    protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
+    dev, precision, seg, prompt, recovery, protocol = load_routing(cfg)
 
     maps = _head_maps(cfg.data, cfg.head_maps)
     stats = StatsHealth.calibrate(np.stack([depth_features(d) for d in maps]))
@@ -138,10 +135,7 @@ def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
             **health_scores(frames, health),
         }
     best = max(scores, key=lambda n: (scores[n]["auto_miou"], n == "head"))
-    fixed = {
-        f"always-{r}": round(stream_miou(frames.cms, [i] * len(images)), 2)
-        for i, r in enumerate(ROUTES)
-    }
+    fixed = {k: round(v, 2) for k, v in fixed_mious(frames.cms).items()}
     fit = {
         "segmenter": cfg.segmenter,
         "validation": where,

@@ -58,14 +58,14 @@ def _frame_records(frames, health, routes, oracle) -> list[dict[str, Any]]:
 def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     """Run the stream evaluation ``cfg`` describes and write its files; returns
     ``stream.json``'s content."""
-    from geomprompt import checks, runtime
+    from geomprompt import checks
     from geomprompt.config import check_config, write_config
     from geomprompt.data import RGBDDataset
-    from geomprompt.evaluation.protocols import default_protocol, make_protocol
-    from geomprompt.evaluation.routed import load_modules, run_routes
+    from geomprompt.evaluation.routed import load_routing, run_routes
     from geomprompt.routing.policy import ROUTES, RouteSmoother
     from geomprompt.routing.router import load_router
     from geomprompt.routing.scoring import (
+        fixed_mious,
         health_of_frames,
         health_scores,
         oracle_routes,
@@ -81,10 +81,7 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     checks.output_folder("--out", cfg.out)
     checks.checkpoints_in_use(cfg, "stream-eval")
     router = load_router(cfg.router)
-    dev = runtime.resolve_device(cfg.device)
-    precision = runtime.resolve_precision(cfg.precision, dev)
-    seg, prompt, recovery = load_modules(cfg, dev)
-    protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
+    dev, precision, seg, prompt, recovery, protocol = load_routing(cfg)
     dataset = RGBDDataset(cfg.data, cfg.split)
     images = list(range(len(dataset)))[: cfg.max_images] * cfg.passes
     frames = run_routes(
@@ -93,9 +90,7 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     )  # fmt: skip
     n = len(images)
     oracle = oracle_routes(frames.cms)
-    rows: dict[str, float] = {
-        f"always-{r}": stream_miou(frames.cms, [i] * n) for i, r in enumerate(ROUTES)
-    }
+    rows: dict[str, float] = fixed_mious(frames.cms)
     per_estimator: dict[str, Any] = {}
     for name in router.estimators:
         health = health_of_frames(frames, router.estimators[name])

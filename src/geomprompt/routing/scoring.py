@@ -13,6 +13,7 @@ from geomprompt.routing.policy import ROUTES, RoutePolicy, RouteSmoother, miou_o
 from geomprompt.routing.stream import StreamFrames
 
 __all__ = [
+    "fixed_mious",
     "frame_miou",
     "health_of_frames",
     "health_scores",
@@ -31,6 +32,12 @@ def stream_miou(cms: np.ndarray, routes: Sequence[int]) -> float:
     ``routes[i]``; ``cms`` is ``(N,3,K,K)``."""
     routes = np.asarray(routes, np.int64)
     return miou_of(cms[np.arange(len(routes)), routes].sum(0))
+
+
+def fixed_mious(cms: np.ndarray) -> dict[str, float]:
+    """``{"always-<route>": mIoU}``: every frame of ``cms`` ``(N,3,K,K)`` on one route."""
+    n = len(cms)
+    return {f"always-{r}": stream_miou(cms, [i] * n) for i, r in enumerate(ROUTES)}
 
 
 def frame_miou(cm: np.ndarray) -> float:
