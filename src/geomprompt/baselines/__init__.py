@@ -6,8 +6,6 @@ Importing the package is light: the controls (OpenCV) load on first use and the 
 their heavy dependencies only when built.
 """
 
-from typing import Any
-
 from geomprompt.baselines.sources import (
     SOURCES,
     DepthSourceInfo,
@@ -15,6 +13,7 @@ from geomprompt.baselines.sources import (
     source_label,
     source_names,
 )
+from geomprompt.lazy import lazy_attributes
 
 __all__ = [
     "HANDCRAFTED",
@@ -31,9 +30,6 @@ __all__ = [
 _HANDCRAFTED_NAMES = ("HANDCRAFTED", "HandcraftedParams", "handcrafted_depth", "minmax_to_u8")
 
 
-def __getattr__(name: str) -> Any:
-    if name in _HANDCRAFTED_NAMES:
-        from geomprompt.baselines import handcrafted
-
-        return getattr(handcrafted, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy_attributes(
+    __name__, dict.fromkeys(_HANDCRAFTED_NAMES, "handcrafted"), __all__
+)

@@ -9,7 +9,7 @@
 Names are imported lazily so that ``geomprompt --help`` does not import torch.
 """
 
-from typing import Any
+from geomprompt.lazy import lazy_attributes
 
 #: The rows of the efficiency table, in order (``geomprompt bench --models``).
 DEFAULT_MODELS: tuple[str, ...] = (
@@ -37,10 +37,4 @@ _WHERE = {
 }
 __all__ = sorted([*_WHERE, "DEFAULT_MODELS"])
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"geomprompt.benchmark.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'geomprompt.benchmark' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)

@@ -7,14 +7,8 @@ See :mod:`geomprompt.export.onnx` for the tracing-friendly wrappers and the veri
 import torch.
 """
 
-from typing import Any
+from geomprompt.lazy import lazy_attributes
 
 __all__ = ["PromptOnnxModel", "SegmentOnnxModel", "export_onnx", "nmf_bases_spread", "verify_onnx"]
 
-
-def __getattr__(name: str) -> Any:
-    if name in __all__:
-        from geomprompt.export import onnx
-
-        return getattr(onnx, name)
-    raise AttributeError(f"module 'geomprompt.export' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_attributes(__name__, dict.fromkeys(__all__, "onnx"), __all__)

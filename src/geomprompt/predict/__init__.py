@@ -10,7 +10,7 @@
 Names are imported lazily so that ``geomprompt --help`` does not import torch.
 """
 
-from typing import Any
+from geomprompt.lazy import lazy_attributes
 
 __all__ = [
     "Pipeline",
@@ -32,14 +32,4 @@ _WHERE = {
     "run_predict": "cli",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"geomprompt.predict.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'geomprompt.predict' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)

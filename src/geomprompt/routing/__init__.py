@@ -17,7 +17,7 @@ sensor input, GeomPrompt-Recovery or GeomPrompt (docs/routing.md).
 Names are imported lazily so that ``geomprompt --help`` does not import torch.
 """
 
-from typing import Any
+from geomprompt.lazy import lazy_attributes
 
 __all__ = [
     "ROUTES",
@@ -43,14 +43,4 @@ _WHERE = {
     "health_latency": "bench",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _WHERE:
-        import importlib
-
-        return getattr(importlib.import_module(f"geomprompt.routing.{_WHERE[name]}"), name)
-    raise AttributeError(f"module 'geomprompt.routing' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)
