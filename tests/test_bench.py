@@ -94,6 +94,14 @@ def test_fast_paths_agree_with_eager(name, tmp_path):
             out = fn(rgb) if depth is None else fn(rgb, depth)
             assert out.dtype == torch.float32 and out.shape == ref.shape
             assert (out - ref).abs().max() <= tol, path
+        # the whole-frame table re-makes the engine per thread count (a session built for all
+        # cores once timed its "1 thread" row on both)
+        ort = build_fast_path("onnxruntime", model, rgb, depth, workdir=tmp_path, threads=2)
+        assert ort.session.get_session_options().intra_op_num_threads == 2
+        one = ort.make(1)
+        assert one.session.get_session_options().intra_op_num_threads == 1
+        args = (rgb,) if depth is None else (rgb, depth)
+        assert torch.allclose(one(*args), ort(*args), atol=1e-6)
     assert any(p.is_floating_point() and p.dtype == torch.float32 for p in model.parameters())
 
 
@@ -171,6 +179,32 @@ def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
     assert main(["bench", "--models", "nope", "--out", str(out)]) == 2
     assert "unknown bench model" in capsys.readouterr().err
     assert set(DEFAULT_MODELS) >= {"geomprompt_fastest", "metric3d_vits", "da2_vitb"}
+
+
+def test_frame_threads_all_means_every_core_even_after_threads(monkeypatch, tmp_path):
+    """``--threads 1 --frame-threads 1,all``: ``all`` is the machine's cores, not the thread
+    count ``--threads`` just set (a run measured only 1 thread twice that way)."""
+    import geomprompt.benchmark.bench as bench
+    from geomprompt import runtime
+
+    saved = torch.get_num_threads()
+    cores = runtime.cpu_cores()
+    torch.set_num_threads(1)
+    assert runtime.cpu_cores() == cores >= 1  # not torch's (just changed) thread count
+    seen = {}
+
+    def fake_run_bench(**kwargs):
+        seen.update(kwargs)
+        return {"markdown": "Device: fake\n", "checks": {}}
+
+    monkeypatch.setattr(bench, "run_bench", fake_run_bench)
+    monkeypatch.setattr(runtime, "cpu_cores", lambda: 7)
+    try:
+        args = ["bench", "--models", "geomprompt", "--threads", "1", "--frame-threads", "1,all"]
+        assert main([*args, "--out", str(tmp_path / "b.json")]) == 0
+    finally:
+        torch.set_num_threads(saved)
+    assert seen["frame_threads"] == [1, 7]
 
 
 def test_da2_plain_attention_variant_switches_kernel_not_weights():

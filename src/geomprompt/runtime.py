@@ -97,6 +97,17 @@ def resolve_precision(precision: str, device: torch.device) -> str:
 
 
 @functools.cache
+def cpu_cores() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one), at least 1.
+
+    What ``all`` means in thread-count options: unlike ``torch.get_num_threads()`` it does not
+    change when a command has set torch's thread count.
+    """
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
 def cpu_has_bf16() -> bool:
     """Whether this CPU multiplies bf16 in hardware: AVX512-BF16 or AMX on x86, the BF16
     extension on Arm (Linux ``/proc/cpuinfo`` flags). Elsewhere ``False``: without it PyTorch

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from geomprompt.benchmark.fast import build_fast_path
-from geomprompt.benchmark.frame import frame_markdown, matmul_peak
+from geomprompt.benchmark.frame import frame_markdown, matmul_peak, openvino_matmul_peak, roofline
 from geomprompt.benchmark.judge import judge_paths, load_judge
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
@@ -55,6 +55,38 @@ def test_judge_scores_paths_against_eager(judge_dir, tmp_path):
 
 def test_matmul_peak_is_measured():
     assert matmul_peak(torch.float32, 1, n=128, repeats=2) > 0
+    assert openvino_matmul_peak("fp32", 1, n=128, repeats=2) > 0
+    assert openvino_matmul_peak("int8", 1, n=128, repeats=2) > 0
+    with pytest.raises(ValueError, match="choose fp32 or int8"):
+        openvino_matmul_peak("fp16", 1)
+
+
+def test_roofline_fractions_and_ceiling():
+    """Each path against the peak of its precision; the ceiling is the best peak over eager's
+    achieved rate (known answer: 10 GMACs in 500 ms = 20 GMAC/s)."""
+    stages = {
+        f"geomprompt:{p}": {"latency_ms": {"median": ms}}
+        for p, ms in (("eager_fp32", 500.0), ("openvino_int8", 250.0), ("bf16_weights", 200.0))
+    }
+    stages["dformer_base:torch"] = {"latency_ms": {"median": 1000.0}}
+    stages["unknown:torch"] = {"latency_ms": {"median": 1.0}}
+    roof = roofline(stages, {"geomprompt": 10.0, "dformer_base": 40.0},
+                    {"fp32": 40.0, "bf16": 2.0, "int8": 80.0})  # fmt: skip
+    paths = roof["paths"]
+    assert set(paths) == {"geomprompt:eager_fp32", "geomprompt:openvino_int8",
+                          "geomprompt:bf16_weights", "dformer_base:torch"}  # fmt: skip
+    assert paths["geomprompt:eager_fp32"]["fraction_of_peak"] == pytest.approx(0.5)
+    assert paths["geomprompt:openvino_int8"] == {
+        "achieved_gmacs": pytest.approx(40.0), "fraction_of_peak": pytest.approx(0.5),
+        "peak": "int8"}  # fmt: skip
+    assert paths["geomprompt:bf16_weights"]["fraction_of_peak"] == pytest.approx(25.0)
+    assert paths["dformer_base:torch"]["peak"] == "fp32"
+    assert roof["ceiling"] == {"peak": "int8", "eager_fp32_gmacs": pytest.approx(20.0),
+                               "max_speedup": pytest.approx(4.0)}  # fmt: skip
+    md = frame_markdown({"threads": {}, "roofline": {"1": roof}})
+    assert "80.0 GMAC/s int8" in md[-2] and "at most 4.00x" in md[-1]
+    assert "ceiling" not in roofline({"x:eager_fp32": stages["dformer_base:torch"]}, {"x": 1.0},
+                                     {"fp32": 1.0, "bf16": 1.0})  # fmt: skip
 
 
 def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
@@ -97,8 +129,12 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
     assert {r["path"] for r in gp_rows} >= {"eager_fp32"} and len(gp_rows) >= 2
     assert all(r["end_to_end_ms"]["median"] > 0 for r in block["frames"])
     roof = frame["roofline"]["1"]
-    assert roof["peak_gmacs"]["fp32"] > 0 and roof["peak_gmacs"]["bf16"] > 0
+    assert min(roof["peak_gmacs"][k] for k in ("fp32", "bf16", "int8")) > 0
     assert 0 < roof["paths"]["geomprompt:eager_fp32"]["fraction_of_peak"]
+    assert roof["paths"]["da2_vitb:openvino_int8"]["peak"] == "int8"
+    assert roof["ceiling"]["max_speedup"] == pytest.approx(
+        max(roof["peak_gmacs"].values()) / roof["paths"]["geomprompt:eager_fp32"]["achieved_gmacs"]
+    )
     assert "Roofline, 1 thread(s)" in "\n".join(frame_markdown(frame))
     summary = report["frame"]["summary"]["dformer_base"]
     assert summary["da2_over_geomprompt"] == pytest.approx(
@@ -109,7 +145,10 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
     assert {
         "fastest_5x_faster_than_eager_fp32",
         "e2e_geomprompt_dformer_base_faster_than_da2_vitb",
+        "cpu_ceiling_allows_5x",
     } <= set(checks)
+    assert checks["cpu_ceiling_allows_5x"] == (roof["ceiling"]["max_speedup"] >= 5.0)
     assert {"fastest_judged_agreement_99", "fastest_demo_miou_change_at_most_0_5"} <= set(checks)
     md = report["markdown"]
     assert "Whole frame" in md and "Roofline" in md and "judged agreement" in md
+    assert "Ceiling, 1 thread(s)" in md

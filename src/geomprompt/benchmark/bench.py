@@ -377,9 +377,9 @@ def run_bench(
     frame_segs = {k: entries[k].module for k in SEGMENTER_ROWS if k in entries}
     if fastest is not None and frame_segs and dev.type == "cpu" and frame_threads != []:
         from geomprompt.benchmark.frame import run_frame_bench
+        from geomprompt.runtime import cpu_cores
 
-        all_threads = torch.get_num_threads()
-        counts = sorted(set(frame_threads or [1, all_threads]))
+        counts = sorted(set(frame_threads or [1, cpu_cores()]))
         prompt_paths = {"eager_fp32": fast_fns["eager_fp32"][0]}
         prompt_paths[fastest["path"]] = fast_fns[fastest["path"]][0]
         da2 = (
@@ -410,6 +410,7 @@ def run_bench(
         "device_type": dev.type,
         "torch": torch.__version__,
         "frame_hw": list(size),
+        "threads": torch.get_num_threads(),
         "precision": dtype,
         "runs": runs,
         "warmup": warmup,

@@ -116,7 +116,7 @@ def run_bench_config(cfg: BenchConfig) -> dict:
     ``.config.yaml``; returns the report."""
     import torch
 
-    from geomprompt import checks
+    from geomprompt import checks, runtime
     from geomprompt.benchmark.bench import run_bench
     from geomprompt.benchmark.fast import FAST_PATHS
     from geomprompt.config import check_config
@@ -166,9 +166,7 @@ def run_bench_config(cfg: BenchConfig) -> dict:
         judge=cfg.judge,
         calibration_frames=cfg.calibration_frames,
         frame_threads=[
-            torch.get_num_threads() if t == "all" else int(t)
-            for t in cfg.frame_threads
-            if t != "none"
+            runtime.cpu_cores() if t == "all" else int(t) for t in cfg.frame_threads if t != "none"
         ],
         frame_runs=cfg.frame_runs,
         router=cfg.router,

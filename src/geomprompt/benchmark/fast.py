@@ -240,17 +240,23 @@ def _onnxruntime_path(
     folder = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="gp_ort_"))
     hw = tuple(example_rgb.shape[-2:])
     path = export_onnx(PromptOnnxModel(module), folder / "prompt.onnx", example_hw=hw)
-    session = onnx_session(path, threads)
 
-    def run(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
-        feed = {"rgb": rgb.detach().float().numpy()}
-        if depth is not None:  # the graph takes 0..255 depth (B,1,H,W)
-            d = (depth[:, :1].float() * DEPTH_STD + DEPTH_MEAN) * 255.0
-            feed["depth"] = d.numpy()
-        return torch.from_numpy(session.run(None, feed)[0])
+    def make(n_threads: int | None) -> PromptFn:
+        session = onnx_session(path, n_threads)
 
-    run.onnx_path = str(path)  # type: ignore[attr-defined]
-    return run
+        def run(rgb: Tensor, depth: Tensor | None = None) -> Tensor:
+            feed = {"rgb": rgb.detach().float().numpy()}
+            if depth is not None:  # the graph takes 0..255 depth (B,1,H,W)
+                d = (depth[:, :1].float() * DEPTH_STD + DEPTH_MEAN) * 255.0
+                feed["depth"] = d.numpy()
+            return torch.from_numpy(session.run(None, feed)[0])
+
+        run.make = make  # type: ignore[attr-defined]  # the same graph at other thread counts
+        run.onnx_path = str(path)  # type: ignore[attr-defined]
+        run.session = session  # type: ignore[attr-defined]
+        return run
+
+    return make(threads)
 
 
 # ----------------------------------------------------------------------------------- timing

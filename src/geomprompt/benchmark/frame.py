@@ -11,8 +11,12 @@ each frozen segmenter of a bench run (DFormer-Base, GeminiFusion MiT-B3):
 * the prompt alone, the segmenter alone and the two end to end (the DA2 rows include resizing the
   frame to DA2's input and turning its inverse depth into the segmenter's depth input), at each
   thread count (``1`` and all cores by default);
-* the roofline: the machine's matrix-multiply peak measured here (``torch.mm``, fp32 and bf16, at
-  each thread count) and each prompt's achieved multiply-adds per second as a fraction of it.
+* the roofline: the machine's matrix-multiply peak measured here at each thread count (fp32: the
+  better of ``torch.mm`` and OpenVINO's fp32 FullyConnected; bf16: ``torch.mm``; INT8: OpenVINO's
+  u8 x i8 FullyConnected, the kernel NNCF's INT8 graphs run), each path's achieved multiply-adds
+  per second as a fraction of the peak of its precision, and the *ceiling*: the best peak over
+  eager fp32's achieved rate, the largest speedup any path that does GeomPrompt's multiply-adds
+  can have on this CPU (a path can only beat it by doing less work).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from torch import Tensor, nn
 
 from geomprompt.benchmark.fast import latency_stats, time_interleaved
 
-__all__ = ["matmul_peak", "run_frame_bench"]
+__all__ = ["matmul_peak", "openvino_matmul_peak", "roofline", "run_frame_bench"]
 
 #: The DA2 paths tried for its fastest path (timing only: random weights).
 DA2_PATHS: tuple[str, ...] = ("eager_fp32", "openvino_fp32", "openvino_int8")
@@ -49,6 +53,97 @@ def matmul_peak(dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 
     finally:
         torch.set_num_threads(saved)
     return n**3 / best / 1e9
+
+
+def openvino_matmul_peak(
+    precision: str, threads: int, n: int = 1024, repeats: int = 8
+) -> float | None:
+    """Best measured throughput of OpenVINO's CPU FullyConnected on ``(n,n) x (n,n)``, GMAC/s.
+
+    ``precision``: ``"fp32"``, or ``"int8"`` (activations and weights through FakeQuantize, which
+    OpenVINO's low-precision transformations run as a u8 x i8 kernel, as in NNCF's graphs).
+    None when OpenVINO is not installed.
+    """
+    if precision not in ("fp32", "int8"):
+        raise ValueError(f"precision {precision!r}: choose fp32 or int8")
+    try:
+        import numpy as np
+        import openvino as ov
+        import openvino.opset13 as ops
+    except ImportError:
+        return None
+
+    def fake_quant(node: Any, levels: int) -> Any:
+        lo, hi = (ops.constant(np.array(v, dtype=np.float32)) for v in (-4.0, 4.0))
+        return ops.fake_quantize(node, lo, hi, lo, hi, levels)
+
+    rng = np.random.default_rng(0)
+    x = ops.parameter([n, n], np.float32, name="x")
+    w = ops.constant(rng.standard_normal((n, n), dtype=np.float32))
+    if precision == "int8":
+        y = ops.matmul(fake_quant(x, 256), fake_quant(w, 255), False, True)
+    else:
+        y = ops.matmul(x, w, False, True)
+    config = {"INFERENCE_NUM_THREADS": int(threads), "INFERENCE_PRECISION_HINT": "f32"}
+    request = ov.Core().compile_model(ov.Model([y], [x]), "CPU", config).create_infer_request()
+    feed = {0: rng.standard_normal((n, n), dtype=np.float32)}
+    request.infer(feed)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        request.infer(feed)
+        best = min(best, time.perf_counter() - t0)
+    return n**3 / best / 1e9
+
+
+def _peaks(threads: int) -> dict[str, float]:
+    """The measured peaks of one thread count: ``{"fp32", "bf16"[, "int8"]}`` in GMAC/s."""
+    ov_fp32 = openvino_matmul_peak("fp32", threads)
+    peaks = {
+        "fp32": max(matmul_peak(torch.float32, threads), ov_fp32 or 0.0),
+        "bf16": matmul_peak(torch.bfloat16, threads),
+    }
+    int8 = openvino_matmul_peak("int8", threads) if ov_fp32 is not None else None
+    if int8 is not None:
+        peaks["int8"] = int8
+    return peaks
+
+
+def roofline(
+    stages: dict[str, Any], macs: dict[str, float], peaks: dict[str, float]
+) -> dict[str, Any]:
+    """Achieved GMAC/s of each timed stage against the peak of its precision, and the ceiling.
+
+    Args:
+        stages: ``{"<model>:<path>": {"latency_ms": {"median": ...}}}`` of one thread count.
+        macs: GMACs (with attention) per model key.
+        peaks: measured peaks in GMAC/s (``fp32``, ``bf16``, optionally ``int8``).
+
+    Returns:
+        ``{"peak_gmacs": peaks, "paths": {key: {...}}, "ceiling": {...}}``; ``ceiling`` (when
+        GeomPrompt's eager fp32 row was timed): ``max_speedup`` = best peak / eager's achieved.
+    """
+    out: dict[str, Any] = {"peak_gmacs": peaks, "paths": {}}
+    for key, info in stages.items():
+        model, path = key.split(":")[0], key.split(":")[-1]
+        if model not in macs or "latency_ms" not in info:
+            continue
+        kind = next((k for k in ("bf16", "int8") if k in path and k in peaks), "fp32")
+        achieved = macs[model] / (info["latency_ms"]["median"] / 1e3)
+        out["paths"][key] = {
+            "achieved_gmacs": achieved,
+            "fraction_of_peak": achieved / peaks[kind],
+            "peak": kind,
+        }
+    eager = out["paths"].get("geomprompt:eager_fp32")
+    if eager:
+        best = max(peaks, key=lambda k: peaks[k])
+        out["ceiling"] = {
+            "peak": best,
+            "eager_fp32_gmacs": eager["achieved_gmacs"],
+            "max_speedup": peaks[best] / eager["achieved_gmacs"],
+        }
+    return out
 
 
 def _rethread(fn: Callable[..., Tensor], threads: int | None) -> Callable[..., Tensor]:
@@ -182,24 +277,8 @@ def run_frame_bench(
             )
         finally:
             torch.set_num_threads(saved)
-        peaks = {
-            "fp32": matmul_peak(torch.float32, t),
-            "bf16": matmul_peak(torch.bfloat16, t),
-        }
-        out["roofline"][str(t)] = {"peak_gmacs": peaks, "paths": {}}
         stages = out["threads"][str(t)]["stages"]
-        for key, info in stages.items():
-            model = key.split(":")[0]
-            if model not in macs or "latency_ms" not in info:
-                continue
-            path = key.split(":")[-1]
-            peak = peaks["bf16"] if "bf16" in path else peaks["fp32"]
-            achieved = macs[model] / (info["latency_ms"]["median"] / 1e3)
-            out["roofline"][str(t)]["paths"][key] = {
-                "achieved_gmacs": achieved,
-                "fraction_of_peak": achieved / peak,
-                "peak": "bf16" if "bf16" in path else "fp32",
-            }
+        out["roofline"][str(t)] = roofline(stages, macs, _peaks(t))
     return out
 
 
@@ -307,15 +386,22 @@ def frame_markdown(frame: dict[str, Any]) -> list[str]:
                 f"{e2e['p90']:.1f} |"
             )
     for t, roof in frame["roofline"].items():
-        peaks = roof["peak_gmacs"]
+        peaks = ", ".join(f"{v:.1f} GMAC/s {k}" for k, v in roof["peak_gmacs"].items())
         parts = [
             f"{k} {v['achieved_gmacs']:.1f} GMAC/s = {100 * v['fraction_of_peak']:.1f}% of "
             f"{v['peak']}"
             for k, v in roof["paths"].items()
         ]
         lines.append(
-            f"\nRoofline, {t} thread(s): measured torch.mm peak {peaks['fp32']:.1f} GMAC/s fp32, "
-            f"{peaks['bf16']:.1f} GMAC/s bf16 (INT8 paths are compared with the fp32 peak); "
-            "achieved (multiply-adds with attention / median latency): " + "; ".join(parts) + "."
+            f"\nRoofline, {t} thread(s): measured matrix-multiply peaks {peaks}; achieved "
+            "(multiply-adds with attention / median latency): " + "; ".join(parts) + "."
         )
+        ceiling = roof.get("ceiling")
+        if ceiling:
+            lines.append(
+                f"Ceiling, {t} thread(s): eager fp32 GeomPrompt runs "
+                f"{ceiling['eager_fp32_gmacs']:.1f} GMAC/s; the best peak ({ceiling['peak']}) "
+                f"allows at most {ceiling['max_speedup']:.2f}x over it for any path that does "
+                "the same multiply-adds."
+            )
     return lines

@@ -46,6 +46,9 @@ def checks(report: dict[str, Any]) -> dict[str, Any]:
         if judged and "agreement" in judged:
             checks["fastest_judged_agreement_99"] = judged["agreement"] >= 0.99
             checks["fastest_demo_miou_change_at_most_0_5"] = abs(judged["miou_change"]) <= 0.5
+        ceiling = _ceiling(report)
+        if ceiling:  # NO: no path doing GeomPrompt's multiply-adds can reach 5x on this CPU
+            checks["cpu_ceiling_allows_5x"] = ceiling["max_speedup"] >= 5.0
     health = report.get("health_check")
     if health and health.get("ratio") is not None:
         checks["health_check_at_most_5pct_of_geomprompt"] = health["ratio"] <= 0.05
@@ -54,6 +57,15 @@ def checks(report: dict[str, Any]) -> dict[str, Any]:
             r["e2e_da2_vitb_over_geomprompt_dformer_base"] > 1.0
         )
     return checks
+
+
+def _ceiling(report: dict[str, Any]) -> dict[str, Any] | None:
+    """The roofline ceiling at the thread count the models were timed at (else the most)."""
+    roofs = (report.get("frame") or {}).get("roofline") or {}
+    if not roofs:
+        return None
+    roof = roofs.get(str(report.get("threads"))) or roofs[max(roofs, key=int)]
+    return roof.get("ceiling")
 
 
 def _fmt(v: Any, spec: str = ".1f") -> str:
