@@ -119,6 +119,27 @@ def test_latency_helpers():
     assert stats["median"] == 3.0 and stats["min"] == 1.0 and stats["p90"] == 5.0
 
 
+def test_a_path_is_kept_only_if_faster_and_agreeing():
+    """Issue 18: "keep only what is faster and agrees". A faster path under 99% agreement (the
+    INT8 graph judged 90.6% through a trained segmenter) is not kept and not the fastest."""
+    from geomprompt.benchmark.fast import finish_fast_paths
+
+    paths = {
+        name: {"description": name, "seg_agreement": agree}
+        for name, agree in (("eager_fp32", 1.0), ("int8", 0.906), ("ort", 1.0), ("slow", 1.0))
+    }
+    paths["broken"] = {"description": "could not be built"}
+    times = {"fast:eager_fp32": [10.0] * 3, "fast:int8": [6.0] * 3, "fast:ort": [8.0] * 3}
+    times["fast:slow"] = [12.0] * 3
+    fastest = finish_fast_paths(paths, times)
+    assert {n: p["kept"] for n, p in paths.items()} == {
+        "eager_fp32": False, "int8": False, "ort": True, "slow": False, "broken": False}  # fmt: skip
+    assert paths["int8"]["faster"] and not paths["slow"]["faster"]
+    assert fastest["path"] == "ort" and fastest["speedup_vs_eager_fp32"] == pytest.approx(1.25)
+    del times["fast:ort"]
+    assert finish_fast_paths(paths, times)["path"] == "eager_fp32"  # none kept: the reference
+
+
 def test_input_sizes_per_model():
     s = input_sizes(480, 640)
     assert s["da2_vitb"] == (518, 686) and s["geomprompt"] == (480, 640)

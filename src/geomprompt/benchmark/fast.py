@@ -396,9 +396,10 @@ def evaluate_fast_paths(
 def finish_fast_paths(
     paths: dict[str, dict[str, Any]], times: dict[str, list[float]], min_agreement: float = 0.99
 ) -> dict[str, Any] | None:
-    """Add latency, speedup over eager fp32 and the keep decision to each path's info (in place);
-    return the ``geomprompt_fastest`` record (the fastest kept path that agrees on at least
-    ``min_agreement`` of the pixels), or None if there is no eager reference."""
+    """Add latency, speedup over eager fp32 and the keep decision to each path's info (in place):
+    a path is kept when it measured faster than eager fp32 and agrees on at least
+    ``min_agreement`` of the pixels. Return the ``geomprompt_fastest`` record (the fastest kept
+    path; eager fp32 if none), or None if there is no eager reference."""
     if "fast:eager_fp32" not in times:
         return None
     base = latency_stats(times["fast:eager_fp32"])["median"]
@@ -412,10 +413,10 @@ def finish_fast_paths(
         info["latency_ms"] = stats
         info["speedup_vs_eager_fp32"] = base / stats["median"]
         info["faster"] = name != "eager_fp32" and stats["median"] < base
-        info["kept"] = info["faster"]
-        if info["kept"] and info.get("seg_agreement", 0.0) >= min_agreement:
-            if best is None or stats["median"] < best[0]:
-                best = (stats["median"], name)
+        # kept: faster and agreeing (the judged agreement when a judge replaced the random one)
+        info["kept"] = info["faster"] and info.get("seg_agreement", 0.0) >= min_agreement
+        if info["kept"] and (best is None or stats["median"] < best[0]):
+            best = (stats["median"], name)
     name = best[1] if best else "eager_fp32"
     chosen = paths[name]
     return {
