@@ -140,6 +140,27 @@ def test_a_path_is_kept_only_if_faster_and_agreeing():
     assert finish_fast_paths(paths, times)["path"] == "eager_fp32"  # none kept: the reference
 
 
+def test_matmul_peak_shrinks_the_product_of_a_slow_kernel(monkeypatch):
+    """A kernel at 0.1 GMAC/s (as emulated bf16 runs) is measured on a product of about
+    ``target_s``, not on 1024x1024 (10 s a call), and its rate is what it runs at."""
+    import time
+
+    from geomprompt.benchmark import frame
+
+    sizes = []
+
+    def slow_mm(a, b):
+        sizes.append(a.shape[0])
+        time.sleep(a.shape[0] ** 3 / 1e8)
+        return a
+
+    monkeypatch.setattr(frame.torch, "mm", slow_mm)
+    rate = frame.matmul_peak(torch.float32, 1, repeats=3, target_s=0.05)
+    n = round((1e8 * 0.05) ** (1 / 3))  # 171: a product of 0.05 s at 0.1 GMAC/s
+    assert sizes[0] == 128 and abs(sizes[-1] - n) <= 0.1 * n and 1024 not in sizes
+    assert 0.07 < rate < 0.1 + 1e-6  # GMAC/s (sleep only overshoots)
+
+
 def test_input_sizes_per_model():
     s = input_sizes(480, 640)
     assert s["da2_vitb"] == (518, 686) and s["geomprompt"] == (480, 640)

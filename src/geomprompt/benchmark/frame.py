@@ -37,13 +37,30 @@ __all__ = ["matmul_peak", "openvino_matmul_peak", "roofline", "run_frame_bench"]
 DA2_PATHS: tuple[str, ...] = ("eager_fp32", "openvino_fp32", "openvino_int8")
 
 
-def matmul_peak(dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 8) -> float:
-    """Best measured ``torch.mm`` throughput of two ``(n,n)`` matrices, in GMAC/s."""
+def matmul_peak(
+    dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 8, target_s: float = 0.2
+) -> float:
+    """Best measured ``torch.mm`` throughput of two ``(n,n)`` matrices, in GMAC/s.
+
+    Where one product of ``n`` would take over ``target_s`` (bf16 on a CPU without bf16
+    hardware runs about 50-100x below fp32), ``n`` shrinks, to no less than 128, to a product
+    of about ``target_s``, so the measurement takes a second or two instead of half a minute per
+    thread count. Such a kernel is then measured on a smaller product (an emulated bf16 kernel
+    ran about 1.0 GMAC/s at n = 400-600 and 0.4 at n = 1024 on a 2-core AVX2 CPU): far below fp32 either
+    way, which is all the roofline needs of it.
+    """
     saved = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
         with torch.inference_mode():
+            small = min(n, 128)
+            a = torch.randn(small, small).to(dtype)
+            torch.mm(a, a)
+            t0 = time.perf_counter()
+            torch.mm(a, a)
+            rate = small**3 / max(time.perf_counter() - t0, 1e-9)
+            n = max(small, min(n, int((rate * target_s) ** (1 / 3))))
+            a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
             torch.mm(a, b)
             best = float("inf")
             for _ in range(repeats):
