@@ -96,7 +96,6 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return precision
 
 
-@functools.cache
 def cpu_cores() -> int:
     """The CPUs this process may run on (its affinity mask where the OS has one), at least 1.
 
@@ -108,6 +107,7 @@ def cpu_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+@functools.cache
 def cpu_has_bf16() -> bool:
     """Whether this CPU multiplies bf16 in hardware: AVX512-BF16 or AMX on x86, the BF16
     extension on Arm (Linux ``/proc/cpuinfo`` flags). Elsewhere ``False``: without it PyTorch

@@ -45,9 +45,9 @@ def matmul_peak(
     Where one product of ``n`` would take over ``target_s`` (bf16 on a CPU without bf16
     hardware runs about 50-100x below fp32), ``n`` shrinks, to no less than 128, to a product
     of about ``target_s``, so the measurement takes a second or two instead of half a minute per
-    thread count. Such a kernel is then measured on a smaller product (an emulated bf16 kernel
-    ran about 1.0 GMAC/s at n = 400-600 and 0.4 at n = 1024 on a 2-core AVX2 CPU): far below fp32 either
-    way, which is all the roofline needs of it.
+    thread count. Such a kernel is then measured on a smaller product (an emulated bf16
+    kernel ran about 1.0 GMAC/s at n = 400-600 and 0.4 at n = 1024 on a 2-core AVX2 CPU): far
+    below fp32 either way, which is all the roofline needs of it.
     """
     saved = torch.get_num_threads()
     torch.set_num_threads(threads)
