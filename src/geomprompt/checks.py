@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from geomprompt.config import flag
+from geomprompt.constants import METHOD_LABELS
 
 __all__ = [
     "at_least",
@@ -235,11 +236,7 @@ _FIELD_KINDS = {
     "prompt_checkpoint": "geomprompt",
     "recovery_checkpoint": "recovery",
 }
-_KIND_LABELS = {
-    "segmenter": "segmenter",
-    "geomprompt": "GeomPrompt",
-    "recovery": "GeomPrompt-Recovery",
-}
+_KIND_LABELS = {"segmenter": "segmenter", **METHOD_LABELS}
 _KIND_SOURCES = {
     "segmenter": "the frozen segmenter's weights (an official file or a `geomprompt "
     "train-segmenter` run)",

@@ -18,5 +18,17 @@ DEPTH_STD: float = 0.28
 #: Label value that every loss and metric ignores.
 IGNORE_INDEX: int = 255
 
+#: The two prompt methods: their registered model, the flag that takes their checkpoint and
+#: their name in messages.
+PROMPT_METHODS: dict[str, str] = {
+    "geomprompt": "geomprompt_vits16",
+    "recovery": "geomprompt_recovery_vits16",
+}
+PROMPT_FLAGS: dict[str, str] = {
+    "geomprompt": "--prompt-checkpoint",
+    "recovery": "--recovery-checkpoint",
+}
+METHOD_LABELS: dict[str, str] = {"geomprompt": "GeomPrompt", "recovery": "GeomPrompt-Recovery"}
+
 #: The evaluation protocols (``geomprompt.data.transforms.eval_views``; docs/protocols.md).
 EVAL_PROTOCOLS: tuple[str, ...] = ("dformer", "authors", "geminifusion", "single")

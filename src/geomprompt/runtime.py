@@ -107,20 +107,30 @@ def cpu_cores() -> int:
     return max(1, os.cpu_count() or 1)
 
 
+#: The CPU flags that mean bf16 matrix products in hardware (x86 AVX512-BF16 / AMX, Arm BF16).
+BF16_FLAGS: tuple[str, ...] = ("avx512_bf16", "amx_bf16", "bf16")
+
+
 @functools.cache
-def cpu_has_bf16() -> bool:
-    """Whether this CPU multiplies bf16 in hardware: AVX512-BF16 or AMX on x86, the BF16
-    extension on Arm (Linux ``/proc/cpuinfo`` flags). Elsewhere ``False``: without it PyTorch
-    emulates bf16 and a bf16 step costs several times an fp32 one (10x seen on an AVX2 CPU)."""
+def cpu_flags() -> frozenset[str]:
+    """This CPU's feature flags (Linux ``/proc/cpuinfo``: x86 ``flags``, Arm ``Features``);
+    empty where the OS does not say."""
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
                 if line.startswith(("flags", "Features")):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"avx512_bf16", "amx_bf16", "bf16"})
+                    return frozenset(line.split(":", 1)[1].split())
     except OSError:
         pass
-    return False
+    return frozenset()
+
+
+@functools.cache
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (:data:`BF16_FLAGS`). Elsewhere ``False``:
+    without it PyTorch and OpenVINO emulate bf16 and a bf16 step costs several times an fp32 one
+    (10x seen on an AVX2 CPU)."""
+    return bool(cpu_flags() & set(BF16_FLAGS))
 
 
 def autocast(device: torch.device, precision: str) -> AbstractContextManager:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from geomprompt import runtime
 from geomprompt.cli import main
 from geomprompt.export import openvino as gov
 from geomprompt.export.onnx import PromptOnnxModel, SegmentOnnxModel, _example_inputs
@@ -54,7 +55,7 @@ def test_calibration_inputs_from_data_or_the_generator(tmp_path):
 
 
 def test_bf16_is_refused_on_a_cpu_without_it(monkeypatch):
-    monkeypatch.setattr(gov, "cpu_supports_bf16", lambda: False)
+    monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: False)
     model = gov.to_openvino(PromptOnnxModel(tiny_prompt()), (64, 64))
     with pytest.raises(ValueError, match="needs a CPU with bf16 support"):
         gov.OpenVinoRunner(model, "bf16")

@@ -33,6 +33,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from geomprompt import runtime
+
 __all__ = [
     "FAST_PATHS",
     "FastPath",
@@ -92,15 +94,8 @@ def list_fast_paths(device: str, compile: bool = True) -> list[str]:
 
 
 def cpu_bf16_support() -> dict[str, bool]:
-    """Which bf16 instructions this CPU advertises (``/proc/cpuinfo`` flags; Linux only)."""
-    flags: set[str] = set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                flags = set(line.split(":", 1)[1].split())
-                break
-    except OSError:
-        pass
+    """Which bf16-related instructions this CPU advertises (:func:`geomprompt.runtime.cpu_flags`)."""
+    flags = runtime.cpu_flags()
     return {f: f in flags for f in ("avx512_bf16", "amx_bf16", "amx_tile", "avx512f")}
 
 

@@ -207,13 +207,13 @@ def _da2_path(name: str, model: nn.Module, x: Tensor, threads: int | None):
 def _da2_to_prompt(inv: Tensor, hw: tuple[int, int]) -> Tensor:
     """DA2 inverse depth ``(1,h,w)`` -> the segmenter's depth input ``(1,3,H,W)``: resized,
     inverted and min-max scaled to 0..255 as the da2 depth source does, then normalised."""
-    from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+    from geomprompt.models.depth_space import normalise_depth
 
     x = F.interpolate(inv.float()[:, None], size=hw, mode="bilinear", align_corners=True)
     x = (x - x.amin()) / (x.amax() - x.amin()).clamp_min(1e-6)
     depth = 1.0 / x.clamp_min(0.01)
     depth = (depth - depth.amin()) / (depth.amax() - depth.amin()).clamp_min(1e-6)
-    return (depth.expand(-1, 3, -1, -1) - DEPTH_MEAN) / DEPTH_STD
+    return normalise_depth(depth * 255.0)
 
 
 def _segmenter_engines(seg: nn.Module, rgb: Tensor, threads: int | None, seed: int):

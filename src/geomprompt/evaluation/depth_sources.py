@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from geomprompt.baselines.handcrafted import HANDCRAFTED, HandcraftedParams, handcrafted_depth
 from geomprompt.baselines.sources import SOURCES
+from geomprompt.constants import PROMPT_FLAGS
 
 __all__ = [
     "CORRUPTED_SOURCES",
@@ -49,7 +50,6 @@ ROUTED_SOURCES: dict[str, str] = {
 }
 PROMPT_SOURCES = ("geomprompt", "recovery")
 CORRUPTED_SOURCES = ("broken", "recovery")
-_FLAGS = {"geomprompt": "--prompt-checkpoint", "recovery": "--recovery-checkpoint"}
 
 
 def _load_prompt(
@@ -262,7 +262,7 @@ def build_depth_source(
     if name in PROMPT_SOURCES:
         if prompt_checkpoint is None:
             raise ValueError(
-                f"--depth-source {name} needs {_FLAGS[name]} (a folder written by "
+                f"--depth-source {name} needs {PROMPT_FLAGS[name]} (a folder written by "
                 f"`geomprompt train --method {name}`, or its run folder)"
             )
         seg_name = getattr(getattr(segmenter, "model", segmenter), "model_name", None)

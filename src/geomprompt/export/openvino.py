@@ -34,13 +34,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 from torch import nn
+
+from geomprompt import runtime
 
 __all__ = [
     "OpenVinoRunner",
     "calibration_inputs",
     "compile_openvino",
-    "cpu_supports_bf16",
     "onnx_to_openvino",
     "quantize_int8",
     "read_openvino",
@@ -62,12 +64,6 @@ def _ov():
             "the OpenVINO backend needs the openvino package: pip install 'openvino>=2026.5'"
         ) from err
     return openvino
-
-
-def cpu_supports_bf16() -> bool:
-    """Whether OpenVINO's CPU plugin can run bf16 on this CPU (``BF16`` capability)."""
-    caps = _ov().Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-    return "BF16" in [str(c) for c in caps]
 
 
 def onnx_to_openvino(path: str | os.PathLike):
@@ -134,7 +130,7 @@ class OpenVinoRunner:
                 f"OpenVINO precision {precision!r}: choose fp32 or bf16 (INT8 is a graph: "
                 "geomprompt export --format openvino --quantize int8)"
             )
-        if precision == "bf16" and not cpu_supports_bf16():
+        if precision == "bf16" and not runtime.cpu_has_bf16():
             raise ValueError(
                 "--precision bf16 with the OpenVINO backend needs a CPU with bf16 support "
                 "(AMX or avx512_bf16); this one has none: use --precision fp32"
@@ -225,8 +221,8 @@ def calibration_inputs(
         prompt_fn: ``(1,3,H,W) -> (1,3,H,W)`` prompt for ``prompt`` inputs.
         start: index of the first frame (held-out validation frames start after calibration's).
     """
-    from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
     from geomprompt.data.transforms import normalize_rgb
+    from geomprompt.models.depth_space import normalise_depth
 
     if "nmf_bases" in input_names:
         raise ValueError("a graph with an nmf_bases input cannot be quantised: use fixed bases")
@@ -239,8 +235,7 @@ def calibration_inputs(
             if prompt_fn is not None:
                 feed["prompt"] = prompt_fn(rgb)
             else:
-                norm = (depth / 255.0 - DEPTH_MEAN) / DEPTH_STD
-                feed["prompt"] = np.repeat(norm, 3, axis=1).astype(np.float32)
+                feed["prompt"] = normalise_depth(torch.from_numpy(depth)).numpy()
         out.append([feed[n] for n in input_names])
     return out
 

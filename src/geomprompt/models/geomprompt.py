@@ -16,7 +16,7 @@ State-dict names follow the official modules exactly, so released checkpoints lo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import timm
 import torch
@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
+from geomprompt.models.depth_space import normalise_depth
 from geomprompt.models.prompt_parts import (
     DepthConditionEncoder,
     ProgressiveUpsampler,
@@ -36,6 +37,7 @@ from geomprompt.models.registry import register_model
 __all__ = [
     "GeomPrompt",
     "GeomPromptRecovery",
+    "PromptOutput",
     "geomprompt_recovery_vits16",
     "geomprompt_vits16",
 ]
@@ -217,6 +219,20 @@ class _PromptModule(nn.Module):
         )
 
 
+class PromptOutput(NamedTuple):
+    """What a prompt module returns; a tuple, so ``prompt, delta, raw = module(rgb)`` works.
+
+    Attributes:
+        prompt: ``(B,3,H,W)`` the segmenter's depth input, in DFormer's normalised depth space.
+        delta: ``(B,1,H/8,W/8)`` the decoder's residual (before ``s*tanh``).
+        raw: ``(B,3,H,W)`` the prompt on the 8-bit depth scale (0..255, near = 0).
+    """
+
+    prompt: Tensor
+    delta: Tensor
+    raw: Tensor
+
+
 class GeomPrompt(_PromptModule):
     """Predicts a geometric prompt from RGB alone (the missing-depth setting).
 
@@ -247,12 +263,12 @@ class GeomPrompt(_PromptModule):
         super().__init__(**kwargs)
         self.register_buffer("gray_mean", torch.tensor(127.5))
 
-    def forward(self, rgb: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, rgb: Tensor) -> PromptOutput:
         """``(B,3,H,W) -> ((B,3,H,W), (B,1,H/8,W/8), (B,3,H,W))`` = (prompt, delta, raw)."""
         self._check_rgb(rgb)
         delta = self.decoder(self.encode_rgb(rgb))
         raw = (self.gray_mean + self.residual(delta)).expand(-1, 3, -1, -1).contiguous()
-        return self.refine(raw), delta, raw
+        return PromptOutput(self.refine(raw), delta, raw)
 
 
 class GeomPromptRecovery(_PromptModule):
@@ -294,7 +310,7 @@ class GeomPromptRecovery(_PromptModule):
             )
         return depth.expand(-1, 3, -1, -1) if depth.shape[1] == 1 else depth
 
-    def forward(self, rgb: Tensor, depth: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(self, rgb: Tensor, depth: Tensor) -> PromptOutput:
         """``(B,3,H,W), (B,3,H,W) -> ((B,3,H,W), (B,1,H/8,W/8), (B,3,H,W))``."""
         self._check_rgb(rgb)
         depth = self._check_depth(rgb, depth)
@@ -308,18 +324,14 @@ class GeomPromptRecovery(_PromptModule):
         delta = self.decoder(self.fuser(fused.contiguous(memory_format=torch.channels_last)))
         depth_raw = (depth * self.depth_std + self.depth_mean) * 255.0
         raw = (depth_raw + self.residual(delta)).clamp(0.0, 255.0)
-        return self.refine(raw), delta, raw
+        return PromptOutput(self.refine(raw), delta, raw)
 
     def normalise_depth(self, depth_u8: Tensor) -> Tensor:
-        """0..255 depth (uint8 or float) to the normalised input: ``(B,1|3,H,W) -> (B,3,H,W)``."""
-        if depth_u8.ndim != 4 or depth_u8.shape[1] not in (1, 3):
-            raise ValueError(
-                f"depth_u8 must be (B,1,H,W) or (B,3,H,W), got {tuple(depth_u8.shape)}"
-            )
-        d = depth_u8.to(self.depth_mean.dtype).expand(-1, 3, -1, -1)
-        return (d / 255.0 - DEPTH_MEAN) / DEPTH_STD
+        """0..255 depth (uint8 or float) to the normalised input in this module's dtype:
+        ``(B,1|3,H,W) -> (B,3,H,W)`` (:func:`~geomprompt.models.depth_space.normalise_depth`)."""
+        return normalise_depth(depth_u8, self.depth_mean.dtype)
 
-    def forward_u8(self, rgb: Tensor, depth_u8: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def forward_u8(self, rgb: Tensor, depth_u8: Tensor) -> PromptOutput:
         """Like :meth:`forward` with depth on the 0..255 scale, ``(B,1|3,H,W)``."""
         return self(rgb, self.normalise_depth(depth_u8))
 

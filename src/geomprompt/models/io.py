@@ -21,6 +21,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from geomprompt.constants import METHOD_LABELS, PROMPT_FLAGS, PROMPT_METHODS
 from geomprompt.models.registry import create_model
 from geomprompt.utils import atomic_write, write_json
 
@@ -131,35 +132,45 @@ def from_pretrained(
             f"cannot read {file} ({err}): the file is damaged or truncated "
             f"({file.stat().st_size} bytes); copy or write the checkpoint again"
         ) from None
-    missing, unexpected = _diff(model, state)
-    if missing or unexpected:
+    diff = StateDictDiff.of(model, state)
+    if diff:
         raise CheckpointError(
-            f"{directory} does not fit {name}{kwargs}: missing {missing[:8]}, unexpected "
-            f"{unexpected[:8]}"
+            f"{directory} does not fit {name}{kwargs}: missing {diff.missing[:8]}, unexpected "
+            f"{diff.unexpected[:8]}, mis-shaped {diff.shapes[:8]}"
         )
     model.load_state_dict(state, strict=True)
     return model
 
 
-def _diff(model: nn.Module, state: dict[str, torch.Tensor]) -> tuple[list[str], list[str]]:
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [k for k in set(own) & set(state) if own[k].shape != state[k].shape]
-    return missing + [f"{k} (shape)" for k in sorted(shapes)], unexpected
+@dataclass(frozen=True)
+class StateDictDiff:
+    """How a state dict differs from a module's own: the one comparison behind every strict load.
+
+    Attributes:
+        missing: the module's keys the state dict lacks, sorted.
+        unexpected: the state dict's keys the module lacks, sorted.
+        shapes: ``"key: file (..) vs model (..)"`` for the shared keys whose shapes differ, sorted.
+    """
+
+    missing: list[str]
+    unexpected: list[str]
+    shapes: list[str]
+
+    @classmethod
+    def of(cls, module: nn.Module, state: dict[str, torch.Tensor]) -> StateDictDiff:
+        own = module.state_dict()
+        shapes = [
+            f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+            for k in sorted(set(own) & set(state))
+            if own[k].shape != state[k].shape
+        ]
+        return cls(sorted(set(own) - set(state)), sorted(set(state) - set(own)), shapes)
+
+    def __bool__(self) -> bool:
+        return bool(self.missing or self.unexpected or self.shapes)
 
 
 # ------------------------------------------------------------------- prompt checkpoints
-#: The two prompt methods: their registered model, their flag and their name in messages.
-PROMPT_METHODS: dict[str, str] = {
-    "geomprompt": "geomprompt_vits16",
-    "recovery": "geomprompt_recovery_vits16",
-}
-PROMPT_FLAGS: dict[str, str] = {
-    "geomprompt": "--prompt-checkpoint",
-    "recovery": "--recovery-checkpoint",
-}
-_METHOD_LABELS = {"geomprompt": "GeomPrompt", "recovery": "GeomPrompt-Recovery"}
 #: ``task`` values of checkpoints written before ``method`` was stored.
 _OLD_TASKS = {"prompt": "geomprompt", "geomprompt": "geomprompt", "recovery": "recovery"}
 _VARIANT_NAMES = {
@@ -273,7 +284,7 @@ def prompt_variant(directory: Path | None, kwargs: dict[str, Any]) -> tuple[str,
 
 def _method_error(what: str, found: str, wanted: str) -> PromptMethodError:
     return PromptMethodError(
-        f"{what} is a {_METHOD_LABELS[found]} checkpoint, not a {_METHOD_LABELS[wanted]} one: "
+        f"{what} is a {METHOD_LABELS[found]} checkpoint, not a {METHOD_LABELS[wanted]} one: "
         f"pass it as {PROMPT_FLAGS[found]}",
         found,
         wanted,

@@ -19,7 +19,12 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from geomprompt.models.io import CheckpointError, from_pretrained, is_geomprompt_checkpoint
+from geomprompt.models.io import (
+    CheckpointError,
+    StateDictDiff,
+    from_pretrained,
+    is_geomprompt_checkpoint,
+)
 from geomprompt.models.registry import create_model, list_models, model_family
 
 #: Keys the official files carry that the official models never use (VCIP-RGBD/DFormer v1 and
@@ -272,15 +277,9 @@ def load_official_checkpoint(model: nn.Module, path: str | os.PathLike) -> nn.Mo
 
 def _strict_load(model: nn.Module, state: dict[str, torch.Tensor], path: str | os.PathLike):
     family = model.family
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shaped = sorted(
-        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in set(own) & set(state)
-        if own[k].shape != state[k].shape
-    )
-    if missing or unexpected or shaped:
+    diff = StateDictDiff.of(model, state)
+    missing, unexpected, shaped = diff.missing, diff.unexpected, diff.shapes
+    if diff:
         name = getattr(model, "model_name", type(model).__name__)
         lines = [
             f"{path} does not fit {name} (num_classes={getattr(model, 'num_classes', '?')}); "

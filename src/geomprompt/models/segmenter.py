@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from geomprompt.constants import DEPTH_MEAN, DEPTH_STD, IMAGENET_MEAN, IMAGENET_STD
+from geomprompt.models.depth_space import normalise_depth
 
 #: The segmenter families the wrapper knows (the models' ``family`` attribute).
 SEGMENTER_FAMILIES: tuple[str, ...] = ("dformer", "dformerv2", "geminifusion")
@@ -95,10 +96,9 @@ class FrozenSegmenter(nn.Module):
 
     def depth_input_from_u8(self, depth: Tensor) -> Tensor:
         """8-bit-scale depth ``(B,1|3,H,W)`` in 0..255 -> this family's depth input ``(B,3,H,W)``."""
-        d = _three_channels(depth).float() / 255.0
         if self.family == "geminifusion":
-            return d
-        return (d - DEPTH_MEAN) / DEPTH_STD
+            return _three_channels(depth).float() / 255.0
+        return normalise_depth(depth)
 
     def depth_input_from_prompt(self, prompt: Tensor) -> Tensor:
         """Normalised prompt ``(B,3,H,W)`` (DFormer depth space) -> this family's depth input."""

@@ -37,9 +37,9 @@ import torch
 from torch import Tensor
 
 from geomprompt import runtime
-from geomprompt.constants import DEPTH_MEAN, DEPTH_STD
 from geomprompt.data.dataset import decode_depth
 from geomprompt.data.transforms import normalize_rgb, pad_to_multiple
+from geomprompt.models.depth_space import normalise_depth, prompt_to_depth
 
 __all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_result"]
 
@@ -391,7 +391,7 @@ class Pipeline:
             if d is None:
                 source, prompt = "geomprompt", self._run_prompt(x)
             elif trust:
-                prompt = (d.expand(-1, 3, -1, -1) / 255.0 - DEPTH_MEAN) / DEPTH_STD
+                prompt = normalise_depth(d)
                 source = "depth"
             else:
                 source, prompt = "recovery", self._run_recovery(x, d)
@@ -401,7 +401,7 @@ class Pipeline:
                 logits = self._run_segmenter(x, prompt)
         logits = logits[0, :, :h, :w].float().cpu()
         t2 = time.perf_counter()
-        grey = ((prompt[0, 0, :h, :w].float() * DEPTH_STD + DEPTH_MEAN) * 255.0).clamp(0, 255)
+        grey = prompt_to_depth(prompt[0, 0, :h, :w].float()).clamp(0, 255)
         return PipelineResult(
             labels=logits.argmax(0).numpy(),
             logits=logits,

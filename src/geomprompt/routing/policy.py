@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from geomprompt.constants import PROMPT_FLAGS
 from geomprompt.routing.health import KINDS
 
 __all__ = [
@@ -39,8 +40,8 @@ ROUTES: tuple[str, ...] = ("sensor", "recovery", "geomprompt")
 #: The flag that provides what each route needs.
 ROUTE_FLAGS: dict[str, str] = {
     "sensor": "--depth",
-    "recovery": "--recovery-checkpoint",
-    "geomprompt": "--prompt-checkpoint",
+    "recovery": PROMPT_FLAGS["recovery"],
+    "geomprompt": PROMPT_FLAGS["geomprompt"],
 }
 #: Severity bins of the expected-mIoU table.
 BINS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)

@@ -22,7 +22,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from geomprompt.models.io import save_pretrained
+from geomprompt.models.io import StateDictDiff, save_pretrained
 
 TRAINER_STATE = "trainer_state.pt"
 EMA_WEIGHTS = "ema.safetensors"
@@ -104,15 +104,12 @@ def save_checkpoint(
 
 def load_state(module: nn.Module, state: dict[str, torch.Tensor], source: Path) -> None:
     """Load ``state`` (read from ``source``) into ``module`` exactly, or say what differs."""
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
-    if missing or unexpected or shapes:  # a ValueError: the CLI prints it as one line
+    diff = StateDictDiff.of(module, state)
+    if diff:  # a ValueError: the CLI prints it as one line
         raise ValueError(
-            f"{source} does not fit the model this config builds (missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}, other shapes {shapes[:5]}): resume with the settings "
-            "the run was started with"
+            f"{source} does not fit the model this config builds (missing {diff.missing[:5]}, "
+            f"unexpected {diff.unexpected[:5]}, other shapes {diff.shapes[:5]}): resume with the "
+            "settings the run was started with"
         )
     module.load_state_dict(state)
 
