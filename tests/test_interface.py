@@ -1,4 +1,4 @@
-"""One interface: the shared flags agree across commands, old spellings still work, no package
+"""One interface: the shared flags agree across commands, one spelling per flag, no package
 imports one that imports it back, and each command's config matches its library function."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from geomprompt.cli import build_parser
-from geomprompt.config import Alias, add_config_arguments, config_from_args, option
+from geomprompt.config import add_config_arguments, config_from_args, option
 
 SRC = Path(__file__).resolve().parents[1] / "src" / "geomprompt"
 
@@ -54,8 +54,8 @@ def _describe(action: argparse.Action) -> tuple:
     kind = getattr(action.type, "kind", None)
     if isinstance(action, argparse.BooleanOptionalAction):
         kind = "bool"
-    elif action.nargs == "+":
-        kind = f"list[{getattr(action, 'item', float).__name__}]"
+    elif hasattr(action, "item"):  # a list flag: one comma-separated token
+        kind = f"list[{action.item.__name__}]"
     return kind, tuple(action.choices) if action.choices else None
 
 
@@ -95,34 +95,27 @@ def _parse(argv: list[str]):
 
 
 @pytest.mark.parametrize(
-    "argv,field,value,hint",
+    "argv",
     [
-        (["eval", "--output", "r.json"], "out", "r.json", "--out r.json"),
-        (["eval", "--no-amp"], "precision", "fp32", "--precision fp32"),
-        (["sweep", "--prompt-checkpoint", "rec"], "recovery_checkpoint", "rec", "--recovery-checkpoint"),
-        (["train", "--amp", "none"], "precision", "fp32", "--precision fp32"),
-        (["train", "--scales", "0.5", "1.0"], "scales", [0.5, 1.0], "--scales 0.5,1.0"),
-        (["bench", "--dtype", "bf16"], "precision", "bf16", "--precision bf16"),
-        (["bench", "--output", "b.json"], "out", "b.json", "--out b.json"),
-        (["bench", "--dformer-checkpoint", "f.pth"], "segmenter_checkpoint", "f.pth", "--segmenter dformer_base"),
-        (["synth", "--workers", "3"], "jobs", 3, "--jobs 3"),
+        ["eval", "--output", "r.json"],
+        ["eval", "--no-amp"],
+        ["sweep", "--prompt-checkpoint", "rec"],
+        ["train", "--amp", "none"],
+        ["train", "--method", "prompt"],
+        ["train", "--scales", "0.5", "1.0"],
+        ["bench", "--dtype", "bf16"],
+        ["bench", "--output", "b.json"],
+        ["bench", "--dformer-checkpoint", "f.pth"],
+        ["synth", "--workers", "3"],
+        ["synth", "out_dir"],
     ],
-)  # fmt: skip
-def test_old_spellings_still_work_and_say_what_to_write(argv, field, value, hint, capsys):
-    args = _parse(argv)
-    assert getattr(args, field) == value
-    err = capsys.readouterr().err
-    assert "deprecated" in err and hint in err
-
-
-def test_old_method_name_is_renamed_with_a_note(capsys):
-    from geomprompt.training.config import PromptTrainConfig
-
-    argv = ["train", "--data", "d", "--out", "o", "--segmenter", "dformer_tiny"]
-    argv += ["--segmenter-checkpoint", "s", "--method", "prompt"]
-    cfg = config_from_args(_parse(argv), PromptTrainConfig)
-    assert cfg.method == "geomprompt"
-    assert "--method geomprompt" in capsys.readouterr().err
+)
+def test_one_spelling_per_flag(argv, capsys):
+    """Only the flags ``--help`` lists are taken: other spellings are usage errors."""
+    with pytest.raises(SystemExit) as exc:
+        _parse(argv)
+    assert exc.value.code == 2
+    assert "error:" in capsys.readouterr().err
 
 
 def test_lists_are_one_comma_separated_token():
@@ -147,18 +140,19 @@ def test_config_file_then_flags(tmp_path):
         config_from_args(_parse(["eval", "--out", "r.json"]), EvalConfig)
 
 
-def test_alias_machinery_on_a_toy_config(capsys):
+def test_fields_become_flags_on_a_toy_config():
     @dataclasses.dataclass
     class Toy:
-        size: int = option(3, "a size", aliases=(Alias("--old-size"),))
-        fast: bool = option(False, "a switch", aliases=(Alias("--quick", value=True),))
+        size: int = option(3, "a size")
+        fast: bool = option(False, "a switch")
+        scales: list[float] = option([1.0], "scales")
 
     p = argparse.ArgumentParser()
     add_config_arguments(p, Toy)
-    assert config_from_args(p.parse_args(["--old-size", "7", "--quick"]), Toy) == Toy(7, True)
-    err = capsys.readouterr().err
-    assert "write '--size 7'" in err and "write '--fast True'" in err
-    assert "(default: 3)" in p.format_help() and "--old-size" not in p.format_help()
+    args = p.parse_args(["--size", "7", "--fast", "--scales", "0.5,1"])
+    assert config_from_args(args, Toy) == Toy(7, True, [0.5, 1.0])
+    assert config_from_args(p.parse_args([]), Toy) == Toy()
+    assert "(default: 3)" in p.format_help() and "(default: 1.0)" in p.format_help()
 
 
 def test_eval_config_is_evaluate_s_signature():

@@ -1,6 +1,66 @@
-"""GeomPrompt: task-driven geometric prompts for frozen RGB-D segmenters.
+"""GeomPrompt: keep a frozen RGB-D semantic segmenter working when its depth sensor fails.
 
-Importing the package has no side effects (no CUDA, network or global state).
+    import geomprompt as gp
+
+    pipe = gp.Pipeline.from_checkpoints(segmenter_checkpoint="runs/seg", prompt_checkpoint="runs/gp")
+    result = pipe(rgb)                  # (H,W,3) uint8 -> result.labels (H,W)
+    broken = gp.corrupt(depth, "hole", 0.8, seed=0)
+
+Every name below is imported on first use, so ``import geomprompt`` stays light (no torch) and
+has no side effects (no CUDA, network or global state).
+
+* models: :func:`create_model`, :func:`list_models`, :func:`load_segmenter`, :func:`load_prompt`
+  (and the types they return: :class:`FrozenSegmenter`, :class:`PromptCheckpoint`,
+  :class:`PromptOutput`);
+* inference: :class:`Pipeline` (one call per frame, ``route="auto"``), :class:`PipelineResult`,
+  :func:`read_image`, :func:`read_depth`;
+* depth corruptions: :func:`corrupt`, :func:`list_corruptions`;
+* data and training: :func:`synth`, :func:`train_segmenter`, :func:`train_prompt`;
+* evaluation: :func:`evaluate`.
 """
 
+from geomprompt.lazy import lazy_attributes
+
 __version__ = "0.1.0"
+
+__all__ = [
+    "FrozenSegmenter",
+    "Pipeline",
+    "PipelineResult",
+    "PromptCheckpoint",
+    "PromptOutput",
+    "corrupt",
+    "create_model",
+    "evaluate",
+    "list_corruptions",
+    "list_models",
+    "load_prompt",
+    "load_segmenter",
+    "read_depth",
+    "read_image",
+    "synth",
+    "train_prompt",
+    "train_segmenter",
+]
+
+_WHERE = {
+    "create_model": "models.registry",
+    "list_models": "models.registry",
+    "load_segmenter": "api",
+    "load_prompt": "models.io",
+    "FrozenSegmenter": "models.segmenter",
+    "PromptCheckpoint": "models.io",
+    "PromptOutput": "models.geomprompt",
+    "Pipeline": "predict",
+    "PipelineResult": "predict",
+    "read_image": "predict.io",
+    "read_depth": "predict.io",
+    "corrupt": "corruptions",
+    "list_corruptions": "corruptions",
+    "synth": "api",
+    "train_segmenter": "api",
+    "train_prompt": "api",
+    "evaluate": "evaluation.evaluate",
+}
+
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, [*__all__, "__version__"])

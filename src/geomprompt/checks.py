@@ -243,8 +243,6 @@ _KIND_SOURCES = {
     "geomprompt": "a GeomPrompt module (a `geomprompt train --method geomprompt` run)",
     "recovery": "a GeomPrompt-Recovery module (a `geomprompt train --method recovery` run)",
 }
-#: ``(command, field, kind found)`` a command still accepts, with a deprecation note of its own.
-_ACCEPTED_ELSEWHERE = {("export", "prompt_checkpoint", "recovery")}
 
 
 def checkpoints_in_use(cfg: Any, command: str) -> None:
@@ -274,7 +272,7 @@ def checkpoint_kind(cfg: Any, name: str, command: str) -> None:
         return
     found = checkpoint_method(config) or "segmenter"
     wanted = _FIELD_KINDS[name]
-    if found == wanted or (command, name, found) in _ACCEPTED_ELSEWHERE:
+    if found == wanted:
         return
     what = (
         f"a {config['model']} segmenter checkpoint"

@@ -66,6 +66,14 @@ def main(argv: list[str] | None = None) -> int:
     begin_command(args.command)  # each warning of a note at most once in this run
     try:
         return int(args._run(args) or 0)
+    except ModuleNotFoundError as err:
+        from geomprompt.extras import missing_extra
+
+        message = missing_extra(err)
+        if message is None or os.environ.get("GEOMPROMPT_DEBUG"):
+            raise
+        print(f"geomprompt {args.command}: {message}", file=sys.stderr)
+        return 2
     except _USER_ERRORS as err:
         if os.environ.get("GEOMPROMPT_DEBUG"):
             raise

@@ -8,26 +8,23 @@ every result (:func:`write_config`).
 
 The shared vocabulary (:func:`data_field`, :func:`out_field`, :func:`device_field`, ...) is defined
 once below: the same name, type, default and value set wherever a command takes it. Lists are one
-token of comma-separated values (``--scales 0.5,0.75,1``). Old spellings live on for one release
-as :class:`Alias` flags that still work and print what to write instead.
+token of comma-separated values (``--scales 0.5,0.75,1``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 import types
 import typing
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import field, fields
 from pathlib import Path
 from typing import Any, Union, get_args, get_origin
 
 import yaml
 
 __all__ = [
-    "Alias",
     "add_config_arguments",
     "check_config",
     "config_from_args",
@@ -56,51 +53,23 @@ __all__ = [
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-@dataclass(frozen=True)
-class Alias:
-    """A deprecated spelling of a field's flag: still accepted, with a note of what to write.
-
-    Args:
-        flag: the old flag, e.g. ``"--output"``.
-        value: for an old switch (no argument), the field value it stands for.
-        values: old value -> new value (e.g. ``--amp none`` -> ``fp32``).
-        note: what to write instead, when it is not simply the field's flag.
-        also: other fields the old flag sets, as ``(field, value)`` pairs (e.g. bench's
-            ``--dformer-checkpoint F`` is ``--segmenter dformer_base --segmenter-checkpoint F``).
-    """
-
-    flag: str
-    value: Any = None
-    values: tuple[tuple[str, str], ...] = ()
-    note: str = ""
-    also: tuple[tuple[str, Any], ...] = ()
-
-
 def option(
     default: Any,
     help: str,
     *,
     choices: Sequence[Any] | None = None,
     required: bool = False,
-    aliases: Sequence[Alias] = (),
-    positional: bool | str = False,
+    positional: bool = False,
     metavar: str | None = None,
-    renamed: dict[str, Any] | None = None,
 ) -> Any:
     """A config field: its default, its ``--help`` line and its flag's options.
 
-    ``positional=True`` also takes the value as a positional argument; ``"deprecated"`` takes it
-    that way with a note saying to write the flag.
-
-    ``renamed`` maps deprecated values to the ones to write (``{"prompt": "geomprompt"}``): they
-    are still taken, from a flag or a YAML file, with a note.
+    ``positional=True`` also takes the value as a positional argument.
     """
     meta = {
-        "renamed": dict(renamed or {}),
         "help": help,
         "choices": tuple(choices) if choices is not None else None,
         "required": required,
-        "aliases": tuple(aliases),
         "positional": positional,
         "metavar": metavar,
     }
@@ -224,56 +193,24 @@ def _parse_item(kind: type, flag: str) -> Callable[[str], Any]:
 
 
 class _ListAction(argparse.Action):
-    """One comma-separated token; several space-separated tokens still work, with a note."""
+    """One token of comma-separated values (``--severities 0.1,0.5,0.9``)."""
 
     def __init__(self, *args: Any, item: type = float, **kwargs: Any) -> None:
         self.item = item
         super().__init__(*args, **kwargs)
 
     def __call__(self, parser, namespace, values, option_string=None):
-        tokens = [values] if isinstance(values, str) else list(values)
-        if len(tokens) > 1:
-            _note(f"{option_string} {' '.join(tokens)}", f"{option_string} {','.join(tokens)}")
         parse = _parse_item(self.item, option_string or self.dest)
         try:
-            items = [parse(v) for t in tokens for v in t.split(",") if v.strip()]
+            items = [parse(v) for v in values.split(",") if v.strip()]
         except argparse.ArgumentTypeError as err:
             parser.error(str(err))
         setattr(namespace, self.dest, items)
 
 
-def _note(old: str, new: str) -> None:
-    print(f"geomprompt: '{old}' is deprecated and goes in the next release; write '{new}'",
-          file=sys.stderr)  # fmt: skip
-
-
-class _AliasAction(argparse.Action):
-    def __init__(self, *args: Any, alias: Alias, new_flag: str, **kwargs: Any) -> None:
-        self.alias = alias
-        self.new_flag = new_flag
-        super().__init__(*args, **kwargs)
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        alias = self.alias
-        if alias.value is not None:  # an old switch
-            value = alias.value
-            new = alias.note or f"{self.new_flag} {_show(value)}"
-            _note(alias.flag, new)
-        else:
-            value = dict(alias.values).get(values, values)
-            new = alias.note or f"{self.new_flag} {_show(value)}"
-            _note(f"{alias.flag} {_show(values)}", new)
-        for name, other in alias.also:
-            given = getattr(namespace, name, None)
-            if given is not None and given != other:
-                parser.error(f"{alias.flag} sets {flag(name)} {other}, but {given} was given")
-            setattr(namespace, name, other)
-        setattr(namespace, self.dest, value)
-
-
 def add_config_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
     """One flag per field of ``cls`` (argparse default ``None`` = not given, so YAML values
-    survive), ``--config``, and the fields' deprecated aliases (hidden from ``--help``).
+    survive), and ``--config``.
 
     The field's own default is shown in its help as ``(default: X)``; required ones say
     ``(required)``.
@@ -298,7 +235,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
                 nargs="*" if kind is list else "?",
                 default=None,
                 metavar=meta.get("metavar") or f.name.upper(),
-                help=argparse.SUPPRESS if meta["positional"] == "deprecated" else help_text,
+                help=help_text,
             )
         if kind is bool:
             parser.add_argument(name_flag, action=argparse.BooleanOptionalAction, **common)
@@ -307,50 +244,28 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
                 name_flag,
                 action=_ListAction,
                 item=item or float,
-                nargs="+",
                 metavar="A,B,...",
                 **common,
             )
         else:
-            choices = meta.get("choices")
-            metavar = meta.get("metavar")
-            if choices and meta.get("renamed"):  # old values pass argparse, then get renamed
-                metavar = metavar or "{" + ",".join(map(str, choices)) + "}"
-                choices = None
             parser.add_argument(
                 name_flag,
                 type=_parse_item(kind, name_flag),
-                choices=choices,
-                metavar=metavar,
+                choices=meta.get("choices"),
+                metavar=meta.get("metavar"),
                 **common,
-            )
-        for alias in meta.get("aliases", ()):
-            extra: dict[str, Any] = {"nargs": 0} if alias.value is not None else {}
-            if alias.value is None and not alias.values and kind not in (bool, list):
-                extra["type"] = _parse_item(kind, alias.flag)
-            parser.add_argument(
-                alias.flag,
-                action=_AliasAction,
-                alias=alias,
-                new_flag=name_flag,
-                dest=f.name,
-                default=None,
-                help=argparse.SUPPRESS,
-                **extra,
             )
 
 
 def config_from_args(args: argparse.Namespace, cls: type) -> Any:
     """Defaults, then the ``--config`` YAML, then the flags given; checks required fields and
-    choices. A positional field (``geomprompt synth OUT``) counts as its flag, with a note."""
+    choices. A positional field (``geomprompt report A.json B.json``) counts as its flag."""
     values: dict[str, Any] = {}
     if getattr(args, "config", None):
         values.update(load_yaml(args.config, cls))
     for f in fields(cls):
         positional = getattr(args, f"_{f.name}_positional", None)
         if positional not in (None, []):
-            if f.metadata.get("positional") == "deprecated":
-                _note(_show(positional), f"{flag(f.name)} {_show(positional)}")
             values[f.name] = positional
         given = getattr(args, f.name, None)
         if given is not None:
@@ -360,13 +275,6 @@ def config_from_args(args: argparse.Namespace, cls: type) -> Any:
 
 def config_from_mapping(values: dict[str, Any], cls: type) -> Any:
     """``cls(**values)`` with required fields and choices checked (errors name the flag)."""
-    values = dict(values)
-    for f in fields(cls):
-        renamed = f.metadata.get("renamed") or {}
-        old = values.get(f.name)
-        if isinstance(old, str) and old in renamed:
-            _note(f"{flag(f.name)} {old}", f"{flag(f.name)} {renamed[old]}")
-            values[f.name] = renamed[old]
     cfg = cls(**values)
     for f in fields(cls):
         value = getattr(cfg, f.name)
@@ -394,10 +302,6 @@ def check_config(cfg: Any) -> Any:
 
 
 # ------------------------------------------------------------------------------- YAML
-#: Old YAML keys: ``{old: (new, {old value: new value})}``.
-_YAML_ALIASES: dict[str, tuple[str, dict[Any, Any]]] = {"amp": ("precision", {"none": "fp32"})}
-
-
 def load_yaml(path: str | Path, cls: type) -> dict[str, Any]:
     """Read a YAML config and check its keys and value types against ``cls``."""
     path = Path(path)
@@ -410,24 +314,11 @@ def load_yaml(path: str | Path, cls: type) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise ValueError(f"{path} must hold a mapping of settings, got {type(data).__name__}")
     known = {f.name: f for f in fields(cls)}
-    data = _renamed(data, known, where=str(path))
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ValueError(f"{path}: unknown settings {unknown}; valid ones: {sorted(known)}")
     hints = _hints(cls)
     return {k: _typed_value(path, k, v, *_kind(hints[k])) for k, v in data.items()}
-
-
-def _renamed(data: dict[str, Any], known: dict[str, Any], where: str = "") -> dict[str, Any]:
-    """``data`` with old keys renamed (with a note on stderr when ``where`` names the file)."""
-    out = dict(data)
-    for old, (new, values) in _YAML_ALIASES.items():
-        if old in out and old not in known and new in known:
-            value = out.pop(old)
-            out.setdefault(new, values.get(value, value))
-            if where:
-                print(f"geomprompt: {where}: '{old}' is deprecated; write '{new}'", file=sys.stderr)
-    return out
 
 
 def _typed_value(path: Path, key: str, value: Any, kind: type, item: type | None = None) -> Any:
@@ -480,12 +371,10 @@ def dump_yaml(cfg: Any) -> str:
 
 
 def config_from_yaml_text(text: str, cls: type) -> Any:
-    """A config from YAML text written by :func:`dump_yaml` (unknown keys ignored, old keys
-    renamed)."""
+    """A config from YAML text written by :func:`dump_yaml` (unknown keys ignored)."""
     data = yaml.safe_load(text) or {}
-    known = {f.name: f for f in fields(cls)}
-    data = {k: v for k, v in _renamed(data, known).items() if k in known}
-    return cls(**data)
+    known = {f.name for f in fields(cls)}
+    return cls(**{k: v for k, v in data.items() if k in known})
 
 
 def write_config(cfg: Any, path: str | Path) -> Path:

@@ -94,6 +94,9 @@ def load_depth_anything(model: str | os.PathLike | None, name: str = "da2"):
             of ``name`` (:data:`DA2_MODELS`).
         name: ``"da2"`` or ``"da2-metric-indoor"`` (sets the default id and the error message).
     """
+    from geomprompt.extras import require
+
+    require("transformers", f"--depth-source {name} (Depth Anything V2)")
     from transformers import AutoModelForDepthEstimation
     from transformers.utils import logging as hf_logging
 

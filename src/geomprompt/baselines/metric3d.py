@@ -90,8 +90,9 @@ class Metric3DOnnx:
         input_size: tuple[int, int] = METRIC3D_INPUT_SIZE,
         input_format: str = "auto",
     ) -> None:
-        import onnxruntime as ort
+        from geomprompt.extras import require
 
+        ort = require("onnxruntime", "Metric3Dv2 (its ONNX release runs in onnxruntime)")
         self.path = find_metric3d_onnx(path)
         providers = ["CPUExecutionProvider"]
         if str(device).startswith("cuda") and "CUDAExecutionProvider" in (

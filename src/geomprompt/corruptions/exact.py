@@ -203,7 +203,7 @@ def check_depth(depth_u8: np.ndarray) -> None:
 
 
 def corrupt(
-    depth_u8: np.ndarray, name: str, severity: float, rng: np.random.Generator
+    depth_u8: np.ndarray, name: str, severity: float, seed: int | np.random.Generator = 0
 ) -> np.ndarray:
     """Apply one corruption to a single-channel 8-bit depth map.
 
@@ -211,7 +211,8 @@ def corrupt(
         depth_u8: depth ``(H,W)``, uint8, 0..255 (near = 0).
         name: one of :func:`list_corruptions`.
         severity: strength; values outside [0, 1] are clamped.
-        rng: the generator the random corruptions draw from (in a fixed order).
+        seed: an integer (``numpy.random.default_rng(seed)``) or the generator the random
+            corruptions draw from, in a fixed order (evaluation uses :func:`eval_rng`).
 
     Returns:
         The corrupted depth ``(H,W)``, uint8 (a new array).
@@ -219,10 +220,14 @@ def corrupt(
     check_depth(depth_u8)
     check_name(name)
     s = clamp_severity(severity)
-    if not isinstance(rng, np.random.Generator):
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+        rng = np.random.default_rng(int(seed))
+    elif isinstance(seed, np.random.Generator):
+        rng = seed
+    else:
         raise ValueError(
-            f"rng must be a numpy.random.Generator (e.g. numpy.random.default_rng(seed)), "
-            f"got {type(rng).__name__}"
+            "seed must be an integer or a numpy.random.Generator (e.g. "
+            f"numpy.random.default_rng(seed)), got {type(seed).__name__}"
         )
     out = _KINDS[name](depth_u8.astype(np.float32), s, rng)
     return np.clip(out, 0.0, 255.0).astype(np.uint8)

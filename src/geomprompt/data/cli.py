@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 
 from geomprompt.config import (
-    Alias,
     add_config_arguments,
     config_from_args,
     option,
@@ -21,14 +21,13 @@ class SynthConfig:
     """``geomprompt synth``: procedural indoor rooms (RGB, depth, labels) in the SUN RGB-D layout."""
 
     out: str | None = out_field(
-        "folder to write (RGB/, Depth/, labels/, train.txt, test.txt, config.yaml)",
-        positional="deprecated",
+        "folder to write (RGB/, Depth/, labels/, train.txt, test.txt, config.yaml)"
     )
     train: int = option(400, "training images")
     test: int = option(100, "test images")
     size: str = option("96x128", "image size HxW")
     seed: int = seed_field("seed (the dataset is a function of it)")
-    jobs: int = option(1, "generator processes", aliases=(Alias("--workers"),))
+    jobs: int = option(1, "generator processes")
     force: bool = option(
         False, "replace a dataset already in --out (its RGB/, Depth/, labels/, split files)"
     )
@@ -54,17 +53,23 @@ def _add(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, SynthConfig)
 
 
-def _run(args: argparse.Namespace) -> int:
+def synth(cfg: SynthConfig) -> Path:
+    """Write the scenes ``cfg`` describes (and its ``config.yaml``); returns the folder."""
     from geomprompt.data.synth import generate_dataset
     from geomprompt.data.synth.writer import prepare_dataset_dir
     from geomprompt.utils import parse_hw
 
-    cfg = config_from_args(args, SynthConfig)
     prepare_dataset_dir(cfg.out, cfg.force)
     out = generate_dataset(
         cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs
     )
     write_config(cfg, out / "config.yaml")
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args, SynthConfig)
+    out = synth(cfg)
     print(f"wrote {cfg.train} train + {cfg.test} test scenes to {out}")
     return 0
 

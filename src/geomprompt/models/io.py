@@ -291,7 +291,7 @@ def _method_error(what: str, found: str, wanted: str) -> PromptMethodError:
     )
 
 
-def load_prompt_checkpoint(
+def load_prompt(
     checkpoint: str | os.PathLike | nn.Module,
     method: str | None = None,
     segmenter: str | None = None,
@@ -360,3 +360,6 @@ def load_prompt_checkpoint(
         "prompt_options": options,
     }
     return PromptCheckpoint(module, found, trained_for or None, info, config)
+
+
+load_prompt_checkpoint = load_prompt

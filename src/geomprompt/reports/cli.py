@@ -48,10 +48,12 @@ def _add(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from geomprompt.extras import require
     from geomprompt.reports import write_report
     from geomprompt.reports.tables import load_results
 
     cfg = config_from_args(args, ReportConfig)
+    require("matplotlib", "geomprompt report (its figures)")
     if not cfg.results:
         raise ValueError("name at least one result JSON or folder (geomprompt report RESULT ...)")
     if Path(cfg.out).exists() and not Path(cfg.out).is_dir():

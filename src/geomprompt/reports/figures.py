@@ -31,8 +31,9 @@ _REFERENCE_STYLE = {"gt": ("k", "--"), "zeros": ("0.5", ":")}
 
 
 def _pyplot():
-    import matplotlib
+    from geomprompt.extras import require
 
+    matplotlib = require("matplotlib", "figures")
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 

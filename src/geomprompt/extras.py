@@ -1,0 +1,83 @@
+"""Optional dependencies: which extra brings each package, and the one-line message when one is
+missing.
+
+The core install (``pip install -e .``) runs the models, training, evaluation and prediction.
+The extras add what only some commands use:
+
+========== ================================ ===========================================
+extra      packages                         what needs them
+========== ================================ ===========================================
+deploy     onnx, onnxruntime, openvino,     ``export``, ``predict --backend``, bench's
+           nncf                             fast paths
+baselines  transformers                     ``eval --depth-source da2`` (Depth Anything V2)
+train      tensorboard                      training logs for TensorBoard
+reports    matplotlib                       ``report``, the figures of ``sweep`` and ``demo``
+all        all of the above
+========== ================================ ===========================================
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+__all__ = ["EXTRAS", "MissingExtraError", "install_hint", "missing_extra", "require"]
+
+#: Optional package (top-level import name) -> the extra that installs it.
+EXTRAS: dict[str, str] = {
+    "onnx": "deploy",
+    "onnxruntime": "deploy",
+    "openvino": "deploy",
+    "nncf": "deploy",
+    "transformers": "baselines",
+    "tensorboard": "train",
+    "matplotlib": "reports",
+}
+
+#: Packages a single option needs beyond its extra (``export --dynamo``).
+_BY_HAND: dict[str, str] = {"onnxscript": "pip install onnxscript"}
+
+
+class MissingExtraError(ModuleNotFoundError):
+    """An optional package is not installed; the message says which extra brings it."""
+
+
+def install_hint(package: str) -> str:
+    """How to install ``package``: the extra that brings it (``pip install -e ".[deploy]"``)."""
+    top = package.split(".")[0]
+    if top in EXTRAS:
+        extra = EXTRAS[top]
+        return f'install the [{extra}] extra: pip install -e ".[{extra}]" (in the checkout)'
+    return _BY_HAND.get(top, f"pip install {top}")
+
+
+def missing_extra(err: BaseException) -> str | None:
+    """The one-line message for an import error of an optional package, else ``None``."""
+    if isinstance(err, MissingExtraError):
+        return str(err)
+    name = getattr(err, "name", None)
+    if not isinstance(err, ModuleNotFoundError) or not name:
+        return None
+    top = name.split(".")[0]
+    if top not in EXTRAS and top not in _BY_HAND:
+        return None
+    return f"this needs the optional package {top}, which is not installed: {install_hint(top)}"
+
+
+def require(package: str, what: str) -> ModuleType:
+    """Import ``package``, or raise :class:`MissingExtraError` saying that ``what`` needs it and
+    which extra to install.
+
+    Args:
+        package: the import name, e.g. ``"openvino"`` or ``"matplotlib.pyplot"``.
+        what: what needs it, for the message, e.g. ``"the OpenVINO backend"``.
+    """
+    try:
+        return importlib.import_module(package)
+    except ModuleNotFoundError as err:
+        top = package.split(".")[0]
+        if err.name is None or err.name.split(".")[0] != top:
+            raise  # something the package itself imports is missing: not ours to explain
+        raise MissingExtraError(
+            f"{what} needs {top}, which is not installed: {install_hint(top)}", name=top
+        ) from None
