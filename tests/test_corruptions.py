@@ -94,8 +94,16 @@ def test_input_errors_are_actionable():
         corrupt(np.zeros((0, 5), np.uint8), "noise", 0.5, rng)
     with pytest.raises(ValueError, match="NaN"):
         corrupt(INPUT, "noise", float("nan"), rng)
-    with pytest.raises(ValueError, match="default_rng"):
-        corrupt(INPUT, "noise", 0.5, 3)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="integer or a numpy.random.Generator"):
+        corrupt(INPUT, "noise", 0.5, 3.0)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="integer or a numpy.random.Generator"):
+        corrupt(INPUT, "noise", 0.5, True)  # type: ignore[arg-type]
+
+
+def test_an_integer_seed_is_its_default_rng():
+    seeded = corrupt(INPUT, "hole", 0.7, 11)
+    np.testing.assert_array_equal(seeded, corrupt(INPUT, "hole", 0.7, np.random.default_rng(11)))
+    assert not np.array_equal(seeded, corrupt(INPUT, "hole", 0.7, 12))
 
 
 def test_to_uint8_depth():

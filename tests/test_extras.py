@@ -56,8 +56,10 @@ def _run_hidden(argvs: list[list[str]], cwd: Path) -> tuple[list[dict], list[str
 
 def test_require_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "matplotlib", None)
-    with pytest.raises(MissingExtraError, match=r"the figures need matplotlib.*\[reports\]"):
-        require("matplotlib.pyplot", "the figures")
+    with pytest.raises(
+        MissingExtraError, match=r"matplotlib is not installed \(drawing needs it\).*\[reports\]"
+    ):
+        require("matplotlib.pyplot", "drawing")
     assert require("json", "anything").__name__ == "json"
     assert 'pip install -e ".[deploy]"' in install_hint("openvino.runtime")
     assert set(EXTRAS.values()) == {"deploy", "baselines", "train", "reports"}

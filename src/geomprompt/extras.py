@@ -61,7 +61,7 @@ def missing_extra(err: BaseException) -> str | None:
     top = name.split(".")[0]
     if top not in EXTRAS and top not in _BY_HAND:
         return None
-    return f"this needs the optional package {top}, which is not installed: {install_hint(top)}"
+    return f"the optional package {top} is not installed: {install_hint(top)}"
 
 
 def require(package: str, what: str) -> ModuleType:
@@ -79,5 +79,5 @@ def require(package: str, what: str) -> ModuleType:
         if err.name is None or err.name.split(".")[0] != top:
             raise  # something the package itself imports is missing: not ours to explain
         raise MissingExtraError(
-            f"{what} needs {top}, which is not installed: {install_hint(top)}", name=top
+            f"{top} is not installed ({what} needs it): {install_hint(top)}", name=top
         ) from None

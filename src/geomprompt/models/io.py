@@ -94,7 +94,11 @@ def is_geomprompt_checkpoint(path: str | os.PathLike) -> bool:
 
 def read_config(path: str | os.PathLike) -> dict[str, Any]:
     """The ``config.json`` of a checkpoint (folder, weights file or run folder)."""
-    directory = resolve_checkpoint_dir(path)
+    return _config_in(resolve_checkpoint_dir(path))
+
+
+def _config_in(directory: Path) -> dict[str, Any]:
+    """The ``config.json`` of the checkpoint folder ``directory`` (already resolved)."""
     try:
         config = json.loads((directory / CONFIG_NAME).read_text())
     except json.JSONDecodeError as err:
@@ -115,7 +119,13 @@ def from_pretrained(
         **overrides: constructor arguments to change (e.g. ``image_size``).
     """
     directory = resolve_checkpoint_dir(path)
-    config = read_config(directory)
+    return _build(directory, _config_in(directory), expected_model, overrides)
+
+
+def _build(
+    directory: Path, config: dict[str, Any], expected_model: str | None, overrides: dict[str, Any]
+) -> nn.Module:
+    """The model of the checkpoint folder ``directory`` (resolved, ``config`` read), loaded."""
     name = config["model"]
     if expected_model is not None and name != expected_model:
         raise CheckpointError(
@@ -335,7 +345,7 @@ def load_prompt(
             "`geomprompt train` run folder)"
         )
     directory = resolve_checkpoint_dir(checkpoint)
-    config = read_config(directory)
+    config = _config_in(directory)
     found = checkpoint_method(config)
     if found is None:
         raise CheckpointError(
@@ -352,7 +362,7 @@ def load_prompt(
             "a prompt only works with the segmenter it was trained against; pass --segmenter "
             f"{trained_for} (with its checkpoint) or a prompt trained for {segmenter}"
         )
-    module = from_pretrained(directory, expected_model=PROMPT_METHODS[found]).eval()
+    module = _build(directory, config, PROMPT_METHODS[found], {}).eval()
     variant, options = prompt_variant(directory, config.get("kwargs", {}))
     info = {
         "prompt_checkpoint": str(directory),

@@ -33,7 +33,7 @@ _REFERENCE_STYLE = {"gt": ("k", "--"), "zeros": ("0.5", ":")}
 def _pyplot():
     from geomprompt.extras import require
 
-    matplotlib = require("matplotlib", "figures")
+    matplotlib = require("matplotlib", "drawing a figure")
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
