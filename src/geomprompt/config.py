@@ -275,6 +275,14 @@ def config_from_args(args: argparse.Namespace, cls: type) -> Any:
 
 def config_from_mapping(values: dict[str, Any], cls: type) -> Any:
     """``cls(**values)`` with required fields and choices checked (errors name the flag)."""
+    unknown = sorted(set(values) - {f.name for f in fields(cls)})
+    if unknown:
+        import difflib
+
+        names = [f.name for f in fields(cls)]
+        close = {u: difflib.get_close_matches(u, names, n=1) for u in unknown}
+        hints = ", ".join(f"{u} (did you mean {c[0]}?)" if c else u for u, c in close.items())
+        raise ValueError(f"unknown setting(s) {hints}; valid ones: {', '.join(names)}")
     cfg = cls(**values)
     for f in fields(cls):
         value = getattr(cfg, f.name)
