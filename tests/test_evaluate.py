@@ -213,13 +213,11 @@ def test_prompt_checkpoint_and_argument_checks(world, tmp_path: Path) -> None:
         )
     with pytest.raises(ValueError, match="needs --corruption"):
         evaluate(world["data"], seg, None, "recovery", recovery_checkpoint=world["recovery"])
-    # the old keyword still works for one release
-    with pytest.warns(DeprecationWarning, match="recovery_checkpoint="):
-        r = evaluate(
+    with pytest.raises(ValueError, match="--depth-source recovery takes --recovery-checkpoint"):
+        evaluate(
             world["data"], seg, None, "recovery", prompt_checkpoint=world["recovery"],
-            corruption="noise", severity=0.5, protocol="single", max_images=1, progress=False,
+            corruption="noise", severity=0.5,
         )  # fmt: skip
-    assert r["depth_source"] == "recovery"
     with pytest.raises(ValueError, match="--depth-source broken"):
         evaluate(world["data"], seg, None, "gt", corruption="noise", severity=0.5)
     with pytest.raises(ValueError, match="needs --prompt-checkpoint"):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from geomprompt.corruptions import CORRUPTIONS, corrupt, eval_rng
-from geomprompt.routing.bench import test_depth as make_depth
+from geomprompt.evaluation.routed.latency import test_depth as make_depth
 from geomprompt.routing.features import FEATURE_NAMES, depth_features
 from geomprompt.routing.head import labelled_features, train_head
 from geomprompt.routing.health import KINDS, StatsHealth, estimate_health, prepare_depth

@@ -5,6 +5,7 @@ and on a video with a depth dropout burst, ``eval --depth-source auto``, ``fit-r
 from __future__ import annotations
 
 import json
+from functools import partial
 
 import cv2
 import numpy as np
@@ -191,12 +192,14 @@ def test_eval_auto_source_takes_the_chosen_route(ckpt, mods):
             "auto", mods["segmenter"], prompt_checkpoint=ckpt / "prompt",
             recovery_checkpoint=ckpt / "rec", router=_everything_to(route),
         )  # fmt: skip
-        auto.depth_map(raw)
+        frame = auto.frame(raw)
         outs = []
-        for source in (auto, ref):
+        for forward in (partial(auto.forward, route=frame.route), ref.forward):
             torch.manual_seed(0)
-            outs.append(source.forward(rgb, d))
-        assert auto.route == route and torch.equal(*outs), route
+            outs.append(forward(rgb, d))
+        assert frame.route == route and torch.equal(*outs), route
+        with pytest.raises(ValueError, match="pass the route"):
+            auto.forward(rgb, d)  # no route kept between calls
 
     common = dict(data=str(ckpt / "data"), segmenter="dformer_tiny",
                   segmenter_checkpoint=ckpt / "seg", protocol="single", device="cpu",
@@ -248,7 +251,7 @@ def test_fit_router_needs_both_modules(ckpt, tmp_path, capsys):
 
 def test_health_latency_reports_a_ratio():
     # sabotage: the ratio inverted (GeomPrompt / health) failed the last line
-    from geomprompt.routing.bench import health_latency
+    from geomprompt.evaluation.routed.latency import health_latency
 
     prompt = create_model("geomprompt_vits16", **TINY)
     lat = health_latency((64, 64), prompt=prompt, runs=2, warmup=1)
@@ -260,10 +263,10 @@ def test_demo_routing_step_adds_the_stream_table_and_figure(ckpt, tmp_path, monk
     # sabotage: stream_figure returning its path without saving left no figures/stream.png
     from types import SimpleNamespace as NS
 
-    import geomprompt.routing.bench as bench
+    import geomprompt.evaluation.routed.latency as bench
     from geomprompt.demo.report import _stream_section
+    from geomprompt.demo.routing import stream_summary
     from geomprompt.demo.run import _routing_configs, routing_job
-    from geomprompt.routing.demo import stream_summary
 
     lat = {"prompt_model": "m", "health_check_ms": 1.0, "geomprompt_ms": 100.0, "ratio": 0.01}
     monkeypatch.setattr(bench, "health_latency", lambda *a, **k: dict(lat))

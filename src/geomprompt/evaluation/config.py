@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from geomprompt.config import (
-    Alias,
     data_field,
     device_field,
     option,
@@ -30,7 +29,6 @@ from geomprompt.constants import EVAL_PROTOCOLS
 __all__ = ["DEFAULT_SEVERITIES", "EvalConfig", "EvalOptions", "SweepConfig"]
 
 DEFAULT_SEVERITIES: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-_PRECISION_ALIASES = (Alias("--no-amp", value="fp32"),)
 
 
 @dataclass
@@ -52,7 +50,7 @@ class EvalOptions:
     split: str = option("test", "split file to evaluate")
     max_images: int | None = option(None, "evaluate only the first N images (none: all)")
     device: str = device_field()
-    precision: str = precision_field(aliases=_PRECISION_ALIASES)
+    precision: str = precision_field()
     seed: int = seed_field(
         "evaluation seed: corruption draws and DFormer's NMF bases (0: authors')"
     )
@@ -94,8 +92,7 @@ class EvalConfig(EvalOptions):
     examples: int = option(0, "save N examples for figures (.examples.npz beside the result)")
     label: str | None = option(None, "tag stored in the result (e.g. an ablation name)")
     out: str | None = out_field(
-        "result JSON to write (the resolved config goes beside it as .config.yaml)",
-        aliases=(Alias("--output"),),
+        "result JSON to write (the resolved config goes beside it as .config.yaml)"
     )
 
     def check(self) -> None:
@@ -113,9 +110,7 @@ class EvalConfig(EvalOptions):
 class SweepConfig(EvalOptions):
     """``geomprompt sweep``: corruptions x severities, degraded depth vs Recovery."""
 
-    recovery_checkpoint: str | None = recovery_checkpoint_field(
-        aliases=(Alias("--prompt-checkpoint", note="--recovery-checkpoint FILE"),)
-    )
+    recovery_checkpoint: str | None = recovery_checkpoint_field()
     corruptions: list[str] | None = option(None, "corruptions to sweep (none: all seven)")
     severities: list[float] = option(list(DEFAULT_SEVERITIES), "severities per corruption")
     sources: list[str] = option(["broken", "recovery"], "corrupted-depth sources to compare")

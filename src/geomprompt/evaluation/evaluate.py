@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +28,14 @@ from geomprompt.evaluation.depth_sources import DepthSource, build_depth_source
 from geomprompt.evaluation.metrics import confusion_matrix, metrics_from_confusion
 from geomprompt.evaluation.protocols import Protocol, default_protocol, make_protocol, predict
 
-__all__ = ["evaluate", "load_frozen_segmenter", "save_examples", "write_result"]
+__all__ = [
+    "EvalRequest",
+    "evaluate",
+    "load_frozen_segmenter",
+    "run_evaluation",
+    "save_examples",
+    "write_result",
+]
 
 
 def load_frozen_segmenter(
@@ -86,6 +95,204 @@ def _identity(x):
     return x
 
 
+@dataclass
+class EvalRequest:
+    """What :func:`evaluate` was asked (its arguments, documented there)."""
+
+    data: Any
+    segmenter: str | nn.Module
+    segmenter_checkpoint: str | os.PathLike | None = None
+    depth_source: str | DepthSource = "gt"
+    prompt_checkpoint: str | os.PathLike | nn.Module | None = None
+    recovery_checkpoint: str | os.PathLike | nn.Module | None = None
+    corruption: str | None = None
+    severity: float | None = None
+    protocol: str | Protocol | None = None
+    split: str = "test"
+    max_images: int | None = None
+    device: str | torch.device = "auto"
+    scales: list[float] | None = None
+    flip: bool | None = None
+    short_side: int | None = None
+    precision: str = "auto"
+    seed: int = 0
+    depth_model: Any = None
+    focal: float | None = None
+    examples: int = 0
+    label: str | None = None
+    workers: int = 0
+    progress: bool = True
+    router: Any = None
+
+
+@dataclass
+class _Run:
+    """An evaluation set up: the resolved device and precision, the modules and the images."""
+
+    device: torch.device
+    precision: str
+    segmenter: nn.Module
+    segmenter_name: str
+    protocol: Protocol
+    source: DepthSource
+    dataset: Any
+    images: list[int]
+    world: int
+
+
+def _protocol(req: EvalRequest, seg: nn.Module) -> Protocol:
+    if isinstance(req.protocol, Protocol):
+        return req.protocol
+    name = req.protocol or default_protocol(seg.family)
+    return make_protocol(name, req.scales, req.flip, req.short_side)
+
+
+def _source(req: EvalRequest, seg: nn.Module, device: torch.device, precision: str) -> DepthSource:
+    if isinstance(req.depth_source, DepthSource):
+        req.depth_source.segmenter = seg
+        return req.depth_source
+    routed = {"router": req.router} if req.depth_source == "auto" else {}
+    return build_depth_source(
+        req.depth_source,
+        seg,
+        prompt_checkpoint=req.prompt_checkpoint,
+        recovery_checkpoint=req.recovery_checkpoint,
+        corruption=req.corruption,
+        severity=req.severity,
+        depth_model=req.depth_model,
+        device=device,
+        seed=req.seed,
+        focal=req.focal,
+        precision=precision,
+        **routed,
+    )
+
+
+def _images(req: EvalRequest, dataset: Any, seg: nn.Module, rank: int, world: int) -> list[int]:
+    """This process's image indices (every ``world``-th of the first ``max_images``)."""
+    if int(dataset.num_classes) != seg.num_classes:
+        raise ValueError(
+            f"the segmenter predicts {seg.num_classes} classes but the dataset has "
+            f"{dataset.num_classes}: use the checkpoint made for this dataset"
+        )
+    total = len(dataset) if req.max_images is None else min(len(dataset), int(req.max_images))
+    if total < 1:
+        raise ValueError(f"nothing to evaluate: {req.split} split has {len(dataset)} images")
+    return list(range(rank, total, world))
+
+
+def _set_up(req: EvalRequest) -> _Run:
+    rank, world = runtime.rank_and_world()
+    device = runtime.resolve_device(req.device)
+    precision = runtime.resolve_precision(req.precision, device)
+    seg = load_frozen_segmenter(req.segmenter, req.segmenter_checkpoint, device)
+    seg_name = getattr(seg.model, "model_name", type(seg.model).__name__)
+    protocol = _protocol(req, seg)
+    source = _source(req, seg, device, precision)
+    dataset = _dataset(req.data, req.split)
+    images = _images(req, dataset, seg, rank, world)
+    return _Run(device, precision, seg, seg_name, protocol, source, dataset, images, world)
+
+
+def _example(
+    transform: Any, raw: dict[str, Any], item: dict[str, Any], pred: Tensor, view: Tensor
+) -> dict[str, Any]:
+    """One kept example: RGB ``(H,W,3)``, GT depth, depth view, label, prediction ``(H,W)``."""
+    gt = transform(raw)["depth"]
+    return {
+        "index": int(raw["index"]),
+        "name": str(raw.get("name", raw["index"])),
+        "rgb": _unnormalise_rgb(item["rgb"]),
+        "gt_depth": gt[0].round().clamp(0, 255).to(torch.uint8).numpy(),
+        "depth_view": view[0, 0].clamp(0, 255).round().to(torch.uint8).cpu().numpy(),
+        "label": item["label"].numpy().astype(np.uint8),
+        "prediction": pred.numpy().astype(np.uint8),
+    }
+
+
+def _confusion(run: _Run, req: EvalRequest, base_seed: int) -> tuple[Tensor, list[dict]]:
+    """This process's confusion matrix ``(K,K)`` and its kept examples."""
+    from tqdm import tqdm
+
+    transform = _transform(run.protocol)
+    k = run.segmenter.num_classes
+    cm = torch.zeros(k, k, dtype=torch.long)
+    kept: list[dict[str, Any]] = []
+    subset = torch.utils.data.Subset(run.dataset, run.images)
+    loader = torch.utils.data.DataLoader(
+        subset, batch_size=None, num_workers=req.workers, collate_fn=_identity
+    )
+    desc = f"eval {run.segmenter_name}/{run.source.name}"
+    show = req.progress and runtime.is_main_process()
+    fork_devices = [run.device] if run.device.type == "cuda" else []
+    for raw in tqdm(loader, total=len(run.images), desc=desc, disable=not show, leave=False):
+        index = int(raw["index"])
+        frame = run.source.frame(raw)
+        item = transform({**raw, "depth_u8": frame.depth} if frame.depth is not None else raw)
+        rgb = item["rgb"][None].to(run.device)
+        depth = item["depth"][None].to(run.device) if frame.depth is not None else None
+        forward = partial(run.source.forward, route=frame.route)
+        with torch.random.fork_rng(devices=fork_devices):
+            torch.manual_seed(base_seed + index)
+            scores = predict(forward, rgb, depth, run.protocol, precision=run.precision)
+        pred = scores.argmax(1)[0].cpu()
+        cm += confusion_matrix(pred, item["label"], k)
+        if len(kept) < req.examples:
+            with torch.random.fork_rng(devices=fork_devices):
+                torch.manual_seed(base_seed + index)
+                view = run.source.depth_view(rgb, depth, frame.route)
+            kept.append(_example(transform, raw, item, pred, view))
+    return cm, kept
+
+
+def _result(req: EvalRequest, run: _Run, cm: Tensor, count: int, seconds: float) -> dict:
+    metrics = metrics_from_confusion(cm, _class_names(run.dataset))
+    data, checkpoint = req.data, req.segmenter_checkpoint
+    result: dict[str, Any] = {
+        "miou": metrics["miou"],
+        "pixel_accuracy": metrics["pixel_accuracy"],
+        "mean_accuracy": metrics["mean_accuracy"],
+        "iou_per_class": metrics["iou_per_class"],
+        "num_images": count,
+        "depth_source": run.source.name,
+        "segmenter": run.segmenter_name,
+        "protocol": run.protocol.name,
+        "corruption": run.source.corruption,
+        "severity": run.source.severity,
+        "miou_present": metrics["miou_present"],
+        "miou_convention": metrics["miou_convention"],
+        "num_pixels": metrics["num_pixels"],
+        "protocol_settings": run.protocol.describe(),
+        "split": req.split,
+        "data": str(data) if isinstance(data, str | os.PathLike) else type(data).__name__,
+        "segmenter_checkpoint": None if checkpoint is None else str(checkpoint),
+        "label": req.label,
+        "seed": req.seed,
+        "world_size": run.world,
+        "device": str(run.device),
+        "precision": run.precision,
+        "seconds": round(seconds, 3),
+        "confusion_matrix": cm.tolist(),
+    }
+    for key, value in run.source.metadata().items():
+        result.setdefault(key, value)
+    return result
+
+
+def run_evaluation(req: EvalRequest) -> dict[str, Any]:
+    """:func:`evaluate` on an :class:`EvalRequest`."""
+    start = time.perf_counter()
+    run = _set_up(req)
+    cm, kept = _confusion(run, req, runtime.eval_seed(req.seed))
+    cm = runtime.all_reduce_sum(cm, run.device)
+    images = torch.tensor([len(run.images)], dtype=torch.long)
+    count = int(runtime.all_reduce_sum(images, run.device)[0])
+    result = _result(req, run, cm, count, time.perf_counter() - start)
+    if req.examples:
+        result["examples"] = kept
+    return result
+
+
 def evaluate(
     data: Any,
     segmenter: str | nn.Module,
@@ -120,20 +327,20 @@ def evaluate(
         segmenter: registered segmenter name, or a built model / ``FrozenSegmenter``.
         segmenter_checkpoint: weights for a named segmenter.
         depth_source: a name from ``DEPTH_SOURCES`` or a built :class:`DepthSource`.
-        prompt_checkpoint: ``geomprompt``: GeomPrompt checkpoint path or built module.
-        corruption, severity: ``broken`` / ``recovery``.
+        prompt_checkpoint: ``geomprompt`` / ``auto``: GeomPrompt checkpoint path or built module.
+        corruption, severity: ``broken`` / ``recovery`` / ``auto``.
         protocol: ``dformer``, ``authors``, ``geminifusion``, ``single`` or a :class:`Protocol`;
             ``None`` = the segmenter family's protocol in the paper.
         split: the split file to evaluate.
         max_images: evaluate only the first N images.
         device: ``auto`` (this process's GPU when there is one, its ``LOCAL_RANK`` GPU under
             torchrun), ``cpu``, ``cuda`` or ``cuda:N``.
-        recovery_checkpoint: ``recovery``: GeomPrompt-Recovery checkpoint path or built module.
+        recovery_checkpoint: ``recovery`` / ``auto``: GeomPrompt-Recovery checkpoint or module.
         scales, flip, short_side: protocol overrides.
         precision: ``auto`` (float16 autocast on CUDA, fp32 on a CPU), ``fp32``, ``bf16``,
             ``fp16``.
-        seed: with ``base = runtime.eval_seed(seed)`` (12345 + seed): corruption seed
-            ``base + index*10007`` and per-image torch seed ``base + index``; 0 = the authors'.
+        seed: with ``base = runtime.eval_seed(seed)``: corruption seed ``base + index*10007``
+            and per-image torch seed ``base + index``; 0 = the authors'.
         depth_model: the estimator's model (see :func:`build_depth_source`).
         focal: Metric3D focal length in pixels.
         examples: keep the first N images' RGB, GT depth, depth view, label and prediction
@@ -148,140 +355,13 @@ def evaluate(
         "depth_source", "segmenter", "protocol", "corruption", "severity", ...}`` in percent, plus
         ``miou_present`` (the authors' averaging) and the settings used.
     """
-    start = time.perf_counter()
-    rank, world = runtime.rank_and_world()
-    dev = runtime.resolve_device(device)
-    mixed = runtime.resolve_precision(precision, dev)
-    base_seed = runtime.eval_seed(seed)
-    name = depth_source.name if isinstance(depth_source, DepthSource) else depth_source
-    if name == "recovery" and recovery_checkpoint is None and prompt_checkpoint is not None:
-        import warnings
-
-        warnings.warn(
-            "evaluate(depth_source='recovery', prompt_checkpoint=...) is deprecated: pass the "
-            "Recovery module as recovery_checkpoint=",
-            DeprecationWarning,
-            stacklevel=2,
-        )
-        recovery_checkpoint, prompt_checkpoint = prompt_checkpoint, None
-    seg = load_frozen_segmenter(segmenter, segmenter_checkpoint, dev)
-    seg_name = getattr(seg.model, "model_name", type(seg.model).__name__)
-    if isinstance(protocol, Protocol):
-        proto = protocol
-    else:
-        proto = make_protocol(protocol or default_protocol(seg.family), scales, flip, short_side)
-    if isinstance(depth_source, DepthSource):
-        source = depth_source
-        source.segmenter = seg
-    else:
-        source = build_depth_source(
-            depth_source,
-            seg,
-            prompt_checkpoint=recovery_checkpoint if name == "recovery" else prompt_checkpoint,
-            **(
-                {"recovery_checkpoint": recovery_checkpoint, "router": router}
-                if name == "auto"
-                else {}
-            ),
-            corruption=corruption,
-            severity=severity,
-            depth_model=depth_model,
-            device=dev,
-            seed=base_seed,
-            focal=focal,
-            amp=mixed == "fp16",
-        )
-    dataset = _dataset(data, split)
-    if int(dataset.num_classes) != seg.num_classes:
-        raise ValueError(
-            f"the segmenter predicts {seg.num_classes} classes but the dataset has "
-            f"{dataset.num_classes}: use the checkpoint made for this dataset"
-        )
-    total = len(dataset) if max_images is None else min(len(dataset), int(max_images))
-    if total < 1:
-        raise ValueError(f"nothing to evaluate: {split} split has {len(dataset)} images")
-    transform = _transform(proto)
-    mine = list(range(rank, total, world))
-    k = seg.num_classes
-    cm = torch.zeros(k, k, dtype=torch.long)
-    kept: list[dict[str, Any]] = []
-    loader = torch.utils.data.DataLoader(
-        torch.utils.data.Subset(dataset, mine),
-        batch_size=None,
-        num_workers=workers,
-        collate_fn=_identity,
-    )
-    from tqdm import tqdm
-
-    bar = tqdm(
-        loader,
-        total=len(mine),
-        desc=f"eval {seg_name}/{source.name}",
-        disable=not progress or rank != 0,
-        leave=False,
-    )
-    fork_devices = [dev] if dev.type == "cuda" else []
-    for raw in bar:
-        index = int(raw["index"])
-        depth_map = source.depth_map(raw)
-        item = transform({**raw, "depth_u8": depth_map} if depth_map is not None else raw)
-        rgb = item["rgb"][None].to(dev)
-        depth = item["depth"][None].to(dev) if depth_map is not None else None
-        with torch.random.fork_rng(devices=fork_devices):
-            torch.manual_seed(base_seed + index)
-            scores = predict(source.forward, rgb, depth, proto, precision=mixed)
-        pred = scores.argmax(1)[0].cpu()
-        cm += confusion_matrix(pred, item["label"], k)
-        if len(kept) < examples:
-            with torch.random.fork_rng(devices=fork_devices):
-                torch.manual_seed(base_seed + index)
-                view = source.depth_view(rgb, depth)
-            gt = transform(raw)["depth"]
-            kept.append(
-                {
-                    "index": index,
-                    "name": str(raw.get("name", index)),
-                    "rgb": _unnormalise_rgb(item["rgb"]),
-                    "gt_depth": gt[0].round().clamp(0, 255).to(torch.uint8).numpy(),
-                    "depth_view": view[0, 0].clamp(0, 255).round().to(torch.uint8).cpu().numpy(),
-                    "label": item["label"].numpy().astype(np.uint8),
-                    "prediction": pred.numpy().astype(np.uint8),
-                }
-            )
-    cm = runtime.all_reduce_sum(cm, dev)
-    count = int(runtime.all_reduce_sum(torch.tensor([len(mine)], dtype=torch.long), dev)[0])
-    metrics = metrics_from_confusion(cm, _class_names(dataset))
-    result: dict[str, Any] = {
-        "miou": metrics["miou"],
-        "pixel_accuracy": metrics["pixel_accuracy"],
-        "mean_accuracy": metrics["mean_accuracy"],
-        "iou_per_class": metrics["iou_per_class"],
-        "num_images": count,
-        "depth_source": source.name,
-        "segmenter": seg_name,
-        "protocol": proto.name,
-        "corruption": source.corruption,
-        "severity": source.severity,
-        "miou_present": metrics["miou_present"],
-        "miou_convention": metrics["miou_convention"],
-        "num_pixels": metrics["num_pixels"],
-        "protocol_settings": proto.describe(),
-        "split": split,
-        "data": str(data) if isinstance(data, str | os.PathLike) else type(data).__name__,
-        "segmenter_checkpoint": None if segmenter_checkpoint is None else str(segmenter_checkpoint),
-        "label": label,
-        "seed": seed,
-        "world_size": world,
-        "device": str(dev),
-        "precision": mixed,
-        "seconds": round(time.perf_counter() - start, 3),
-        "confusion_matrix": cm.tolist(),
-    }
-    for key, value in source.metadata().items():
-        result.setdefault(key, value)
-    if examples:
-        result["examples"] = kept
-    return result
+    request = EvalRequest(
+        data, segmenter, segmenter_checkpoint, depth_source, prompt_checkpoint,
+        recovery_checkpoint, corruption, severity, protocol, split, max_images, device,
+        scales, flip, short_side, precision, seed, depth_model, focal, examples, label,
+        workers, progress, router,
+    )  # fmt: skip
+    return run_evaluation(request)
 
 
 def save_examples(path: str | os.PathLike, examples: list[dict[str, Any]]) -> Path:

@@ -255,7 +255,7 @@ def run_sweep(
                 corruption=corruption,
                 severity=severity,
                 device=dev,
-                seed=runtime.eval_seed(seed),
+                seed=seed,
             )
             if source_name == "recovery":
                 source.info.update(recovery_info)

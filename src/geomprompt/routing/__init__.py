@@ -4,15 +4,16 @@ sensor input, GeomPrompt-Recovery or GeomPrompt (docs/routing.md).
 * :mod:`~geomprompt.routing.features`, :mod:`~.health`, :mod:`~.head`: the per-frame health
   estimate (statistics, and a small head trained on the corruption suite's free labels);
 * :mod:`~.policy`, :mod:`~.router`: thresholds from health to route, hysteresis, ``router.json``;
-* :mod:`~.inference`, :mod:`~.overlay`: ``Pipeline(route=...)`` and predict's route banner;
-* :mod:`~.stream`, :mod:`~.scoring`: the mixed-failure stream's conditions and its scores;
-* :mod:`~.config`: the configs of ``fit-router`` and ``stream-eval``, whose runs on a dataset
-  live with the other measurements in :mod:`geomprompt.evaluation` (``routed``,
-  ``router_fit``, ``stream_eval``, ``routing_cli``), so that this package imports nothing of
-  the evaluation and the evaluation's ``--depth-source auto`` can import it;
-* :mod:`~.bench`: the health check's cost next to GeomPrompt's; :mod:`~.figure`: the stream
-  figure; :mod:`~.video`: a video with a depth dropout burst and predict's switch latency;
-  :mod:`~.demo`: pieces of the demo's routing step.
+* :mod:`~.inference`: the forward of each route (:func:`~.inference.route_logits`), shared by
+  ``Pipeline(route=...)``, the evaluation's ``--depth-source auto`` and the stream;
+  :mod:`~.overlay`: predict's route banner and the route colours;
+* :mod:`~.stream`, :mod:`~.scoring`: the mixed-failure stream's conditions and its scores.
+
+This package imports nothing of the evaluation. The commands that fit and measure a router on a
+dataset (``fit-router``, ``stream-eval``), their configs and drivers are
+:mod:`geomprompt.evaluation.routed` (with the health check's cost next to GeomPrompt's,
+:mod:`~geomprompt.evaluation.routed.latency`); the stream figure is
+:mod:`geomprompt.reports.stream_figure`.
 
 Names are imported lazily so that ``geomprompt --help`` does not import torch.
 """
@@ -27,8 +28,8 @@ __all__ = [
     "RouteSmoother",
     "Router",
     "estimate_health",
-    "health_latency",
     "load_router",
+    "route_logits",
 ]
 
 _WHERE = {
@@ -40,7 +41,7 @@ _WHERE = {
     "RouteDecision": "router",
     "Router": "router",
     "load_router": "router",
-    "health_latency": "bench",
+    "route_logits": "inference",
 }
 
 __getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)

@@ -1,6 +1,6 @@
 """Cheap statistics of one 8-bit depth map: what the health estimate looks at.
 
-For the depth-failure-aware routing of this package (issue 20; the corruptions are those of
+For the depth-failure-aware routing of this package (the corruptions are those of
 "GeomPrompt", authors' code kja7/geomprompt, MIT; see docs/corruptions.md). Each statistic
 answers to one corruption's fingerprint:
 
@@ -16,7 +16,7 @@ answers to one corruption's fingerprint:
 * range (``scale_shift``): percentiles and clipping at 0 and 255.
 
 All of it is numpy on the uint8 map (a few milliseconds at 480x640, see
-:func:`geomprompt.routing.bench.health_latency`).
+:func:`geomprompt.evaluation.routed.latency.health_latency`).
 """
 
 from __future__ import annotations

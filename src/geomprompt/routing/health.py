@@ -1,6 +1,6 @@
 """Depth health, per frame: is this depth map usable, degraded (how, how badly) or missing?
 
-For the depth-failure-aware routing of this package (issue 20), built on the corruption suite of
+For the depth-failure-aware routing of this package, built on the corruption suite of
 "GeomPrompt" (authors' code kja7/geomprompt, MIT; docs/corruptions.md). Two steps:
 
 1. :func:`prepare_depth` turns whatever the caller passed (``None``, NaN/inf floats, 16-bit

@@ -1,21 +1,36 @@
-"""Routing inside :class:`~geomprompt.predict.Pipeline`: ``route="auto"`` or a forced route.
+"""Running a route: ``route="auto"`` or a forced route, and the forward of each route.
 
 :func:`check_route` says, before any image, which flag a forced route needs;
 :func:`route_frame` judges one frame's depth and returns the
-:class:`~geomprompt.routing.router.RouteDecision` the pipeline then runs. Bad depth (NaN/inf,
+:class:`~geomprompt.routing.router.RouteDecision` the pipeline then runs;
+:func:`segmenter_inputs` / :func:`route_logits` are the one forward of a route (sensor depth,
+GeomPrompt-Recovery or GeomPrompt into the frozen segmenter) that evaluation, the stream and
+the ``auto`` depth source share. Bad depth (NaN/inf,
 all zero, constant, 16-bit millimetres, another size than the image, undecodable) is a health
 verdict with its reason, never an exception.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from geomprompt.routing.policy import ROUTE_FLAGS, ROUTES
 
-__all__ = ["ROUTE_CHOICES", "check_route", "route_frame"]
+if TYPE_CHECKING:
+    from torch import Tensor
+
+    from geomprompt.models.geomprompt import PromptOutput
+
+__all__ = [
+    "ROUTE_CHOICES",
+    "check_route",
+    "route_frame",
+    "route_logits",
+    "route_prompt",
+    "segmenter_inputs",
+]
 
 #: ``route=`` / ``--route`` values.
 ROUTE_CHOICES: tuple[str, ...] = ("auto", *ROUTES)
@@ -78,3 +93,75 @@ def route_frame(pipe: Any, depth: Any, hw: tuple[int, int], sequence: bool = Fal
         decision.depth_u8 = np.zeros(hw, np.uint8)
         decision.health.reason += "; the sensor / Recovery route got all-zero depth"
     return decision
+
+
+def route_prompt(
+    route: str, rgb: Tensor, depth_u8: Tensor | None, prompt: Any = None, recovery: Any = None
+) -> PromptOutput:
+    """The prompt module's output on a ``recovery`` or ``geomprompt`` route.
+
+    Args:
+        route: ``recovery`` (GeomPrompt-Recovery on the RGB and the depth) or ``geomprompt``
+            (GeomPrompt on the RGB alone).
+        rgb: ``(B,3,H,W)`` ImageNet-normalised RGB, ``H, W`` multiples of 32.
+        depth_u8: ``(B,1,H,W)`` depth on the 8-bit scale (0..255; read by ``recovery`` only).
+        prompt, recovery: the GeomPrompt and GeomPrompt-Recovery modules.
+
+    Returns:
+        ``(prompt (B,3,H,W) normalised, delta (B,1,H/8,W/8), raw (B,3,H,W) 0..255)``.
+    """
+    if route == "recovery":
+        if recovery is None or depth_u8 is None:
+            raise ValueError("the recovery route needs the Recovery module and a depth map")
+        return recovery.forward_u8(rgb, depth_u8)
+    if route == "geomprompt":
+        if prompt is None:
+            raise ValueError("the geomprompt route needs the GeomPrompt module")
+        return prompt(rgb)
+    raise ValueError(f"route {route!r} runs no prompt module (recovery or geomprompt do)")
+
+
+def segmenter_inputs(
+    route: str,
+    segmenter: Any,
+    rgb: Tensor,
+    depth_u8: Tensor | None,
+    prompt: Any = None,
+    recovery: Any = None,
+) -> tuple[Tensor, Tensor]:
+    """The frozen segmenter's two inputs on ``route``, in its family's convention.
+
+    Args:
+        route: ``sensor`` (the depth as it is), ``recovery`` or ``geomprompt``.
+        segmenter: a :class:`~geomprompt.models.segmenter.FrozenSegmenter`.
+        rgb: ``(B,3,H,W)`` ImageNet-normalised RGB, ``H, W`` multiples of 32.
+        depth_u8: ``(B,1,H,W)`` depth on the 8-bit scale, or ``None`` (``geomprompt`` only).
+        prompt, recovery: the GeomPrompt and GeomPrompt-Recovery modules.
+
+    Returns:
+        ``(rgb_in (B,3,H,W), depth_in (B,3,H,W))`` for ``segmenter.forward_native``.
+    """
+    if route == "sensor":
+        if depth_u8 is None:
+            raise ValueError("the sensor route needs a depth map")
+        depth_in = segmenter.depth_input_from_u8(depth_u8)
+    else:
+        out = route_prompt(route, rgb, depth_u8, prompt, recovery)
+        depth_in = segmenter.depth_input_from_prompt(out[0])
+    return segmenter.rgb_input(rgb), depth_in
+
+
+def route_logits(
+    route: str,
+    segmenter: Any,
+    rgb: Tensor,
+    depth_u8: Tensor | None,
+    prompt: Any = None,
+    recovery: Any = None,
+) -> Tensor:
+    """The frozen segmenter's native logits on ``route`` (arguments as
+    :func:`segmenter_inputs`): DFormer ``(B,K,H,W)``; GeminiFusion the ensemble at ``H/4 x W/4``.
+    DFormer draws its NMF bases from the torch RNG: seed it before the call."""
+    return segmenter.forward_native(
+        *segmenter_inputs(route, segmenter, rgb, depth_u8, prompt, recovery)
+    )

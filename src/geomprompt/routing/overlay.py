@@ -1,4 +1,5 @@
-"""The route legend of predict's overlays: which route a frame took and why."""
+"""The route legend of predict's overlays: which route a frame took and why, and the route
+colours."""
 
 from __future__ import annotations
 
@@ -6,9 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from geomprompt.routing.figure import ROUTE_COLOURS
+__all__ = ["ROUTE_COLOURS", "route_banner"]
 
-__all__ = ["route_banner"]
+#: One colour per route, in predict's banner and the stream figure (RGB 0..255).
+ROUTE_COLOURS: dict[str, tuple[int, int, int]] = {
+    "sensor": (44, 160, 44),
+    "recovery": (31, 119, 180),
+    "geomprompt": (214, 39, 40),
+}
 
 _LABELS = {"sensor": "sensor depth", "recovery": "Recovery", "geomprompt": "GeomPrompt"}
 

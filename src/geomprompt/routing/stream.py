@@ -1,6 +1,6 @@
 """The mixed-failure stream: one condition per frame, every route's confusion matrix per frame.
 
-For the depth-failure-aware routing of this package (issue 20), on the corruption suite of
+For the depth-failure-aware routing of this package, on the corruption suite of
 "GeomPrompt" (authors' code kja7/geomprompt, MIT; docs/corruptions.md). Each frame of a split
 gets a condition drawn with a fixed seed: clean with p = 0.3, depth missing entirely (all zero)
 with p = 0.15, otherwise one of the seven corruptions, uniformly, at a severity uniform in
@@ -10,7 +10,7 @@ consecutive frames (geometric lengths of mean ``burst``), as failures do on a ro
 Frame ``index`` is corrupted with the evaluation generator of image ``index``
 (:func:`geomprompt.corruptions.eval_rng`), so a frame with ``noise`` at 0.4 sees exactly the
 map ``geomprompt eval --depth-source broken --corruption noise --severity 0.4`` feeds that image.
-:func:`geomprompt.evaluation.routed.run_routes` then runs every route on every frame under an
+:func:`geomprompt.evaluation.routed.routes.run_routes` runs every route on every frame under an
 evaluation protocol and keeps one confusion matrix per frame and route (a :class:`StreamFrames`),
 from which any policy's stream mIoU (one confusion matrix over the whole stream) is a sum.
 """

@@ -1,0 +1,165 @@
+"""``geomprompt fit-router``: the health head from free labels, the thresholds from a validation
+stream (the routing of :mod:`geomprompt.routing`, docs/routing.md; corruptions of "GeomPrompt",
+authors' code kja7/geomprompt, MIT).
+
+1. The health head learns the condition of the train split's depth maps, each made clean,
+   missing or corrupted many times over (:func:`~geomprompt.routing.head.labelled_features`);
+   the statistics' thresholds are calibrated on the same maps left clean.
+2. A validation stream (the mixed-failure stream of :mod:`geomprompt.routing.stream` over
+   validation images) runs every route on every frame; for each health estimator the policy's
+   thresholds are fitted to maximise the stream's mIoU (:func:`~.policy.fit_policy`).
+3. ``OUT/router.json`` keeps both estimators and their policies (the one with the higher
+   validation mIoU is the default), ``OUT/fit.json`` the validation scores.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geomprompt.evaluation.routed.config import FitRouterConfig
+from geomprompt.evaluation.routed.routes import load_routing, start_command, stream_of
+
+__all__ = ["fit_router", "validation_images"]
+
+
+def _run_settings(checkpoint: str | os.PathLike) -> dict[str, Any]:
+    """``val_fraction`` and ``seed`` of the training run a checkpoint came from, if known."""
+    import yaml
+
+    from geomprompt.models.io import resolve_checkpoint_dir
+
+    folder = resolve_checkpoint_dir(checkpoint)
+    for candidate in (folder / "config.yaml", folder.parent / "config.yaml"):
+        if candidate.is_file():
+            try:
+                data = yaml.safe_load(candidate.read_text()) or {}
+            except yaml.YAMLError:
+                return {}
+            return {k: data[k] for k in ("val_fraction", "seed", "val_split") if k in data}
+    return {}
+
+
+def validation_images(cfg: FitRouterConfig):
+    """``(dataset, image indices, description)`` of the validation stream."""
+    from geomprompt.data import RGBDDataset
+
+    if cfg.val_split != "auto":
+        root = cfg.val_data or cfg.data
+        dataset = RGBDDataset(root, cfg.val_split)
+        return dataset, list(range(len(dataset))), f"{root} split {cfg.val_split}"
+    if cfg.val_data is not None:
+        raise ValueError(
+            "--val-data needs --val-split NAME (a split file of that folder); --val-split "
+            "auto carves the validation images from --data's train split"
+        )
+    dataset = RGBDDataset(cfg.data, "train")
+    run = _run_settings(cfg.recovery_checkpoint)
+    fraction = cfg.val_fraction if cfg.val_fraction is not None else run.get("val_fraction", 0.1)
+    fraction = float(fraction)
+    seed = int(run.get("seed", cfg.seed))
+    n = len(dataset)
+    n_val = max(1, int(round(fraction * n)))
+    if n_val >= n:
+        raise ValueError(f"{cfg.data}: the train split has {n} images, too few to carve from")
+    images = sorted(np.random.default_rng(seed).permutation(n)[:n_val].tolist())
+    return (
+        dataset,
+        images,
+        f"{cfg.data} train, {n_val} images carved (fraction {fraction}, seed {seed})",
+    )
+
+
+def _head_maps(data: str, count: int) -> list[np.ndarray]:
+    from geomprompt.data import RGBDDataset
+    from geomprompt.data.dataset import load_depth
+
+    entries = RGBDDataset(data, "train").entries
+    step = max(1, len(entries) // count)
+    return [load_depth(e.depth) for e in entries[::step][:count]]
+
+
+def _estimators(cfg: FitRouterConfig) -> tuple[dict[str, Any], dict[str, int]]:
+    """The two health estimators, from the train split's depth maps: ``({"stats", "head"},
+    what the head learned from)``."""
+    from geomprompt.routing.features import depth_features
+    from geomprompt.routing.head import labelled_features, train_head
+    from geomprompt.routing.health import StatsHealth
+
+    maps = _head_maps(cfg.data, cfg.head_maps)
+    stats = StatsHealth.calibrate(np.stack([depth_features(d) for d in maps]))
+    feats, kinds, sevs = labelled_features(maps, cfg.head_per_map, cfg.seed)
+    head = train_head(feats, kinds, sevs, steps=cfg.head_steps, seed=cfg.seed)
+    return {"stats": stats, "head": head}, {"maps": len(maps), "samples": int(len(kinds))}
+
+
+def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict]:
+    """Per estimator, the policy fitted to the stream's mIoU and its scores:
+    ``(policies, scores)``."""
+    from geomprompt.routing.health import KINDS
+    from geomprompt.routing.policy import fit_policy
+    from geomprompt.routing.scoring import (
+        health_of_frames,
+        health_scores,
+        policy_routes,
+        stream_miou,
+    )
+
+    policies, scores = {}, {}
+    for name, estimator in estimators.items():
+        health = health_of_frames(frames, estimator)
+        k = np.array([KINDS.index(h.kind) for h in health])
+        s = np.array([h.severity for h in health])
+        policies[name] = fit_policy(k, s, frames.cms)
+        scores[name] = {
+            "auto_miou": round(stream_miou(frames.cms, policy_routes(health, policies[name])), 2),
+            **health_scores(frames, health),
+        }
+    return policies, scores
+
+
+def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
+    """Fit a router as ``cfg`` says; writes ``OUT/router.json``, ``OUT/fit.json`` and
+    ``OUT/config.yaml``; returns what ``fit.json`` holds."""
+    from geomprompt.config import write_config
+    from geomprompt.routing.policy import RouteSmoother
+    from geomprompt.routing.router import Router
+    from geomprompt.routing.scoring import fixed_mious, oracle_routes, stream_miou
+    from geomprompt.routing.stream import draw_conditions
+    from geomprompt.utils import write_json
+
+    start = start_command(cfg, "fit-router")
+    mods = load_routing(cfg)
+    estimators, head_training = _estimators(cfg)
+    dataset, images, where = validation_images(cfg)
+    if cfg.max_images is not None:
+        images = images[: cfg.max_images]
+    images = images * cfg.passes
+    conditions = draw_conditions(len(images), cfg.seed, cfg.burst)
+    frames = stream_of(cfg, mods, dataset, images, conditions)
+    policies, scores = _fit_policies(frames, estimators)
+    best = max(scores, key=lambda n: (scores[n]["auto_miou"], n == "head"))
+    fixed = {k: round(v, 2) for k, v in fixed_mious(frames.cms).items()}
+    fit = {
+        "segmenter": cfg.segmenter,
+        "validation": where,
+        "frames": len(images),
+        "protocol": mods.protocol.name,
+        "estimator": best,
+        "validation_miou": {**fixed, **{f"auto-{n}": v["auto_miou"] for n, v in scores.items()}},
+        "oracle_miou": round(stream_miou(frames.cms, oracle_routes(frames.cms)), 2),
+        "health": scores,
+        "head_training": head_training,
+        "seconds": round(time.time() - start, 1),
+    }
+    keep = ("segmenter", "validation", "frames", "protocol", "validation_miou")
+    router = Router(estimators, policies, best, RouteSmoother(), {k: fit[k] for k in keep})
+    out = Path(cfg.out)
+    router.save(out)
+    write_json(out / "fit.json", fit)
+    write_config(cfg, out / "config.yaml")
+    return fit
