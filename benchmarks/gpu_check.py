@@ -131,7 +131,7 @@ def check_parity(device: torch.device, tiny: bool, hw: tuple[int, int]) -> list[
 
 # ----------------------------------------------------------------------------------- latency
 def _time(fn, device: torch.device, runs: int, warmup: int) -> float:
-    from geomprompt.benchmark.fast import latency_stats, time_interleaved
+    from geomprompt.benchmark.timing import latency_stats, time_interleaved
 
     return latency_stats(time_interleaved({"f": fn}, runs, warmup, device)["f"])["median"]
 
@@ -151,11 +151,11 @@ def _graphed(fn, device: torch.device):
 
 
 def check_latency(device: torch.device, tiny: bool, hw: tuple[int, int], runs: int):
-    from geomprompt.benchmark.bench import (
+    from geomprompt.benchmark.rows import (
         DEFAULT_SPECS,
-        _da2,
-        _prompt_module,
-        _segmenter,
+        build_da2,
+        build_prompt,
+        build_segmenter,
         input_sizes,
     )
 
@@ -183,15 +183,15 @@ def check_latency(device: torch.device, tiny: bool, hw: tuple[int, int], runs: i
         row: dict[str, Any] = {"model": key, "input_hw": [h, w]}
         try:
             if key.startswith("geomprompt"):
-                m, _ = _prompt_module(spec, None, device)
+                m, _ = build_prompt(spec, None, device)
                 x = [t.to(device) for t in _model_inputs(key, m, (h, w), gen)]
                 call = lambda m=m, x=x: m(*x)  # noqa: E731
             elif key.startswith("da2"):
-                m, _ = _da2(spec, None, device)
+                m, _ = build_da2(spec, None, device)
                 x = torch.randn((1, 3, h, w), generator=gen).to(device)
                 call = lambda m=m, x=x: m(pixel_values=x).predicted_depth  # noqa: E731
             else:
-                m, _ = _segmenter(spec, None, device)
+                m, _ = build_segmenter(spec, None, device)
                 x = [torch.randn((1, 3, h, w), generator=gen).to(device) for _ in range(2)]
                 call = lambda m=m, x=x: m(*x)  # noqa: E731
 

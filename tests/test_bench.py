@@ -12,13 +12,50 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomprompt.benchmark.bench import DEFAULT_MODELS, input_sizes, run_bench
-from geomprompt.benchmark.fast import build_fast_path, latency_stats, time_interleaved
+from geomprompt.benchmark import DEFAULT_MODELS
+from geomprompt.benchmark.bench import run_bench
+from geomprompt.benchmark.config import BenchConfig
+from geomprompt.benchmark.fast import build_fast_path
 from geomprompt.benchmark.flops import count_ops, peak_memory
+from geomprompt.benchmark.rows import input_sizes
+from geomprompt.benchmark.timing import latency_stats, time_interleaved
 from geomprompt.cli import main
 from geomprompt.models import create_model
 
 TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}
+
+
+def targets(report: dict) -> dict[str, bool]:
+    """The project's performance targets, computed from a bench JSON (bench itself reports the
+    measurements, not these thresholds): each present when the run measured what it needs."""
+    r, models, out = report["ratios"], report["models"], {}
+    if report["precision"] == "fp32":
+        for key in ("da2_vitb", "da2_vitb_plain_attn"):
+            if f"{key}_over_geomprompt" in r:
+                out[f"geomprompt_8x_faster_than_{key}"] = r[f"{key}_over_geomprompt"] >= 8.0
+    fastest = models.get("geomprompt_fastest")
+    if fastest:
+        speedup = fastest["speedup_vs_eager_fp32"]
+        out["fastest_2_5x_faster_than_eager_fp32"] = speedup >= 2.5
+        out["fastest_5x_faster_than_eager_fp32"] = speedup >= 5.0
+        out["fastest_seg_agreement_99"] = (fastest.get("seg_agreement") or 0.0) >= 0.99
+        judged = fastest.get("judge")
+        if judged and "agreement" in judged:
+            out["fastest_judged_agreement_99"] = judged["agreement"] >= 0.99
+            out["fastest_demo_miou_change_at_most_0_5"] = abs(judged["miou_change"]) <= 0.5
+        roofs = (report.get("frame") or {}).get("roofline") or {}
+        if roofs:
+            roof = roofs.get(str(report["threads"])) or roofs[max(roofs, key=int)]
+            if "ceiling" in roof:  # can any path doing GeomPrompt's multiply-adds reach 5x here?
+                out["cpu_ceiling_allows_5x"] = roof["ceiling"]["max_speedup"] >= 5.0
+    health = report.get("health_check")
+    if health and health.get("ratio") is not None:
+        out["health_check_at_most_5pct_of_geomprompt"] = health["ratio"] <= 0.05
+    if "e2e_da2_vitb_over_geomprompt_dformer_base" in r:
+        out["e2e_geomprompt_dformer_base_faster_than_da2_vitb"] = (
+            r["e2e_da2_vitb_over_geomprompt_dformer_base"] > 1.0
+        )
+    return out
 
 
 class _Toy(nn.Module):
@@ -90,16 +127,17 @@ def test_fast_paths_agree_with_eager(name, tmp_path):
         tolerances = {"channels_last": 1e-4, "onnxruntime": 1e-4, "bf16_autocast": 0.05}
         tolerances["bf16_weights"] = 0.05
         for path, tol in tolerances.items():
-            fn = build_fast_path(path, model, rgb, depth, workdir=tmp_path)
+            fn = build_fast_path(path, model, rgb, workdir=tmp_path)
             out = fn(rgb) if depth is None else fn(rgb, depth)
             assert out.dtype == torch.float32 and out.shape == ref.shape
             assert (out - ref).abs().max() <= tol, path
         # the whole-frame table re-makes the engine per thread count (a session built for all
         # cores once timed its "1 thread" row on both)
-        ort = build_fast_path("onnxruntime", model, rgb, depth, workdir=tmp_path, threads=2)
-        assert ort.session.get_session_options().intra_op_num_threads == 2
-        one = ort.make(1)
-        assert one.session.get_session_options().intra_op_num_threads == 1
+        ort = build_fast_path("onnxruntime", model, rgb, workdir=tmp_path, threads=2)
+        assert ort.runner._session.get_session_options().intra_op_num_threads == 2
+        one = ort.with_threads(1)
+        assert one.runner._session.get_session_options().intra_op_num_threads == 1
+        assert one.runner.graph == ort.runner.graph  # the same graph file, not exported again
         args = (rgb,) if depth is None else (rgb, depth)
         assert torch.allclose(one(*args), ort(*args), atol=1e-6)
     assert any(p.is_floating_point() and p.dtype == torch.float32 for p in model.parameters())
@@ -120,9 +158,11 @@ def test_latency_helpers():
 
 
 def test_a_path_is_kept_only_if_faster_and_agreeing():
-    """Issue 18: "keep only what is faster and agrees". A faster path under 99% agreement (the
-    INT8 graph judged 90.6% through a trained segmenter) is not kept and not the fastest."""
-    from geomprompt.benchmark.fast import finish_fast_paths
+    """Keep only what is faster and agrees: a faster path under 99% agreement (the INT8 graph
+    judged 90.6% through a trained segmenter) is not kept and not the fastest."""
+    from geomprompt.benchmark.compare import KEEP_MIN_AGREEMENT, finish_fast_paths
+
+    assert KEEP_MIN_AGREEMENT == 0.99
 
     paths = {
         name: {"description": name, "seg_agreement": agree}
@@ -145,7 +185,7 @@ def test_matmul_peak_shrinks_the_product_of_a_slow_kernel(monkeypatch):
     ``target_s``, not on 1024x1024 (10 s a call), and its rate is what it runs at."""
     import time
 
-    from geomprompt.benchmark import frame
+    import geomprompt.benchmark.roofline as roofline
 
     sizes = []
 
@@ -154,8 +194,8 @@ def test_matmul_peak_shrinks_the_product_of_a_slow_kernel(monkeypatch):
         time.sleep(a.shape[0] ** 3 / 1e8)
         return a
 
-    monkeypatch.setattr(frame.torch, "mm", slow_mm)
-    rate = frame.matmul_peak(torch.float32, 1, repeats=3, target_s=0.05)
+    monkeypatch.setattr(roofline.torch, "mm", slow_mm)
+    rate = roofline.matmul_peak(torch.float32, 1, repeats=3, target_s=0.05)
     n = round((1e8 * 0.05) ** (1 / 3))  # 171: a product of 0.05 s at 0.1 GMAC/s
     assert sizes[0] == 128 and abs(sizes[-1] - n) <= 0.1 * n and 1024 not in sizes
     assert 0.07 < rate < 0.1 + 1e-6  # GMAC/s (sleep only overshoots)
@@ -178,15 +218,15 @@ def test_tiny_bench_run_json_shape():
         "dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}},
     }
     keys = ["geomprompt", "geomprompt_fastest", "geomprompt_recovery", "da2_vits", "dformer_base"]
-    report = run_bench(
+    cfg = BenchConfig(
         models=keys,
-        size=(64, 64),
+        size="64x64",
         runs=2,
         warmup=1,
         fast_paths=["channels_last", "bf16_weights"],
-        overrides=overrides,
-        frame_threads=[],  # the whole-frame table: tests/test_bench_openvino.py
+        frame_threads=["none"],  # the whole-frame table: tests/openvino/test_bench_openvino.py
     )
+    report = run_bench(cfg, overrides=overrides)
     json.dumps(report)  # JSON-ready
     assert report["device"].startswith("cpu") and set(report["models"]) == set(keys)
     for key in keys:
@@ -208,7 +248,17 @@ def test_tiny_bench_run_json_shape():
     assert report["fast_paths"]["eager_fp32"]["max_abs_prompt_diff"] == 0.0
     assert "da2_vits_over_geomprompt" in report["ratios"]
     assert "| model |" in report["markdown"] and "| prompt path |" in report["markdown"]
-    assert set(report["checks"]) >= {"fastest_2_5x_faster_than_eager_fp32"}
+    assert set(targets(report)) >= {"fastest_2_5x_faster_than_eager_fp32"}
+    # bench reports what the measurements mean, not thresholds of ours
+    assert "checks" not in report
+    summary = report["summary"]
+    assert summary["fastest_path"] == fastest["path"]
+    assert summary["fastest_speedup_vs_eager_fp32"] == fastest["speedup_vs_eager_fp32"]
+    assert summary["da2_vits_over_geomprompt"] == report["ratios"]["da2_vits_over_geomprompt"]
+    assert (
+        "Fastest path that agrees with eager fp32 (faster and agreeing on >= 99%"
+        in (report["markdown"])
+    )
 
 
 def test_bench_cli_writes_json_and_markdown(tmp_path, capsys):
@@ -235,9 +285,9 @@ def test_frame_threads_all_means_every_core_even_after_threads(monkeypatch, tmp_
     assert runtime.cpu_cores() == cores >= 1  # not torch's (just changed) thread count
     seen = {}
 
-    def fake_run_bench(**kwargs):
-        seen.update(kwargs)
-        return {"markdown": "Device: fake\n", "checks": {}}
+    def fake_run_bench(cfg, progress=None):
+        seen["frame_threads"] = cfg.frame_thread_counts()
+        return {"markdown": "Device: fake\n"}
 
     monkeypatch.setattr(bench, "run_bench", fake_run_bench)
     monkeypatch.setattr(runtime, "cpu_cores", lambda: 7)
@@ -250,13 +300,13 @@ def test_frame_threads_all_means_every_core_even_after_threads(monkeypatch, tmp_
 
 
 def test_da2_plain_attention_variant_switches_kernel_not_weights():
-    from geomprompt.benchmark.bench import _da2
+    from geomprompt.benchmark.rows import build_da2
 
     tiny = {"hidden_size": 64, "heads": 2, "neck": [8, 16, 32, 64], "fusion": 16, "hf_id": None}
     torch.manual_seed(0)
-    sdpa, src = _da2(tiny, None, torch.device("cpu"))
+    sdpa, src = build_da2(tiny, None, torch.device("cpu"))
     torch.manual_seed(0)
-    plain, plain_src = _da2({**tiny, "attention": "eager"}, None, torch.device("cpu"))
+    plain, plain_src = build_da2({**tiny, "attention": "eager"}, None, torch.device("cpu"))
     assert plain.backbone.config._attn_implementation == "eager" and "eager" in plain_src
     assert sdpa.backbone.config._attn_implementation == "sdpa" and "eager" not in src
     x = torch.randn(1, 3, 56, 56)
@@ -266,23 +316,14 @@ def test_da2_plain_attention_variant_switches_kernel_not_weights():
 
 
 def test_dformerv2_is_a_bench_row():
-    """DFormerv2-B (issue 19) is a default row and a segmenter the fast paths are judged by."""
-    from geomprompt.benchmark import DEFAULT_MODELS
-    from geomprompt.benchmark.bench import input_sizes, run_bench
-    from geomprompt.benchmark.cli import BENCH_SEGMENTERS
+    """DFormerv2-B is a default row and a segmenter the fast paths are judged by."""
+    from geomprompt.benchmark.config import BENCH_SEGMENTERS
 
     assert "dformerv2_base" in DEFAULT_MODELS and "dformerv2_base" in BENCH_SEGMENTERS
     assert input_sizes(480, 640)["dformerv2_base"] == (480, 640)
     tiny = {"model": "dformerv2_tiny", "kwargs": {"num_classes": 4, "decoder_channels": 32}}
-    report = run_bench(
-        models=["dformerv2_base"],
-        size=(64, 64),
-        runs=1,
-        warmup=0,
-        fast_paths=[],
-        overrides={"dformerv2_base": tiny},
-        frame_threads=[],
-    )
+    cfg = BenchConfig(models=["dformerv2_base"], size="64x64", runs=1, warmup=0)
+    report = run_bench(cfg, overrides={"dformerv2_base": tiny})
     row = report["models"]["dformerv2_base"]
     assert row["label"].startswith("DFormerv2-B") and row["input_hw"] == [64, 64]
     model = create_model("dformerv2_tiny", num_classes=4, decoder_channels=32)
@@ -290,24 +331,17 @@ def test_dformerv2_is_a_bench_row():
 
 
 def test_bench_reports_the_health_check_next_to_geomprompt():
-    """``bench`` times issue 20's per-frame depth health check against its GeomPrompt row."""
-    report = run_bench(
-        models=["geomprompt"],
-        size=(64, 64),
-        runs=1,
-        warmup=0,
-        fast_paths=[],
-        overrides={"geomprompt": {"kwargs": TINY}},
-        frame_threads=[],
-    )
+    """``bench`` times routing's per-frame depth health check against its GeomPrompt row."""
+    cfg = BenchConfig(models=["geomprompt"], size="64x64", runs=1, warmup=0)
+    report = run_bench(cfg, overrides={"geomprompt": {"kwargs": TINY}})
     health = report["health_check"]
     assert health["size"] == [64, 64] and health["health_check_ms"] > 0
     assert health["ratio"] == pytest.approx(
         health["health_check_ms"] / health["geomprompt_ms"], rel=1e-3
     )
-    assert "health_check_at_most_5pct_of_geomprompt" in report["checks"]
+    assert "health_check_at_most_5pct_of_geomprompt" in targets(report)
+    assert report["summary"]["health_check_share"] == health["ratio"]
     assert "Depth health check" in report["markdown"]
-    assert run_bench(models=["dformer_base"], size=(64, 64), runs=1, warmup=0, fast_paths=[],
-                     overrides={"dformer_base": {"model": "dformer_tiny",
-                                                 "kwargs": {"num_classes": 4}}},
-                     frame_threads=[])["health_check"] is None  # fmt: skip
+    cfg = BenchConfig(models=["dformer_base"], size="64x64", runs=1, warmup=0)
+    tiny = {"dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}}}
+    assert run_bench(cfg, overrides=tiny)["health_check"] is None

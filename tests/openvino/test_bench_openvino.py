@@ -6,12 +6,15 @@ from __future__ import annotations
 import pytest
 import torch
 
+from geomprompt.benchmark.config import BenchConfig
 from geomprompt.benchmark.fast import build_fast_path
-from geomprompt.benchmark.frame import frame_markdown, matmul_peak, openvino_matmul_peak, roofline
+from geomprompt.benchmark.frame import frame_markdown
 from geomprompt.benchmark.judge import judge_paths, load_judge
+from geomprompt.benchmark.roofline import matmul_peak, openvino_matmul_peak, roofline
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
 from helpers import TINY_PROMPT, tiny_prompt, write_tiny_dataset
+from test_bench import targets
 
 pytest.importorskip("openvino")
 
@@ -22,7 +25,7 @@ def test_openvino_paths_agree_with_eager():
         ref = model(rgb)[0]
         fp32 = build_fast_path("openvino_fp32", model, rgb)
         assert (fp32(rgb) - ref).abs().max() < 1e-4
-        assert (fp32.make(1)(rgb) - ref).abs().max() < 1e-4  # the same graph on one thread
+        assert (fp32.with_threads(1)(rgb) - ref).abs().max() < 1e-4  # the same graph, 1 thread
         calib = [[torch.randn(1, 3, 64, 96).numpy()] for _ in range(3)]
         int8 = build_fast_path("openvino_int8", model, rgb, calibration=calib)(rgb)
         assert int8.shape == ref.shape and 0 < (int8 - ref).abs().max() < 0.5
@@ -100,17 +103,17 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
         "da2_vitb": tiny_da2,
         "dformer_base": {"model": "dformer_tiny", "kwargs": {"num_classes": 4}},
     }
-    report = run_bench(
+    cfg = BenchConfig(
         models=["geomprompt", "geomprompt_fastest", "da2_vitb", "dformer_base"],
-        size=(64, 64),
+        size="64x64",
         runs=1,
         warmup=0,
         fast_paths=["openvino_fp32"],
-        overrides=overrides,
         judge=str(judge_dir),
-        frame_threads=[1],
+        frame_threads=["1"],
         frame_runs=1,
     )
+    report = run_bench(cfg, overrides=overrides)
     assert report["judge"]["segmenter"] == "dformer_tiny"
     ov = report["fast_paths"]["openvino_fp32"]
     assert ov["judge"]["agreement"] > 0.99 and abs(ov["judge"]["miou_change"]) < 0.5
@@ -141,7 +144,7 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
         summary["da2_vitb_ms"] / summary["geomprompt_ms"]
     )
     assert report["ratios"]["e2e_da2_vitb_over_geomprompt_dformer_base"] > 0
-    checks = report["checks"]
+    checks = targets(report)
     assert {
         "fastest_5x_faster_than_eager_fp32",
         "e2e_geomprompt_dformer_base_faster_than_da2_vitb",
@@ -152,3 +155,12 @@ def test_tiny_bench_with_judge_and_whole_frame(judge_dir):
     md = report["markdown"]
     assert "Whole frame" in md and "Roofline" in md and "judged agreement" in md
     assert "Ceiling, 1 thread(s)" in md
+    summary = report["summary"]
+    assert summary["ceiling_max_speedup"] == roof["ceiling"]["max_speedup"]
+    assert summary["ceiling_threads"] == 1
+    assert summary["e2e_da2_vitb_over_geomprompt_dformer_base"] == summary_ratio(report)
+    assert "This CPU's ceiling for any path" in md and "checks" not in report
+
+
+def summary_ratio(report):
+    return report["frame"]["summary"]["dformer_base"]["da2_over_geomprompt"]

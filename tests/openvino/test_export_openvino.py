@@ -10,6 +10,7 @@ from geomprompt import runtime
 from geomprompt.cli import main
 from geomprompt.export import openvino as gov
 from geomprompt.export.onnx import PromptOnnxModel, SegmentOnnxModel, _example_inputs
+from geomprompt.export.runner import GraphRunner
 from geomprompt.models import create_model
 from geomprompt.models.segmenter import FrozenSegmenter
 from helpers import tiny_prompt, write_tiny_checkpoints, write_tiny_dataset
@@ -58,7 +59,7 @@ def test_bf16_is_refused_on_a_cpu_without_it(monkeypatch):
     monkeypatch.setattr(runtime, "cpu_has_bf16", lambda: False)
     model = gov.to_openvino(PromptOnnxModel(tiny_prompt()), (64, 64))
     with pytest.raises(ValueError, match="needs a CPU with bf16 support"):
-        gov.OpenVinoRunner(model, "bf16")
+        GraphRunner(model, "openvino", "bf16")
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +79,8 @@ def test_cli_export_openvino_int8_and_bad_flags(checkpoints, tmp_path, capsys):
     assert 'type="FakeQuantize"' in ir and 'type="ScaledDotProductAttention"' in ir
     fp32 = gov.to_openvino(PromptOnnxModel(tiny_prompt()), (64, 64))
     x = gov.calibration_inputs(["rgb"], None, 1, (64, 64))[0][0]
-    ref, q = gov.OpenVinoRunner(fp32)(x), gov.OpenVinoRunner(out)(x)
+    ref = GraphRunner(fp32, "openvino").run({"rgb": x})
+    q = GraphRunner(out, "openvino").run({"rgb": x})
     assert 0 < float(np.abs(q - ref).max()) < 0.5 * float(np.abs(ref).max())  # 4 calibration frames
     # INT8 is an OpenVINO graph, accuracy-aware INT8 is judged through a segmenter
     bad = ["export", "--prompt-checkpoint", str(checkpoints / "prompt"), "--out", "x.onnx"]

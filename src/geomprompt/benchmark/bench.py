@@ -4,327 +4,169 @@ Reproduces the efficiency comparison of "GeomPrompt" (paper, section 4.5.1, Tabl
 authors' code kja7/geomprompt, MIT licence) and extends it: GeomPrompt, GeomPrompt-Recovery,
 Depth Anything V2 ViT-S/ViT-B (``transformers``), Metric3Dv2 ViT-S (its ONNX file, when given),
 and the frozen segmenters DFormer-Base and GeminiFusion MiT-B3, each at its own input size for
-the same camera frame (see docs/evaluation.md, "Table 3", and docs/baselines.md):
+the same camera frame (:mod:`~geomprompt.benchmark.rows`).
 
-* GeomPrompt, Recovery, DFormer: the frame zero-padded to a multiple of 32 (480x640 stays).
-* Depth Anything V2: keep-ratio resize, side closest to 518, multiples of 14 (480x640 -> 518x686).
-* GeminiFusion: short side 480, each side up to a multiple of 32 (530x730 -> 480x672).
-* Metric3Dv2: the fixed 616x1064 canvas of its ONNX export (keep-ratio resize, padded).
-
-Latency is batch 1 after warm-up, timed round-robin over all models (robust ratios on a shared
-machine), with CUDA events and synchronisation on GPU. Weights are random unless checkpoints are
-given: latency and operation counts do not depend on the weight values.
+The stages of a run, one function each: build the rows (:func:`build_rows`), count their
+parameters, multiply-adds and memory (:func:`count_rows`), build and compare the prompt's fast
+paths (:func:`try_fast_paths`), time everything round-robin (:func:`time_rows`), the whole frame
+(:func:`whole_frame`), the depth health check (:func:`health_check`), then the report
+(:func:`assemble_report`). Latency is batch 1 after warm-up, timed round-robin over all models
+(robust ratios on a shared machine), with CUDA events and synchronisation on GPU.
 """
 
 from __future__ import annotations
 
 import copy
-import math
 import platform
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 from torch import nn
 
-from geomprompt.benchmark import DEFAULT_MODELS
-from geomprompt.benchmark.fast import (
-    cpu_bf16_support,
-    evaluate_fast_paths,
-    finish_fast_paths,
-    latency_stats,
-    list_fast_paths,
-    time_interleaved,
+from geomprompt.benchmark.config import BenchConfig
+from geomprompt.benchmark.fast import PromptFn, cpu_bf16_support, list_fast_paths
+from geomprompt.benchmark.rows import (
+    DEFAULT_SPECS,
+    LABELS,
+    SEGMENTER_ROWS,
+    Entry,
+    build_entry,
+    build_segmenter,
+    input_sizes,
 )
-from geomprompt.benchmark.flops import count_ops, peak_memory
-from geomprompt.benchmark.report import checks, markdown_table, ratios
 
-__all__ = ["DEFAULT_MODELS", "DEFAULT_SPECS", "input_sizes", "run_bench"]
+__all__ = ["BenchRun", "run_bench"]
 
-
-_DA2_VITB: dict[str, Any] = {
-    "hf_id": "depth-anything/Depth-Anything-V2-Base-hf",
-    "hidden_size": 768,
-    "heads": 12,
-    "neck": [96, 192, 384, 768],
-    "fusion": 128,
-    "input_side": 518,
-}
-
-#: What each key builds; ``overrides`` in :func:`run_bench` merge into these (tests use tiny ones).
-#: DA2 entries mirror the Hugging Face configs of depth-anything/Depth-Anything-V2-{Small,Base}-hf.
-DEFAULT_SPECS: dict[str, dict[str, Any]] = {
-    "geomprompt": {"model": "geomprompt_vits16", "kwargs": {"residual_scale": 80.0}},
-    "geomprompt_recovery": {
-        "model": "geomprompt_recovery_vits16",
-        "kwargs": {"residual_scale": 80.0},
-    },
-    "da2_vits": {
-        "hf_id": "depth-anything/Depth-Anything-V2-Small-hf",
-        "hidden_size": 384,
-        "heads": 6,
-        "neck": [48, 96, 192, 384],
-        "fusion": 64,
-        "input_side": 518,
-    },
-    "da2_vitb": _DA2_VITB,
-    # The same ViT-B with attention as the official Depth-Anything-V2 code runs it on a CPU (its
-    # DINOv2 layers fall back from xFormers to plain softmax(q k^T) v; transformers uses SDPA).
-    "da2_vitb_plain_attn": {**_DA2_VITB, "attention": "eager"},
-    "metric3d_vits": {"canvas": [616, 1064]},
-    "dformer_base": {"model": "dformer_base", "kwargs": {"num_classes": 37}},
-    "dformerv2_base": {"model": "dformerv2_base", "kwargs": {"num_classes": 37}},
-    "geminifusion_mit_b3": {
-        "model": "geminifusion_mit_b3",
-        "kwargs": {"num_classes": 37},
-        "short_side": 480,
-    },
-}
-
-#: The bench rows that are frozen segmenters (judges of the fast paths, whole-frame rows).
-SEGMENTER_ROWS = ("dformer_base", "geminifusion_mit_b3", "dformerv2_base")
-
-_LABELS = {
-    "geomprompt": "GeomPrompt (ViT-S/16)",
-    "geomprompt_recovery": "GeomPrompt-Recovery",
-    "da2_vits": "Depth Anything V2 ViT-S",
-    "da2_vitb": "Depth Anything V2 ViT-B",
-    "da2_vitb_plain_attn": "Depth Anything V2 ViT-B, plain attention (official code on CPU)",
-    "metric3d_vits": "Metric3Dv2 ViT-S (onnxruntime)",
-    "dformer_base": "DFormer-Base (segmenter)",
-    "dformerv2_base": "DFormerv2-B (segmenter, not in the paper)",
-    "geminifusion_mit_b3": "GeminiFusion MiT-B3 (segmenter)",
-}
+Say = Callable[[str], None]
 
 
-def input_sizes(
-    height: int,
-    width: int,
-    da2_side: int = 518,
-    canvas: tuple[int, int] = (616, 1064),
-    gf_short_side: int = 480,
-) -> dict[str, tuple[int, int]]:
-    """Each model's own input size for one ``height x width`` camera frame."""
-    from geomprompt.baselines.depth_anything import da2_input_size
-    from geomprompt.data.transforms import geminifusion_size, padded_size
+@dataclass
+class BenchRun:
+    """What one bench run has resolved and built, stage by stage.
 
-    pad = padded_size(height, width, 32)
-    gf = geminifusion_size(height, width, gf_short_side, 32)[1]
-    da2 = da2_input_size(height, width, da2_side)
-    return {
-        "geomprompt": pad,
-        "geomprompt_recovery": pad,
-        "da2_vits": da2,
-        "da2_vitb": da2,
-        "da2_vitb_plain_attn": da2,
-        "metric3d_vits": tuple(canvas),
-        "dformer_base": pad,
-        "dformerv2_base": pad,
-        "geminifusion_mit_b3": gf,
-    }
+    Attributes:
+        cfg: the command's config.
+        device: where the PyTorch rows run.
+        precision: the resolved precision (``fp32``, ``bf16`` or ``fp16``) of every PyTorch row.
+        specs: what each row key builds (:data:`~geomprompt.benchmark.rows.DEFAULT_SPECS` with
+            the run's overrides).
+        sizes: each row's input size ``(h, w)`` for the camera frame.
+        checkpoints: the given weights per row key.
+        entries: the built rows.
+        skipped: rows that could not be built, with the reason.
+        models: the report's per-row records.
+        fast_fns / fast_report: the prompt's fast paths (None: failed to build) and their infos.
+    """
 
+    cfg: BenchConfig
+    device: torch.device
+    precision: str
+    specs: dict[str, dict[str, Any]]
+    sizes: dict[str, tuple[int, int]]
+    checkpoints: dict[str, str]
+    entries: dict[str, Entry] = field(default_factory=dict)
+    skipped: dict[str, str] = field(default_factory=dict)
+    models: dict[str, dict[str, Any]] = field(default_factory=dict)
+    fast_fns: dict[str, PromptFn | None] = field(default_factory=dict)
+    fast_report: dict[str, dict[str, Any]] = field(default_factory=dict)
+    agreement_segmenter: str | None = None
+    judge: dict[str, Any] | None = None
 
-# ------------------------------------------------------------------------------ model builders
-def _prompt_module(
-    spec: dict, checkpoint: str | None, device: torch.device
-) -> tuple[nn.Module, str]:
-    from geomprompt.models import create_model
-    from geomprompt.models.io import load_prompt_checkpoint
+    @property
+    def wants_fast_paths(self) -> bool:
+        return "geomprompt_fastest" in self.cfg.models
 
-    if checkpoint:
-        method = "recovery" if spec["model"].startswith("geomprompt_recovery") else "geomprompt"
-        return load_prompt_checkpoint(checkpoint, method).module.to(device).eval(), checkpoint
-    return create_model(spec["model"], **spec.get("kwargs", {})).to(device).eval(), "random"
+    def autocast(self):
+        from geomprompt import runtime
 
-
-def _da2(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module, str]:
-    """Depth Anything V2 (``spec["attention"]``: transformers' attention kernel, default SDPA)."""
-    model, source = _da2_model(spec, local, device)
-    if spec.get("attention"):
-        model.set_attn_implementation(spec["attention"])
-        source += f", {spec['attention']} attention"
-    return model, source
+        return runtime.autocast(self.device, self.precision)
 
 
-def _da2_model(spec: dict, local: str | None, device: torch.device) -> tuple[nn.Module, str]:
-    """Depth Anything V2 from a local folder / the HF cache, else random weights from its config."""
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
-    from transformers.utils import logging as hf_logging
-
-    from geomprompt.baselines.depth_anything import load_depth_anything
-
-    for source in [local] if local else [s for s in [spec.get("hf_id")] if s]:
-        try:
-            return load_depth_anything(source).to(device).eval(), str(source)
-        except (FileNotFoundError, OSError, ValueError):
-            if local:
-                raise
-    hf_logging.set_verbosity_error()
-    backbone = {
-        "model_type": "dinov2",
-        "image_size": 518,
-        "hidden_size": spec["hidden_size"],
-        "num_attention_heads": spec["heads"],
-        "out_indices": [3, 6, 9, 12],
-        "reshape_hidden_states": False,
-    }
-    config = DepthAnythingConfig(
-        backbone_config=backbone,
-        reassemble_hidden_size=spec["hidden_size"],
-        neck_hidden_sizes=list(spec["neck"]),
-        fusion_hidden_size=spec["fusion"],
-        depth_estimation_type="relative",
-    )
-    return DepthAnythingForDepthEstimation(config).to(device).eval(), "random (config of " + str(
-        spec.get("hf_id")
-    ) + ")"
-
-
-def _segmenter(spec: dict, checkpoint: str | None, device: torch.device) -> tuple[nn.Module, str]:
-    from geomprompt.models.official import load_segmenter
-
-    model = load_segmenter(spec["model"], checkpoint, **({} if checkpoint else spec["kwargs"]))
-    return model.to(device).eval(), checkpoint or "random"
-
-
-def _onnx_params(path: str) -> int:
-    import onnx
-    import onnx.numpy_helper
-
-    graph = onnx.load(path, load_external_data=False).graph
-    return int(sum(math.prod(t.dims) for t in graph.initializer))
-
-
-class _Entry:
-    """One benchmarked model: a no-argument call, its inputs, its counts."""
-
-    def __init__(self, key, fn, inputs, module=None, weights="random", counted=None):
-        self.key, self.fn, self.inputs, self.module = key, fn, inputs, module
-        self.weights, self.counted = weights, counted
-
-    def call(self) -> Any:
-        return self.fn(*self.inputs)
-
-
-# ----------------------------------------------------------------------------------- run_bench
 def run_bench(
-    models: list[str] | tuple[str, ...] = DEFAULT_MODELS,
-    size: tuple[int, int] = (480, 640),
-    device: str | None = "auto",
-    precision: str = "auto",
-    runs: int = 20,
-    warmup: int = 3,
-    fast_paths: list[str] | None = None,
-    compile: bool = True,
-    checkpoints: dict[str, str] | None = None,
-    metric3d_onnx: str | None = None,
+    cfg: BenchConfig,
     overrides: dict[str, dict[str, Any]] | None = None,
-    seed: int = 0,
-    progress: Callable[[str], None] | None = None,
-    judge: str | None = None,
-    calibration_frames: int = 300,
-    frame_threads: list[int] | None = None,
-    frame_runs: int = 5,
-    router: str | None = None,
+    progress: Say | None = None,
 ) -> dict[str, Any]:
-    """Benchmark the models of :data:`DEFAULT_MODELS` (or a subset) on one device.
+    """Benchmark the rows of ``cfg.models`` on one device (see the module docstring).
 
     Args:
-        models: keys to run; ``geomprompt_fastest`` also runs every fast path of the prompt.
-        size: the camera frame ``(H, W)``; each model gets its own input size for it.
-        device: ``auto`` (a GPU when there is one), ``cpu``, ``cuda`` or ``cuda:N``.
-        precision: ``auto`` (fp16 autocast on CUDA, as the paper's GPU table; eager fp32 on a
-            CPU, the must-show), ``fp32``, ``bf16`` or ``fp16`` autocast for every PyTorch model.
-        runs: timed calls per model (median and p90 reported).
-        warmup: untimed calls per model first.
-        fast_paths: prompt paths to try (default: all for the device, see ``fast.FAST_PATHS``).
-        compile: include the ``torch.compile`` paths (each takes a minute to build on a CPU).
-        checkpoints: optional weights per key: ``geomprompt`` / ``geomprompt_recovery`` (our
-            checkpoints), ``dformer_base`` / ``geminifusion_mit_b3`` (official or ours),
-            ``da2_vits`` / ``da2_vitb`` (local transformers folders).
-        metric3d_onnx: Metric3Dv2 ViT-S ONNX file (default: ``onnx/model.onnx`` of
-            onnx-community/metric3d-vit-small if it is in the local HF cache); ``metric3d_vits``
-            is skipped without one.
+        cfg: the command's config (checked here; see :class:`BenchConfig` for every setting).
         overrides: per-key changes merged into :data:`DEFAULT_SPECS` (tiny models in tests).
-        seed: seed of the random inputs and weights.
         progress: called with short status lines.
-        judge: a ``geomprompt demo --out DIR`` folder: its trained segmenter and GeomPrompt
-            judge each prompt path (agreement, mIoU change; :mod:`.judge`) and pick the fastest.
-        calibration_frames: judge: train frames that calibrate ``openvino_int8``.
-        frame_threads: thread counts of the whole-frame table (:mod:`.frame`; default 1 and
-            all); ``[]`` skips it.
-        frame_runs: timed calls per callable in the whole-frame table.
 
     Returns:
-        The JSON-ready report (``device``, ``models``, ``fast_paths``, ``ratios``, ``checks``,
-        ``markdown``).
+        The JSON-ready report (``device``, ``models``, ``fast_paths``, ``frame``,
+        ``health_check``, ``ratios``, ``summary``, ``markdown``, ...).
     """
-    from geomprompt import runtime
+    from geomprompt.config import check_config
 
-    dev = runtime.resolve_device(device)
-    dtype = runtime.resolve_precision(precision, dev)
-    unknown = sorted(set(models) - set(DEFAULT_MODELS))
-    if unknown:
-        raise ValueError(f"unknown bench model(s) {unknown}; choose from {list(DEFAULT_MODELS)}")
+    check_config(cfg)
     say = progress or (lambda _msg: None)
-    checkpoints = dict(checkpoints or {})
+    run = start_run(cfg, overrides)
+    build_rows(run, say)
+    count_rows(run, say)
+    if run.wants_fast_paths:
+        try_fast_paths(run, say)
+    fastest = time_rows(run, say)
+    frame = whole_frame(run, fastest, say) if fastest is not None else None
+    return assemble_report(run, frame, health_check(run, say))
+
+
+def start_run(cfg: BenchConfig, overrides: dict[str, dict[str, Any]] | None) -> BenchRun:
+    """Resolve the device and precision (once, here), the specs and each row's input size; seed
+    torch with ``cfg.seed``."""
+    from geomprompt import runtime
+    from geomprompt.utils import parse_hw
+
+    device = runtime.resolve_device(cfg.device)
+    precision = runtime.resolve_precision(cfg.precision, device)
     specs = copy.deepcopy(DEFAULT_SPECS)
     for key, change in (overrides or {}).items():
         specs[key] = {**specs[key], **change}
-    torch.manual_seed(seed)
-    gen = torch.Generator().manual_seed(seed)
     sizes = input_sizes(
-        *size,
+        *parse_hw(cfg.size),
         da2_side=specs["da2_vits"]["input_side"],
         canvas=tuple(specs["metric3d_vits"]["canvas"]),
         gf_short_side=specs["geminifusion_mit_b3"]["short_side"],
     )
-    wanted = list(dict.fromkeys(models))
-    if "geomprompt_fastest" in wanted and "geomprompt" not in wanted:
+    torch.manual_seed(cfg.seed)
+    return BenchRun(cfg, device, precision, specs, sizes, cfg.checkpoints())
+
+
+def build_rows(run: BenchRun, say: Say) -> None:
+    """Build every row of the run (GeomPrompt first when the fast paths need it), drawing the
+    random inputs from one generator seeded with ``cfg.seed``, in row order."""
+    gen = torch.Generator().manual_seed(run.cfg.seed)
+    wanted = list(dict.fromkeys(run.cfg.models))
+    if run.wants_fast_paths and "geomprompt" not in wanted:
         wanted.insert(0, "geomprompt")
-    skipped: dict[str, str] = {}
-    entries: dict[str, _Entry] = {}
-
-    def rand(*shape, scale=1.0):
-        return (torch.randn(shape, generator=gen) * scale).to(dev)
-
     for key in wanted:
         if key == "geomprompt_fastest":
             continue
-        h, w = sizes[key]
+        h, w = run.sizes[key]
         say(f"building {key} at {h}x{w}")
-        if key == "geomprompt":
-            m, src = _prompt_module(specs[key], checkpoints.get(key), dev)
-            entries[key] = _Entry(key, m, [rand(1, 3, h, w)], m, src)
-        elif key == "geomprompt_recovery":
-            m, src = _prompt_module(specs[key], checkpoints.get(key), dev)
-            depth = m.normalise_depth(torch.rand((1, 1, h, w), generator=gen).to(dev) * 255)
-            entries[key] = _Entry(key, m, [rand(1, 3, h, w), depth], m, src)
-        elif key.startswith("da2"):
-            m, src = _da2(specs[key], checkpoints.get(key), dev)
-            entries[key] = _Entry(
-                key, lambda x, m=m: m(pixel_values=x).predicted_depth, [rand(1, 3, h, w)], m, src
-            )
-        elif key == "metric3d_vits":
-            metric3d_onnx = metric3d_onnx or _cached_metric3d()
-            if not metric3d_onnx:
-                skipped[key] = "no --metric3d-onnx file given (onnx-community/metric3d-vit-small)"
-                continue
-            entries[key] = _metric3d_entry(metric3d_onnx, (h, w))
+        entry = build_entry(
+            key, run.specs[key], (h, w), run.checkpoints.get(key), run.device, gen,
+            run.cfg.metric3d_onnx,
+        )  # fmt: skip
+        if isinstance(entry, str):
+            run.skipped[key] = entry
         else:
-            m, src = _segmenter(specs[key], checkpoints.get(key), dev)
-            depth = torch.rand((1, 3, h, w), generator=gen).to(dev)
-            entries[key] = _Entry(key, m, [rand(1, 3, h, w), depth], m, src)
+            run.entries[key] = entry
 
-    def autocast():
-        return runtime.autocast(dev, dtype)
 
-    report_models: dict[str, dict[str, Any]] = {}
-    for key, e in entries.items():
+def count_rows(run: BenchRun, say: Say) -> None:
+    """Parameters, multiply-adds (fvcore rules, with and without attention) and peak memory of
+    each row, into ``run.models``."""
+    from geomprompt.benchmark.flops import count_ops, peak_memory
+
+    for key, e in run.entries.items():
         say(f"counting {key}")
         info: dict[str, Any] = {
-            "label": _LABELS[key],
-            "input_hw": list(sizes[key]),
+            "label": LABELS[key],
+            "input_hw": list(run.sizes[key]),
             "weights": e.weights,
         }
         if e.module is not None:
@@ -333,128 +175,166 @@ def run_bench(
                 info.update(count_ops(e.fn, *e.inputs).summary())
             except Exception as err:  # a model the fake-tensor pass cannot follow
                 info["flops_error"] = f"{type(err).__name__}: {str(err)[:200]}"
-            with autocast():
+            with run.autocast():
                 info.update(peak_memory(e.fn, *e.inputs, module=e.module))
         else:
             info.update(e.counted or {})
-        report_models[key] = info
+        run.models[key] = info
 
+
+def try_fast_paths(run: BenchRun, say: Say) -> None:
+    """Build every fast path of GeomPrompt's prompt and compare it with eager fp32 through the
+    frozen segmenters (and, with ``cfg.judge``, the trained judge), untimed."""
+    from geomprompt.benchmark.compare import evaluate_fast_paths
+
+    cfg = run.cfg
+    names = list(cfg.fast_paths) or list_fast_paths(run.device.type, compile=cfg.compile)
+    segs = _agreement_segmenters(run)
+    run.agreement_segmenter = ", ".join(segs)
+    gp = run.entries["geomprompt"]
+    for name, (fn, info) in evaluate_fast_paths(gp.module, gp.inputs[0], names, segs, say).items():
+        run.fast_fns[name], run.fast_report[name] = fn, info
+    if cfg.judge:
+        from geomprompt.benchmark.judge import apply_judge
+
+        built = [n for n, fn in run.fast_fns.items() if fn is not None]
+        run.judge = apply_judge(
+            cfg.judge, run.fast_report, built, cfg.calibration_frames, cfg.seed, say
+        )
+
+
+def _agreement_segmenters(run: BenchRun) -> dict[str, nn.Module]:
+    """The frozen segmenters that judge the fast paths' segmentation agreement: those in this
+    run (DFormer-Base, GeminiFusion MiT-B3 or their ``overrides``), else DFormer-Base alone."""
+    from geomprompt.models.segmenter import FrozenSegmenter
+
+    keys = [k for k in SEGMENTER_ROWS if k in run.entries]
+    if keys:
+        return {k: FrozenSegmenter(run.entries[k].module).to(run.device) for k in keys}
+    spec, ckpt = run.specs["dformer_base"], run.checkpoints.get("dformer_base")
+    model, _ = build_segmenter(spec, ckpt, run.device)
+    return {"dformer_base": FrozenSegmenter(model).to(run.device)}
+
+
+def time_rows(run: BenchRun, say: Say) -> dict[str, Any] | None:
+    """Time every row and every built fast path round-robin; record the latencies and the
+    ``geomprompt_fastest`` row. Returns that row's record (None without fast paths)."""
+    from geomprompt.benchmark.compare import finish_fast_paths
+    from geomprompt.benchmark.timing import latency_stats, time_interleaved
+
+    cfg = run.cfg
     timed: dict[str, Callable[[], Any]] = {}
-    for key, e in entries.items():
-        timed[key] = (lambda e=e: _with(autocast, e.call)) if e.module is not None else e.call
-    fast_report: dict[str, dict[str, Any]] = {}
-    agreement_name = None
-    if "geomprompt_fastest" in wanted:
-        names = fast_paths or list_fast_paths(dev.type, compile=compile)
-        segs = _agreement_segmenters(specs, checkpoints, dev, entries)
-        agreement_name = ", ".join(segs)
-        gp = entries["geomprompt"]
-        fast_fns = evaluate_fast_paths(gp.module, gp.inputs[0], names, segs, say)
-        for name, (fn, info) in fast_fns.items():
-            fast_report[name] = info
-            if fn is not None:
-                timed[f"fast:{name}"] = lambda fn=fn, x=entries["geomprompt"].inputs[0]: fn(x)
-        if judge:
-            from geomprompt.benchmark.judge import apply_judge
-
-            built = [n for n, (fn, _) in fast_fns.items() if fn is not None]
-            judge_info = apply_judge(judge, fast_report, built, calibration_frames, seed, say)
-
-    say(f"timing {len(timed)} callables, {runs} rounds")
-    times = time_interleaved(timed, runs, warmup, dev, progress=say)
-    for key in entries:
-        report_models[key]["latency_ms"] = latency_stats(times[key])
-    fastest = finish_fast_paths(fast_report, times) if fast_report else None
+    for key, e in run.entries.items():
+        timed[key] = (lambda e=e: _under(run.autocast, e.call)) if e.module is not None else e.call
+    x = run.entries["geomprompt"].inputs[0] if run.fast_fns else None
+    for name, fn in run.fast_fns.items():
+        if fn is not None:
+            timed[f"fast:{name}"] = lambda fn=fn: fn(x)
+    say(f"timing {len(timed)} callables, {cfg.runs} rounds")
+    times = time_interleaved(timed, cfg.runs, cfg.warmup, run.device, progress=say)
+    for key in run.entries:
+        run.models[key]["latency_ms"] = latency_stats(times[key])
+    fastest = finish_fast_paths(run.fast_report, times) if run.fast_report else None
     if fastest is not None:
-        gp = report_models["geomprompt"]
-        report_models["geomprompt_fastest"] = {
+        gp = run.models["geomprompt"]
+        run.models["geomprompt_fastest"] = {
             "label": f"GeomPrompt, fastest path ({fastest['path']})",
             **{k: gp[k] for k in ("input_hw", "weights", "params_m") if k in gp},
             **fastest,
-            **({"judge": fast_report[fastest["path"]]["judge"]} if judge else {}),
+            **({"judge": run.fast_report[fastest["path"]]["judge"]} if cfg.judge else {}),
         }
-    frame = None
-    frame_segs = {k: entries[k].module for k in SEGMENTER_ROWS if k in entries}
-    if fastest is not None and frame_segs and dev.type == "cpu" and frame_threads != []:
-        from geomprompt.benchmark.frame import run_frame_bench
-        from geomprompt.runtime import cpu_cores
-
-        counts = sorted(set(frame_threads or [1, cpu_cores()]))
-        prompt_paths = {"eager_fp32": fast_fns["eager_fp32"][0]}
-        prompt_paths[fastest["path"]] = fast_fns[fastest["path"]][0]
-        da2 = (
-            (entries["da2_vitb"].module, entries["da2_vitb"].inputs[0])
-            if "da2_vitb" in entries
-            else None
-        )
-        macs = {
-            k: m["macs_with_attention_g"]
-            for k, m in report_models.items()
-            if "macs_with_attention_g" in m
-        }
-        frame = run_frame_bench(
-            prompt_paths,
-            entries["geomprompt"].inputs[0],
-            frame_segs,
-            da2,
-            counts,
-            frame_runs,
-            warmup,
-            macs,
-            seed,
-            say,
-        )
-
-    report = {
-        "device": _describe(dev),
-        "device_type": dev.type,
-        "torch": torch.__version__,
-        "frame_hw": list(size),
-        "threads": torch.get_num_threads(),
-        "precision": dtype,
-        "runs": runs,
-        "warmup": warmup,
-        "weights_note": "random weights unless a checkpoint is named: latency, MACs and memory "
-        "do not depend on the weight values; prompt differences and segmentation agreement do",
-        "models": report_models,
-        "fast_paths": fast_report,
-        "agreement_segmenter": agreement_name,
-        "judge": judge_info if judge and fast_report else None,
-        "frame": frame,
-        "skipped": skipped,
-        "health_check": None,
-    }
-    if "geomprompt" in entries:  # what routing (issue 20) adds per frame, next to GeomPrompt
-        from geomprompt.routing.bench import health_latency
-
-        say("timing the depth health check against GeomPrompt")
-        report["health_check"] = health_latency(
-            sizes["geomprompt"],
-            prompt=entries["geomprompt"].module,
-            router=router,
-            runs=runs,
-            warmup=warmup,
-            device=dev,
-        )
-    report["ratios"] = ratios(report_models)
-    if frame is not None:
-        from geomprompt.benchmark.frame import frame_summary
-
-        for key in frame_segs:
-            summary = frame_summary(frame, key)
-            frame.setdefault("summary", {})[key] = summary
-            if "da2_over_geomprompt" in summary:
-                report["ratios"][f"e2e_da2_vitb_over_geomprompt_{key}"] = summary[
-                    "da2_over_geomprompt"
-                ]
-    report["checks"] = checks(report)
-    report["markdown"] = markdown_table(report)
-    return report
+    return fastest
 
 
-def _with(ctx: Callable[[], Any], fn: Callable[[], Any]) -> Any:
+def _under(ctx: Callable[[], Any], fn: Callable[[], Any]) -> Any:
     with ctx():
         return fn()
+
+
+def whole_frame(run: BenchRun, fastest: dict[str, Any], say: Say) -> dict[str, Any] | None:
+    """The whole-frame table (:mod:`~geomprompt.benchmark.frame`) on a CPU with segmenter rows
+    and thread counts, with a summary per segmenter; None when it does not apply."""
+    from geomprompt.benchmark.frame import frame_summary, run_frame_bench
+
+    segs = {k: run.entries[k].module for k in SEGMENTER_ROWS if k in run.entries}
+    counts = sorted(set(run.cfg.frame_thread_counts()))
+    if not segs or run.device.type != "cpu" or not counts:
+        return None
+    prompt_paths = {"eager_fp32": run.fast_fns["eager_fp32"]}
+    prompt_paths[fastest["path"]] = run.fast_fns[fastest["path"]]
+    da2 = run.entries.get("da2_vitb")
+    macs = {
+        k: m["macs_with_attention_g"] for k, m in run.models.items() if "macs_with_attention_g" in m
+    }
+    frame = run_frame_bench(
+        prompt_paths,
+        run.entries["geomprompt"].inputs[0],
+        segs,
+        (da2.module, da2.inputs[0]) if da2 is not None else None,
+        counts,
+        run.cfg.frame_runs,
+        run.cfg.warmup,
+        macs,
+        run.cfg.seed,
+        say,
+    )
+    frame["summary"] = {key: frame_summary(frame, key) for key in segs}
+    return frame
+
+
+def health_check(run: BenchRun, say: Say) -> dict[str, Any] | None:
+    """The per-frame depth health check of routing timed against the GeomPrompt row (None
+    without that row)."""
+    if "geomprompt" not in run.entries:
+        return None
+    from geomprompt.routing.bench import health_latency
+
+    say("timing the depth health check against GeomPrompt")
+    return health_latency(
+        run.sizes["geomprompt"],
+        prompt=run.entries["geomprompt"].module,
+        router=run.cfg.router,
+        runs=run.cfg.runs,
+        warmup=run.cfg.warmup,
+        device=run.device,
+    )
+
+
+def assemble_report(
+    run: BenchRun, frame: dict[str, Any] | None, health: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The JSON-ready report: every measurement, the ratios between rows, the summary of what
+    they mean and the Markdown tables."""
+    from geomprompt.benchmark.report import markdown_table, ratios, summary
+    from geomprompt.utils import parse_hw
+
+    cfg = run.cfg
+    report: dict[str, Any] = {
+        "device": _describe(run.device),
+        "device_type": run.device.type,
+        "torch": torch.__version__,
+        "frame_hw": list(parse_hw(cfg.size)),
+        "threads": torch.get_num_threads(),
+        "precision": run.precision,
+        "runs": cfg.runs,
+        "warmup": cfg.warmup,
+        "weights_note": "random weights unless a checkpoint is named: latency, MACs and memory "
+        "do not depend on the weight values; prompt differences and segmentation agreement do",
+        "models": run.models,
+        "fast_paths": run.fast_report,
+        "agreement_segmenter": run.agreement_segmenter,
+        "judge": run.judge if run.fast_report else None,
+        "frame": frame,
+        "skipped": run.skipped,
+        "health_check": health,
+    }
+    report["ratios"] = ratios(run.models)
+    for key, s in ((frame or {}).get("summary") or {}).items():
+        if "da2_over_geomprompt" in s:
+            report["ratios"][f"e2e_da2_vitb_over_geomprompt_{key}"] = s["da2_over_geomprompt"]
+    report["summary"] = summary(report)
+    report["markdown"] = markdown_table(report)
+    return report
 
 
 def _describe(dev: torch.device) -> str:
@@ -464,46 +344,3 @@ def _describe(dev: torch.device) -> str:
     names = ",".join(k for k, v in flags.items() if v) or "no bf16 flags"
     cpu = platform.processor() or platform.machine()
     return f"cpu: {cpu}, {torch.get_num_threads()} threads ({names})"
-
-
-def _cached_metric3d() -> str | None:
-    """The fp32 ONNX file of onnx-community/metric3d-vit-small in the local HF cache, if any."""
-    try:
-        from huggingface_hub import try_to_load_from_cache
-    except ImportError:  # pragma: no cover - ships with transformers
-        return None
-    path = try_to_load_from_cache("onnx-community/metric3d-vit-small", "onnx/model.onnx")
-    return path if isinstance(path, str) else None
-
-
-def _metric3d_entry(path: str, hw: tuple[int, int]) -> _Entry:
-    from pathlib import Path
-
-    import numpy as np
-
-    from geomprompt.export.onnx import onnx_session
-
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"--metric3d-onnx {path} does not exist")
-    sess = onnx_session(path)
-    inp = sess.get_inputs()[0]
-    shape = [d if isinstance(d, int) else s for d, s in zip(inp.shape, (1, 3, *hw))]
-    x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
-    counted = {
-        "params_m": _onnx_params(path) / 1e6,
-        "input_hw": list(shape[-2:]),
-        "flops_note": "not counted (ONNX graph, not a PyTorch module)",
-    }
-    return _Entry("metric3d_vits", lambda: sess.run(None, {inp.name: x}), [], None, path, counted)
-
-
-def _agreement_segmenters(specs, checkpoints, dev, entries) -> dict[str, nn.Module]:
-    """The frozen segmenters that judge the fast paths' segmentation agreement: those in this
-    run (DFormer-Base, GeminiFusion MiT-B3 or their ``overrides``), else DFormer-Base alone."""
-    from geomprompt.models.segmenter import FrozenSegmenter
-
-    keys = [k for k in SEGMENTER_ROWS if k in entries]
-    if keys:
-        return {k: FrozenSegmenter(entries[k].module).to(dev) for k in keys}
-    model, _ = _segmenter(specs["dformer_base"], checkpoints.get("dformer_base"), dev)
-    return {"dformer_base": FrozenSegmenter(model).to(dev)}

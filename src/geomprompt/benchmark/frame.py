@@ -11,168 +11,36 @@ each frozen segmenter of a bench run (DFormer-Base, GeminiFusion MiT-B3):
 * the prompt alone, the segmenter alone and the two end to end (the DA2 rows include resizing the
   frame to DA2's input and turning its inverse depth into the segmenter's depth input), at each
   thread count (``1`` and all cores by default);
-* the roofline: the machine's matrix-multiply peak measured here at each thread count (fp32: the
-  better of ``torch.mm`` and OpenVINO's fp32 FullyConnected; bf16: ``torch.mm``; INT8: OpenVINO's
-  u8 x i8 FullyConnected, the kernel NNCF's INT8 graphs run), each path's achieved multiply-adds
-  per second as a fraction of the peak of its precision, and the *ceiling*: the best peak over
-  eager fp32's achieved rate, the largest speedup any path that does GeomPrompt's multiply-adds
-  can have on this CPU (a path can only beat it by doing less work).
+* the roofline of each thread count (:mod:`~geomprompt.benchmark.roofline`).
+
+Graphs (OpenVINO's DA2 paths and segmenter engine, the prompt's graph paths) are
+:class:`~geomprompt.export.runner.GraphRunner` s, compiled again for each thread count.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from geomprompt.benchmark.fast import latency_stats, time_interleaved
+from geomprompt.benchmark.fast import with_threads
+from geomprompt.benchmark.roofline import measure_peaks, roofline
+from geomprompt.benchmark.timing import latency_stats, time_interleaved
+from geomprompt.export.runner import GraphRunner
 
-__all__ = ["matmul_peak", "openvino_matmul_peak", "roofline", "run_frame_bench"]
+__all__ = ["frame_markdown", "frame_summary", "run_frame_bench"]
 
 #: The DA2 paths tried for its fastest path (timing only: random weights).
 DA2_PATHS: tuple[str, ...] = ("eager_fp32", "openvino_fp32", "openvino_int8")
 
 
-def matmul_peak(
-    dtype: torch.dtype, threads: int, n: int = 1024, repeats: int = 8, target_s: float = 0.2
-) -> float:
-    """Best measured ``torch.mm`` throughput of two ``(n,n)`` matrices, in GMAC/s.
-
-    Where one product of ``n`` would take over ``target_s`` (bf16 on a CPU without bf16
-    hardware runs about 50-100x below fp32), ``n`` shrinks, to no less than 128, to a product
-    of about ``target_s``, so the measurement takes a second or two instead of half a minute per
-    thread count. Such a kernel is then measured on a smaller product (an emulated bf16
-    kernel ran about 1.0 GMAC/s at n = 400-600 and 0.4 at n = 1024 on a 2-core AVX2 CPU): far
-    below fp32 either way, which is all the roofline needs of it.
-    """
-    saved = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.inference_mode():
-            small = min(n, 128)
-            a = torch.randn(small, small).to(dtype)
-            torch.mm(a, a)
-            t0 = time.perf_counter()
-            torch.mm(a, a)
-            rate = small**3 / max(time.perf_counter() - t0, 1e-9)
-            n = max(small, min(n, int((rate * target_s) ** (1 / 3))))
-            a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
-            torch.mm(a, b)
-            best = float("inf")
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                torch.mm(a, b)
-                best = min(best, time.perf_counter() - t0)
-    finally:
-        torch.set_num_threads(saved)
-    return n**3 / best / 1e9
-
-
-def openvino_matmul_peak(
-    precision: str, threads: int, n: int = 1024, repeats: int = 8
-) -> float | None:
-    """Best measured throughput of OpenVINO's CPU FullyConnected on ``(n,n) x (n,n)``, GMAC/s.
-
-    ``precision``: ``"fp32"``, or ``"int8"`` (activations and weights through FakeQuantize, which
-    OpenVINO's low-precision transformations run as a u8 x i8 kernel, as in NNCF's graphs).
-    None when OpenVINO is not installed.
-    """
-    if precision not in ("fp32", "int8"):
-        raise ValueError(f"precision {precision!r}: choose fp32 or int8")
-    try:
-        import numpy as np
-        import openvino as ov
-        import openvino.opset13 as ops
-    except ImportError:
-        return None
-
-    def fake_quant(node: Any, levels: int) -> Any:
-        lo, hi = (ops.constant(np.array(v, dtype=np.float32)) for v in (-4.0, 4.0))
-        return ops.fake_quantize(node, lo, hi, lo, hi, levels)
-
-    rng = np.random.default_rng(0)
-    x = ops.parameter([n, n], np.float32, name="x")
-    w = ops.constant(rng.standard_normal((n, n), dtype=np.float32))
-    if precision == "int8":
-        y = ops.matmul(fake_quant(x, 256), fake_quant(w, 255), False, True)
-    else:
-        y = ops.matmul(x, w, False, True)
-    config = {"INFERENCE_NUM_THREADS": int(threads), "INFERENCE_PRECISION_HINT": "f32"}
-    request = ov.Core().compile_model(ov.Model([y], [x]), "CPU", config).create_infer_request()
-    feed = {0: rng.standard_normal((n, n), dtype=np.float32)}
-    request.infer(feed)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        request.infer(feed)
-        best = min(best, time.perf_counter() - t0)
-    return n**3 / best / 1e9
-
-
-def _peaks(threads: int) -> dict[str, float]:
-    """The measured peaks of one thread count: ``{"fp32", "bf16"[, "int8"]}`` in GMAC/s."""
-    ov_fp32 = openvino_matmul_peak("fp32", threads)
-    peaks = {
-        "fp32": max(matmul_peak(torch.float32, threads), ov_fp32 or 0.0),
-        "bf16": matmul_peak(torch.bfloat16, threads),
-    }
-    int8 = openvino_matmul_peak("int8", threads) if ov_fp32 is not None else None
-    if int8 is not None:
-        peaks["int8"] = int8
-    return peaks
-
-
-def roofline(
-    stages: dict[str, Any], macs: dict[str, float], peaks: dict[str, float]
-) -> dict[str, Any]:
-    """Achieved GMAC/s of each timed stage against the peak of its precision, and the ceiling.
-
-    Args:
-        stages: ``{"<model>:<path>": {"latency_ms": {"median": ...}}}`` of one thread count.
-        macs: GMACs (with attention) per model key.
-        peaks: measured peaks in GMAC/s (``fp32``, ``bf16``, optionally ``int8``).
-
-    Returns:
-        ``{"peak_gmacs": peaks, "paths": {key: {...}}, "ceiling": {...}}``; ``ceiling`` (when
-        GeomPrompt's eager fp32 row was timed): ``max_speedup`` = best peak / eager's achieved.
-    """
-    out: dict[str, Any] = {"peak_gmacs": peaks, "paths": {}}
-    for key, info in stages.items():
-        model, path = key.split(":")[0], key.split(":")[-1]
-        if model not in macs or "latency_ms" not in info:
-            continue
-        kind = next((k for k in ("bf16", "int8") if k in path and k in peaks), "fp32")
-        achieved = macs[model] / (info["latency_ms"]["median"] / 1e3)
-        out["paths"][key] = {
-            "achieved_gmacs": achieved,
-            "fraction_of_peak": achieved / peaks[kind],
-            "peak": kind,
-        }
-    eager = out["paths"].get("geomprompt:eager_fp32")
-    if eager:
-        best = max(peaks, key=lambda k: peaks[k])
-        out["ceiling"] = {
-            "peak": best,
-            "eager_fp32_gmacs": eager["achieved_gmacs"],
-            "max_speedup": peaks[best] / eager["achieved_gmacs"],
-        }
-    return out
-
-
-def _rethread(fn: Callable[..., Tensor], threads: int | None) -> Callable[..., Tensor]:
-    """The same path with OpenVINO compiled for ``threads`` (torch paths follow
-    ``torch.set_num_threads``)."""
-    make = getattr(fn, "make", None)
-    return make(threads) if make is not None else fn
-
-
-def _da2_path(name: str, model: nn.Module, x: Tensor, threads: int | None):
-    """DA2 as ``fn(pixels) -> (1,h,w)`` inverse depth by ``name`` (OpenVINO converts the
-    PyTorch model directly: timing only)."""
+def _da2_path(name: str, model: nn.Module, x: Tensor) -> Callable[[Tensor], Tensor]:
+    """DA2 as ``fn(pixels (1,3,h,w)) -> (1,h,w)`` inverse depth by ``name`` (OpenVINO converts
+    the PyTorch model directly: timing only)."""
     if name == "eager_fp32":
         return lambda p: model(pixel_values=p).predicted_depth
     import openvino as ov
@@ -195,13 +63,7 @@ def _da2_path(name: str, model: nn.Module, x: Tensor, threads: int | None):
                  for i in range(8)]  # fmt: skip
         om = gov.quantize_int8(om, calib)
 
-    def make(t: int | None):
-        runner = gov.OpenVinoRunner(om, "fp32", t)
-        return lambda p: torch.from_numpy(runner(p.detach().float().numpy()))
-
-    fn = make(threads)
-    fn.make = make  # type: ignore[attr-defined]
-    return fn
+    return GraphRunner(om, "openvino")  # static: compiled now
 
 
 def _da2_to_prompt(inv: Tensor, hw: tuple[int, int]) -> Tensor:
@@ -216,8 +78,8 @@ def _da2_to_prompt(inv: Tensor, hw: tuple[int, int]) -> Tensor:
     return normalise_depth(depth * 255.0)
 
 
-def _segmenter_engines(seg: nn.Module, rgb: Tensor, threads: int | None, seed: int):
-    """``{"torch": fn, "openvino": fn}``: ``fn(rgb, prompt) -> logits`` at fp32."""
+def _segmenter_engines(seg: nn.Module, rgb: Tensor, seed: int) -> dict[str, Callable[..., Tensor]]:
+    """``{"torch": fn, "openvino": fn}``: ``fn(rgb (1,3,H,W), prompt (1,3,H,W)) -> logits``, fp32."""
     from geomprompt import runtime
     from geomprompt.export import openvino as gov
     from geomprompt.export.onnx import SegmentOnnxModel
@@ -230,18 +92,32 @@ def _segmenter_engines(seg: nn.Module, rgb: Tensor, threads: int | None, seed: i
         torch.manual_seed(runtime.eval_seed(seed))
         return frozen(x, prompt=prompt)
 
-    engines: dict[str, Any] = {"torch": eager}
     wrapper = SegmentOnnxModel(None, frozen, seed=runtime.eval_seed(seed))
     om = gov.to_openvino(wrapper, tuple(rgb.shape[-2:]))
-    shape = {"rgb": tuple(rgb.shape), "prompt": tuple(rgb.shape)}
+    shapes = {"rgb": tuple(rgb.shape), "prompt": tuple(rgb.shape)}
+    return {"torch": eager, "openvino": GraphRunner(om, "openvino", shapes=shapes)}
 
-    def make(t: int | None):
-        runner = gov.OpenVinoRunner(om, "fp32", t, shape)
-        return lambda x, p: torch.from_numpy(runner(x.numpy(), p.float().numpy()))
 
-    engines["openvino"] = make(threads)
-    engines["openvino"].make = make  # type: ignore[attr-defined]
-    return engines
+@dataclass
+class _Engines:
+    """What the whole frame times, at one thread count: GeomPrompt's paths ``{path: fn(rgb)}``,
+    each segmenter's engines ``{key: {engine: fn(rgb, prompt)}}`` and DA2's paths
+    ``{path: fn(pixels)}``."""
+
+    prompt: dict[str, Callable[..., Tensor]]
+    segmenters: dict[str, dict[str, Callable[..., Tensor]]]
+    da2: dict[str, Callable[..., Tensor]]
+
+    def at(self, threads: int) -> _Engines:
+        """The same engines with every graph compiled for ``threads``."""
+        return _Engines(
+            {n: with_threads(f, threads) for n, f in self.prompt.items()},
+            {
+                k: {e: with_threads(f, threads) for e, f in eng.items()}
+                for k, eng in self.segmenters.items()
+            },  # fmt: skip
+            {n: with_threads(f, threads) for n, f in self.da2.items()},
+        )
 
 
 def run_frame_bench(
@@ -270,61 +146,81 @@ def run_frame_bench(
         progress: status lines.
 
     Returns:
-        ``{"threads": {t: {"stages": {...}, "frames": [...]}}, "roofline": {...}}``.
+        ``{"threads": {t: {"stages", "frames", "da2_fastest"}}, "roofline": {t: ...}}``.
     """
     say = progress or (lambda _msg: None)
-    hw = tuple(rgb.shape[-2:])
     saved = torch.get_num_threads()
     say("building the segmenters' OpenVINO graphs and DA2's paths")
-    engines = {k: _segmenter_engines(m, rgb, None, seed) for k, m in segmenters.items()}
-    da2_fns = {}
-    if da2 is not None:
-        for name in DA2_PATHS:
-            try:
-                da2_fns[name] = _da2_path(name, da2[0], da2[1], None)
-            except Exception as err:  # a path this machine cannot run
-                say(f"DA2 {name} unavailable: {type(err).__name__}: {str(err)[:120]}")
+    engines = _Engines(
+        dict(prompt_paths), {k: _segmenter_engines(m, rgb, seed) for k, m in segmenters.items()}, {}
+    )
+    for name in DA2_PATHS if da2 is not None else ():
+        try:
+            engines.da2[name] = _da2_path(name, da2[0], da2[1])
+        except Exception as err:  # a path this machine cannot run
+            say(f"DA2 {name} unavailable: {type(err).__name__}: {str(err)[:120]}")
+    pixels = da2[1] if da2 is not None else None
     out: dict[str, Any] = {"threads": {}, "roofline": {}}
     for t in thread_counts:
         say(f"whole frame at {t} thread(s)")
         torch.set_num_threads(t)
         try:
-            out["threads"][str(t)] = _time_threads(
-                t, prompt_paths, rgb, hw, engines, da2_fns, da2, runs, warmup, say
-            )
+            at = engines.at(t)
+            stages = _time_stages(at, rgb, pixels, runs, warmup, say)
+            frames, da2_fast = _time_end_to_end(at, stages, rgb, pixels, runs, warmup, say)
         finally:
             torch.set_num_threads(saved)
-        stages = out["threads"][str(t)]["stages"]
-        out["roofline"][str(t)] = roofline(stages, macs, _peaks(t))
+        out["threads"][str(t)] = {"stages": stages, "frames": frames, "da2_fastest": da2_fast}
+        out["roofline"][str(t)] = roofline(stages, macs, measure_peaks(t))
     return out
 
 
-def _time_threads(t, prompt_paths, rgb, hw, engines, da2_fns, da2, runs, warmup, say):
-    fns: dict[str, Callable[[], Any]] = {}
-    prompt_at = {n: _rethread(fn, t) for n, fn in prompt_paths.items()}
-    seg_at = {k: {e: _rethread(f, t) for e, f in eng.items()} for k, eng in engines.items()}
-    da2_at = {n: _rethread(f, t) for n, f in da2_fns.items()}
+def _time_stages(
+    engines: _Engines,
+    rgb: Tensor,
+    pixels: Tensor | None,
+    runs: int,
+    warmup: int,
+    say: Callable[[str], None],
+) -> dict[str, dict[str, Any]]:
+    """Each stage alone: ``{"<model>:<path or engine>": {"latency_ms": stats}}``; the
+    segmenters get eager fp32's prompt."""
     with torch.inference_mode():
-        prompt0 = prompt_paths["eager_fp32"](rgb).float()
-    for n, fn in prompt_at.items():
+        prompt0 = engines.prompt["eager_fp32"](rgb).float()
+    fns: dict[str, Callable[[], Any]] = {}
+    for n, fn in engines.prompt.items():
         fns[f"geomprompt:{n}"] = lambda fn=fn: fn(rgb)
-    for n, fn in da2_at.items():
-        fns[f"da2_vitb:{n}"] = lambda fn=fn: fn(da2[1])
-    for k, eng in seg_at.items():
+    for n, fn in engines.da2.items():
+        fns[f"da2_vitb:{n}"] = lambda fn=fn: fn(pixels)
+    for k, eng in engines.segmenters.items():
         for e, fn in eng.items():
             fns[f"{k}:{e}"] = lambda fn=fn: fn(rgb, prompt0)
     times = time_interleaved(fns, runs, warmup, torch.device("cpu"), progress=say)
-    stages = {k: {"latency_ms": latency_stats(v)} for k, v in times.items()}
+    return {k: {"latency_ms": latency_stats(v)} for k, v in times.items()}
+
+
+def _time_end_to_end(
+    engines: _Engines,
+    stages: dict[str, dict[str, Any]],
+    rgb: Tensor,
+    pixels: Tensor | None,
+    runs: int,
+    warmup: int,
+    say: Callable[[str], None],
+) -> tuple[list[dict[str, Any]], str | None]:
+    """Depth and segmenter end to end, per segmenter: GeomPrompt (eager fp32, its fastest path)
+    and DA2 (eager fp32, its fastest path), eager with torch, fast with the segmenter's fastest
+    engine. Returns the frame rows and DA2's fastest path."""
+    hw = tuple(rgb.shape[-2:])
 
     def med(key: str) -> float:
         return stages[key]["latency_ms"]["median"]
 
-    fast_prompt = next((n for n in prompt_at if n != "eager_fp32"), "eager_fp32")
-    da2_fast = min(da2_at, key=lambda n: med(f"da2_vitb:{n}")) if da2_at else None
+    fast_prompt = next((n for n in engines.prompt if n != "eager_fp32"), "eager_fp32")
+    da2_fast = min(engines.da2, key=lambda n: med(f"da2_vitb:{n}")) if engines.da2 else None
     combos: dict[str, Callable[[], Any]] = {}
     meta: dict[str, dict[str, Any]] = {}
-    pixels = da2[1] if da2 is not None else None
-    for k, eng in seg_at.items():
+    for k, eng in engines.segmenters.items():
         seg_fast = min(eng, key=lambda e: med(f"{k}:{e}"))
         rows = [("geomprompt", "eager_fp32", "torch"), ("geomprompt", fast_prompt, seg_fast)]
         if da2_fast is not None:
@@ -333,29 +229,28 @@ def _time_threads(t, prompt_paths, rgb, hw, engines, da2_fns, da2, runs, warmup,
             name = f"{depth}:{path}+{k}:{engine}"
             seg_fn = eng[engine]
             if depth == "geomprompt":
-                p_fn = prompt_at[path]
+                p_fn = engines.prompt[path]
                 combos[name] = lambda p_fn=p_fn, seg_fn=seg_fn: seg_fn(rgb, p_fn(rgb).float())
             else:
-                d_fn = da2_at[path]
+                d_fn = engines.da2[path]
 
                 def e2e(d_fn=d_fn, seg_fn=seg_fn):
                     return seg_fn(rgb, _da2_to_prompt(d_fn(_resize(rgb, pixels)), hw))
 
                 combos[name] = e2e
             meta[name] = {"depth": depth, "path": path, "segmenter": k, "engine": engine}
-    say(f"timing {len(combos)} end-to-end frames at {t} thread(s)")
+    say(f"timing {len(combos)} end-to-end frames")
     times = time_interleaved(combos, runs, warmup, torch.device("cpu"), progress=say)
-    frames = []
-    for name, m in meta.items():
-        frames.append(
-            {
-                **m,
-                "prompt_ms": med(f"{m['depth']}:{m['path']}"),
-                "segmenter_ms": med(f"{m['segmenter']}:{m['engine']}"),
-                "end_to_end_ms": latency_stats(times[name]),
-            }
-        )
-    return {"stages": stages, "frames": frames, "da2_fastest": da2_fast}
+    frames = [
+        {
+            **m,
+            "prompt_ms": med(f"{m['depth']}:{m['path']}"),
+            "segmenter_ms": med(f"{m['segmenter']}:{m['engine']}"),
+            "end_to_end_ms": latency_stats(times[name]),
+        }
+        for name, m in meta.items()
+    ]
+    return frames, da2_fast
 
 
 def _resize(rgb: Tensor, like: Tensor) -> Tensor:
@@ -364,8 +259,8 @@ def _resize(rgb: Tensor, like: Tensor) -> Tensor:
 
 
 def frame_summary(frame: dict[str, Any], segmenter: str = "dformer_base") -> dict[str, Any]:
-    """The must-show numbers at the most threads: GeomPrompt (fastest path) + ``segmenter``
-    end to end, DA2 ViT-B (its fastest path) + ``segmenter``, and their ratio."""
+    """At the most threads: GeomPrompt (its fastest path) + ``segmenter`` end to end, DA2 ViT-B
+    (its fastest path) + ``segmenter``, and how many times longer DA2's frame takes."""
     threads = max(frame["threads"], key=int)
     rows = [r for r in frame["threads"][threads]["frames"] if r["segmenter"] == segmenter]
     gp = [r for r in rows if r["depth"] == "geomprompt" and r["path"] != "eager_fp32"]

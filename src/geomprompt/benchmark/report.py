@@ -1,11 +1,13 @@
-"""What ``geomprompt bench`` reports beyond the timings: the ratios between rows, the issue's
-must-show checks evaluated on the run, and the Markdown tables."""
+"""What ``geomprompt bench`` reports beyond the timings: the ratios between rows, a summary of
+what they mean to a user, and the Markdown tables."""
 
 from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["checks", "markdown_table", "ratios"]
+from geomprompt.benchmark.compare import KEEP_MIN_AGREEMENT
+
+__all__ = ["markdown_table", "ratios", "summary"]
 
 
 def ratios(models: dict[str, dict[str, Any]]) -> dict[str, float]:
@@ -27,45 +29,78 @@ def ratios(models: dict[str, dict[str, Any]]) -> dict[str, float]:
     return out
 
 
-def checks(report: dict[str, Any]) -> dict[str, Any]:
-    """The issue's must-show conditions, evaluated on this run."""
-    r, models = report["ratios"], report["models"]
-    checks: dict[str, Any] = {}
-    if "da2_vitb_over_geomprompt" in r and report["precision"] == "fp32":
-        checks["geomprompt_8x_faster_than_da2_vitb"] = r["da2_vitb_over_geomprompt"] >= 8.0
-    if "da2_vitb_plain_attn_over_geomprompt" in r and report["precision"] == "fp32":
-        checks["geomprompt_8x_faster_than_da2_vitb_plain_attn"] = (
-            r["da2_vitb_plain_attn_over_geomprompt"] >= 8.0
-        )
-    fastest = models.get("geomprompt_fastest")
-    if fastest:
-        checks["fastest_2_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 2.5
-        checks["fastest_5x_faster_than_eager_fp32"] = fastest["speedup_vs_eager_fp32"] >= 5.0
-        checks["fastest_seg_agreement_99"] = (fastest.get("seg_agreement") or 0.0) >= 0.99
-        judged = fastest.get("judge")
-        if judged and "agreement" in judged:
-            checks["fastest_judged_agreement_99"] = judged["agreement"] >= 0.99
-            checks["fastest_demo_miou_change_at_most_0_5"] = abs(judged["miou_change"]) <= 0.5
-        ceiling = _ceiling(report)
-        if ceiling:  # NO: no path doing GeomPrompt's multiply-adds can reach 5x on this CPU
-            checks["cpu_ceiling_allows_5x"] = ceiling["max_speedup"] >= 5.0
-    health = report.get("health_check")
-    if health and health.get("ratio") is not None:
-        checks["health_check_at_most_5pct_of_geomprompt"] = health["ratio"] <= 0.05
-    if "e2e_da2_vitb_over_geomprompt_dformer_base" in r:
-        checks["e2e_geomprompt_dformer_base_faster_than_da2_vitb"] = (
-            r["e2e_da2_vitb_over_geomprompt_dformer_base"] > 1.0
-        )
-    return checks
-
-
-def _ceiling(report: dict[str, Any]) -> dict[str, Any] | None:
-    """The roofline ceiling at the thread count the models were timed at (else the most)."""
+def _ceiling(report: dict[str, Any]) -> tuple[str, dict[str, Any]] | None:
+    """``(threads, ceiling)`` of the roofline at the thread count the rows were timed at (else
+    the most threads), or None without a roofline."""
     roofs = (report.get("frame") or {}).get("roofline") or {}
     if not roofs:
         return None
-    roof = roofs.get(str(report.get("threads"))) or roofs[max(roofs, key=int)]
-    return roof.get("ceiling")
+    threads = str(report.get("threads"))
+    threads = threads if threads in roofs else max(roofs, key=int)
+    ceiling = roofs[threads].get("ceiling")
+    return (threads, ceiling) if ceiling else None
+
+
+def summary(report: dict[str, Any]) -> dict[str, Any]:
+    """What the run's measurements mean to a user: the values (keys below, each present only
+    when measured) and ``lines``, the same in words.
+
+    * ``fastest_path``, ``fastest_speedup_vs_eager_fp32``: the fastest path that is faster than
+      eager fp32 and agrees with it (:data:`~geomprompt.benchmark.compare.KEEP_MIN_AGREEMENT`),
+      and how many times faster it is (eager fp32 itself, 1.0, when none is);
+    * ``ceiling_max_speedup`` (``ceiling_threads``): the most any path that does GeomPrompt's
+      multiply-adds can gain over eager fp32 on this CPU;
+    * ``<row>_over_geomprompt``: how many times longer a depth estimator takes than GeomPrompt;
+    * ``e2e_da2_vitb_over_geomprompt_<segmenter>``: the same for a whole frame with a segmenter;
+    * ``health_check_share``: the routing's depth health check as a share of GeomPrompt's time.
+    """
+    out: dict[str, Any] = {}
+    lines: list[str] = []
+    fastest = report["models"].get("geomprompt_fastest")
+    if fastest:
+        out["fastest_path"] = fastest["path"]
+        out["fastest_speedup_vs_eager_fp32"] = fastest["speedup_vs_eager_fp32"]
+        agree = fastest.get("min_agreement")
+        rule = f" (faster and agreeing on >= {agree:.0%} of the pixels)" if agree else ""
+        lines.append(
+            f"Fastest path that agrees with eager fp32{rule}: {fastest['path']}, "
+            f"{fastest['speedup_vs_eager_fp32']:.2f} times eager fp32."
+        )
+    ceiling = _ceiling(report)
+    if ceiling:
+        threads, c = ceiling
+        out["ceiling_max_speedup"], out["ceiling_threads"] = c["max_speedup"], int(threads)
+        lines.append(
+            f"This CPU's ceiling for any path that does GeomPrompt's multiply-adds: "
+            f"{c['max_speedup']:.2f} times eager fp32 ({threads} thread(s)); only less work "
+            "goes further."
+        )
+    r = report["ratios"]
+    for key in ("da2_vitb", "da2_vitb_plain_attn", "da2_vits", "metric3d_vits"):
+        if f"{key}_over_geomprompt" in r:
+            out[f"{key}_over_geomprompt"] = r[f"{key}_over_geomprompt"]
+            label = report["models"][key].get("label", key)
+            lines.append(
+                f"{label} takes {r[f'{key}_over_geomprompt']:.2f} times as long as GeomPrompt "
+                f"({report['precision']})."
+            )
+    for key, s in ((report.get("frame") or {}).get("summary") or {}).items():
+        if "da2_over_geomprompt" in s:
+            out[f"e2e_da2_vitb_over_geomprompt_{key}"] = s["da2_over_geomprompt"]
+            lines.append(
+                f"A whole frame with {key} ({s['threads']} thread(s)): GeomPrompt "
+                f"{s['geomprompt_ms']:.1f} ms, Depth Anything V2 ViT-B {s['da2_vitb_ms']:.1f} ms "
+                f"({s['da2_over_geomprompt']:.2f} times as long)."
+            )
+    health = report.get("health_check")
+    if health and health.get("ratio") is not None:
+        out["health_check_share"] = health["ratio"]
+        lines.append(
+            f"The depth health check of routing adds {100 * health['ratio']:.2f}% of "
+            "GeomPrompt's time per frame."
+        )
+    out["lines"] = lines
+    return out
 
 
 def _fmt(v: Any, spec: str = ".1f") -> str:
@@ -127,8 +162,9 @@ def markdown_table(report: dict[str, Any]) -> str:
         j = report["judge"]
         lines.append(
             f"\nJudged through the trained {j['segmenter']} of {j['folder']} on its "
-            f"{j['frames']} test frames ({j['frame_hw'][0]}x{j['frame_hw'][1]}): the fastest "
-            "path is the fastest kept path with >= 99% judged agreement."
+            f"{j['frames']} test frames ({j['frame_hw'][0]}x{j['frame_hw'][1]}): a path is kept "
+            f"when it is faster than eager fp32 and its judged agreement is >= "
+            f"{KEEP_MIN_AGREEMENT:.0%}."
         )
     if report.get("frame"):
         from geomprompt.benchmark.frame import frame_markdown
@@ -143,4 +179,7 @@ def markdown_table(report: dict[str, Any]) -> str:
         )
     for key, why in report.get("skipped", {}).items():
         lines.append(f"\n{key} skipped: {why}")
+    summary_lines = report.get("summary", {}).get("lines", [])
+    if summary_lines:
+        lines += ["", "What this means:", ""] + [f"* {line}" for line in summary_lines]
     return "\n".join(lines) + "\n"

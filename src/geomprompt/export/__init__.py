@@ -1,4 +1,5 @@
-"""Deployment: ONNX export of the prompt modules (with or without the frozen segmenter).
+"""Deployment: ONNX / OpenVINO export of the prompt modules (with or without the frozen
+segmenter), and :class:`~geomprompt.export.runner.GraphRunner`, which runs such a graph.
 
 See :mod:`geomprompt.export.onnx` for the tracing-friendly wrappers and the verification, and
 ``geomprompt export`` (:mod:`geomprompt.export.cli`, flags from
@@ -9,6 +10,13 @@ import torch.
 
 from geomprompt.lazy import lazy_attributes
 
-__all__ = ["PromptOnnxModel", "SegmentOnnxModel", "export_onnx", "nmf_bases_spread", "verify_onnx"]
+_WHERE = {
+    **dict.fromkeys(
+        ["PromptOnnxModel", "SegmentOnnxModel", "export_onnx", "nmf_bases_spread", "verify_onnx"],
+        "onnx",
+    ),
+    **dict.fromkeys(["BACKENDS", "GraphRunner", "check_backend"], "runner"),
+}
+__all__ = sorted(_WHERE)
 
-__getattr__, __dir__ = lazy_attributes(__name__, dict.fromkeys(__all__, "onnx"), __all__)
+__getattr__, __dir__ = lazy_attributes(__name__, _WHERE, __all__)

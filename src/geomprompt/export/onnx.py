@@ -415,14 +415,15 @@ def verify_onnx(
     Returns:
         ``{"passed", "atol", "rtol", "checks": [{"hw", "max_abs_diff", "bound", ...}]}``.
     """
-    sess = onnx_session(path)
-    names = [i.name for i in sess.get_inputs()]
+    from geomprompt.export.runner import GraphRunner
+
+    runner = GraphRunner(path, "onnxruntime")
     checks = []
     for k, hw in enumerate(sizes):
         inputs = _example_inputs(wrapper, hw, batch, seed + 17 * k + 1)
         with torch.no_grad():
             ref = wrapper.eval()(*inputs).float().numpy()
-        out = sess.run(None, {n: t.numpy() for n, t in zip(names, inputs)})[0]
+        out = runner.run({n: t.numpy() for n, t in zip(runner.input_names, inputs)})
         if out.shape != ref.shape:
             raise ValueError(f"{path}: onnx output {out.shape} but eager {ref.shape} at {hw}")
         diff = float(np.abs(out - ref).max())

@@ -12,7 +12,7 @@ eager to 3e-7 and keeps the fused ``ScaledDotProductAttention``; converting the 
 directly (``convert_model(module, example_input=...)``) gives 2.5e-4 (timm's antialiased bicubic
 position-embedding resize) and needs the same wrappers to be faithful, in 20 s instead of 1 s.
 
-Precisions:
+Precisions (at run time: :class:`~geomprompt.export.runner.GraphRunner`):
 
 * ``fp32``: ``INFERENCE_PRECISION_HINT=f32`` (set explicitly: on CPUs with AMX or avx512_bf16
   OpenVINO otherwise runs bf16 by default).
@@ -37,12 +37,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from geomprompt import runtime
-
 __all__ = [
-    "OpenVinoRunner",
     "calibration_inputs",
-    "compile_openvino",
     "onnx_to_openvino",
     "quantize_int8",
     "read_openvino",
@@ -50,10 +46,6 @@ __all__ = [
     "to_openvino",
     "verify_openvino",
 ]
-
-#: Runtime precisions of an OpenVINO graph (INT8 is a property of the graph, not a hint).
-OPENVINO_PRECISIONS: tuple[str, ...] = ("fp32", "bf16")
-_HINTS = {"fp32": "f32", "bf16": "bf16"}
 
 
 def _ov():
@@ -104,69 +96,6 @@ def read_openvino(path: str | os.PathLike):
             f"{p} does not exist: write one with geomprompt export --format openvino"
         )
     return _ov().Core().read_model(str(p))
-
-
-class OpenVinoRunner:
-    """A compiled OpenVINO graph as ``runner(*arrays) -> first output`` (numpy float32).
-
-    Args:
-        model: an ``openvino.Model`` or the path of an IR / ONNX file.
-        precision: ``fp32`` or ``bf16`` (see the module docstring).
-        threads: inference threads (None: OpenVINO's choice, all cores).
-        shape: reshape every input to a static shape first, e.g. ``{"rgb": (1,3,480,640)}``
-            (static graphs compile to faster kernels); None keeps the graph's shapes.
-    """
-
-    def __init__(
-        self,
-        model: Any,
-        precision: str = "fp32",
-        threads: int | None = None,
-        shape: dict[str, Sequence[int]] | None = None,
-    ) -> None:
-        ov = _ov()
-        if precision not in OPENVINO_PRECISIONS:
-            raise ValueError(
-                f"OpenVINO precision {precision!r}: choose fp32 or bf16 (INT8 is a graph: "
-                "geomprompt export --format openvino --quantize int8)"
-            )
-        if precision == "bf16" and not runtime.cpu_has_bf16():
-            raise ValueError(
-                "--precision bf16 with the OpenVINO backend needs a CPU with bf16 support "
-                "(AMX or avx512_bf16); this one has none: use --precision fp32"
-            )
-        if isinstance(model, (str, os.PathLike)):
-            model = read_openvino(model)
-        else:
-            model = model.clone()
-        if shape:
-            model.reshape({k: list(v) for k, v in shape.items()})
-        config: dict[str, Any] = {
-            "INFERENCE_PRECISION_HINT": _HINTS[precision],
-            "PERFORMANCE_HINT": "LATENCY",
-        }
-        if threads is not None:
-            config["INFERENCE_NUM_THREADS"] = int(threads)
-        self.compiled = ov.Core().compile_model(model, "CPU", config)
-        self.request = self.compiled.create_infer_request()
-        self.input_names = [i.get_any_name() for i in self.compiled.inputs]
-        self.precision = precision
-
-    def __call__(self, *arrays: np.ndarray) -> np.ndarray:
-        if len(arrays) != len(self.input_names):
-            raise ValueError(
-                f"the graph takes {len(self.input_names)} inputs ({', '.join(self.input_names)}), "
-                f"got {len(arrays)}"
-            )
-        feed = {
-            n: np.ascontiguousarray(a, dtype=np.float32) for n, a in zip(self.input_names, arrays)
-        }
-        return np.array(self.request.infer(feed)[0], copy=True)
-
-
-def compile_openvino(model: Any, precision: str = "fp32", **kwargs: Any) -> OpenVinoRunner:
-    """:class:`OpenVinoRunner` (``threads``, ``shape`` as there)."""
-    return OpenVinoRunner(model, precision, **kwargs)
 
 
 # ------------------------------------------------------------------------------ calibration
@@ -257,7 +186,7 @@ def quantize_int8(
         metric: ``metric(compiled_model, validation) -> float`` (higher is better), e.g. the
             argmax agreement with the fp32 graph.
         max_drop: accuracy-aware mode: the largest absolute drop of ``metric`` accepted.
-        shape: reshape to static shapes first (as :class:`OpenVinoRunner`).
+        shape: reshape to static shapes first, e.g. ``{"rgb": (1, 3, 480, 640)}``.
 
     Returns:
         The quantised ``openvino.Model``.
@@ -323,13 +252,15 @@ def verify_openvino(
     """
     import torch
 
-    runner = OpenVinoRunner(model, precision)
+    from geomprompt.export.runner import GraphRunner
+
+    runner = GraphRunner(model, "openvino", precision)
     logits = getattr(wrapper, "segmenter", None) is not None
     checks = []
     for item in inputs:
         with torch.no_grad():
             ref = wrapper.eval()(*[torch.from_numpy(a) for a in item]).float().numpy()
-        out = runner(*item)
+        out = runner.run(dict(zip(runner.input_names, item)))
         if out.shape != ref.shape:
             raise ValueError(f"OpenVINO output {out.shape} but eager {ref.shape}")
         diff = float(np.abs(out - ref).max())

@@ -18,6 +18,7 @@ import numpy as np
 from torch import nn
 
 from geomprompt.export.config import ExportConfig
+from geomprompt.export.runner import GraphRunner
 
 __all__ = ["INT8_MIN_AGREEMENT", "export_openvino"]
 
@@ -25,9 +26,9 @@ __all__ = ["INT8_MIN_AGREEMENT", "export_openvino"]
 INT8_MIN_AGREEMENT: float = 0.99
 
 
-def _agreement_metric(reference: Any) -> Callable[[Any, Any], float]:
+def _agreement_metric(reference: GraphRunner) -> Callable[[Any, Any], float]:
     """NNCF validation function: mean argmax agreement of a compiled graph with ``reference``
-    (the fp32 graph's runner) over the validation items."""
+    (the fp32 graph) over the validation items (input lists in the graph's input order)."""
     cache: dict[int, np.ndarray] = {}
 
     def metric(compiled: Any, items: Any) -> float:
@@ -35,7 +36,7 @@ def _agreement_metric(reference: Any) -> Callable[[Any, Any], float]:
         for item in items:
             key = id(item[0])
             if key not in cache:
-                cache[key] = reference(*item).argmax(1)
+                cache[key] = reference.run(dict(zip(reference.input_names, item))).argmax(1)
             out = np.asarray(compiled(list(item))[0])
             values.append(float((out.argmax(1) == cache[key]).mean()))
         return float(np.mean(values))
@@ -79,7 +80,7 @@ def export_openvino(
             names, cfg.calibration_data, n_val, hw, start=cfg.calibration_frames
         )
         if cfg.max_drop is not None:
-            metric = _agreement_metric(gov.OpenVinoRunner(model))
+            metric = _agreement_metric(GraphRunner(model, "openvino"))
             model = gov.quantize_int8(model, calib, held_out, metric, cfg.max_drop)
         else:
             model = gov.quantize_int8(model, calib)
