@@ -1,5 +1,4 @@
-"""The per-frame depth-health check against GeomPrompt's latency (the routing issue's bar:
-at most 5% of GeomPrompt at 480x640 on a CPU).
+"""The per-frame depth-health check against GeomPrompt's latency: what routing adds per frame.
 
 Times the health check (the statistics and the learned head of a router, or the default rules)
 and GeomPrompt, interleaved, batch 1, fp32 eager, at one frame size, and prints their medians

@@ -1,6 +1,6 @@
 """GeomPrompt's prompt module against Depth Anything V2 ViT-B, with every fast path.
 
-A focused run of ``geomprompt bench`` (the must-show of the efficiency issue): GeomPrompt eager
+A focused run of ``geomprompt bench``: GeomPrompt eager
 fp32 vs DA2 ViT-B eager fp32 at the same camera frame, and the prompt's fast paths (bf16,
 channels-last, torch.compile, onnxruntime; fp16 on GPU) with their prompt differences and
 segmentation agreement through DFormer-Base. Weights are random unless checkpoints are given
