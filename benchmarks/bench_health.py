@@ -2,7 +2,7 @@
 
 Times the health check (the statistics and the learned head of a router, or the default rules)
 and GeomPrompt, interleaved, batch 1, fp32 eager, at one frame size, and prints their medians
-and ratio (:func:`geomprompt.routing.bench.health_latency`). GeomPrompt is the paper's ViT-S/16
+and ratio (:func:`geomprompt.evaluation.routed.latency.health_latency`). GeomPrompt is the paper's ViT-S/16
 with random weights unless ``--prompt-checkpoint`` is given (latency does not depend on them).
 
     python benchmarks/bench_health.py --size 480x640 --router runs/router --out bench_health.json
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     import torch
 
-    from geomprompt.routing.bench import health_latency
+    from geomprompt.evaluation.routed.latency import health_latency
     from geomprompt.utils import parse_hw
 
     if args.threads:

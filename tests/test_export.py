@@ -206,12 +206,9 @@ def test_cli_export_recovery_checkpoint(checkpoints, tmp_path, capsys):
     assert "pass it as --prompt-checkpoint" in capsys.readouterr().err
 
 
-def test_cli_export_recovery_as_prompt_checkpoint_still_works_with_a_note(
-    checkpoints, tmp_path, capsys
-):
+def test_cli_export_recovery_as_prompt_checkpoint_is_refused(checkpoints, tmp_path, capsys):
     out = tmp_path / "old.onnx"
     args = ["export", "--prompt-checkpoint", str(checkpoints / "rec"), "--out", str(out)]
-    assert main([*args, "--example-size", "64x64", "--no-verify"]) == 0
-    err = capsys.readouterr().err
-    assert "deprecated" in err and f"--recovery-checkpoint {checkpoints / 'rec'}" in err
-    assert [i.name for i in onnx_session(out).get_inputs()] == ["rgb", "depth"]
+    assert main([*args, "--example-size", "64x64", "--no-verify"]) == 2
+    assert "pass it as --recovery-checkpoint" in capsys.readouterr().err
+    assert not out.exists()

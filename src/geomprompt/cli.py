@@ -18,7 +18,7 @@ _COMMAND_MODULES = (
     "geomprompt.data.cli",
     "geomprompt.training.cli",
     "geomprompt.evaluation.cli",
-    "geomprompt.evaluation.routing_cli",
+    "geomprompt.evaluation.routed.commands",
     "geomprompt.reports.cli",
     "geomprompt.benchmark.cli",
     "geomprompt.export.cli",

@@ -114,12 +114,32 @@ def run_bench(
     return assemble_report(run, frame, health_check(run, say))
 
 
+#: The optional packages each graph fast path runs on (the ``[deploy]`` extra).
+_FAST_PATH_PACKAGES = {
+    "onnxruntime": ("onnx", "onnxruntime"),
+    "openvino_fp32": ("onnx", "openvino"),
+    "openvino_bf16": ("onnx", "openvino"),
+    "openvino_int8": ("onnx", "openvino", "nncf"),
+}
+
+
+def require_fast_path_packages(paths: list[str]) -> None:
+    """Before any work: the packages of every fast path named in ``paths``, or the one-line
+    error that names the extra to install."""
+    from geomprompt.extras import require
+
+    for path in paths:
+        for package in _FAST_PATH_PACKAGES.get(path, ()):
+            require(package, f"bench --fast-paths {path}")
+
+
 def start_run(cfg: BenchConfig, overrides: dict[str, dict[str, Any]] | None) -> BenchRun:
     """Resolve the device and precision (once, here), the specs and each row's input size; seed
     torch with ``cfg.seed``."""
     from geomprompt import runtime
     from geomprompt.utils import parse_hw
 
+    require_fast_path_packages(cfg.fast_paths)
     device = runtime.resolve_device(cfg.device)
     precision = runtime.resolve_precision(cfg.precision, device)
     specs = copy.deepcopy(DEFAULT_SPECS)
@@ -287,7 +307,7 @@ def health_check(run: BenchRun, say: Say) -> dict[str, Any] | None:
     without that row)."""
     if "geomprompt" not in run.entries:
         return None
-    from geomprompt.routing.bench import health_latency
+    from geomprompt.evaluation.routed.latency import health_latency
 
     say("timing the depth health check against GeomPrompt")
     return health_latency(

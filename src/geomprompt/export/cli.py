@@ -25,8 +25,8 @@ __all__ = ["COMMANDS", "run_export"]
 
 
 def _prompt_of(cfg: ExportConfig):
-    """The prompt checkpoint of ``cfg``, loaded and checked (a Recovery checkpoint passed as
-    ``--prompt-checkpoint`` still works, with a note)."""
+    """The prompt checkpoint of ``cfg``, loaded and checked: a GeomPrompt module from
+    ``--prompt-checkpoint`` or a GeomPrompt-Recovery one from ``--recovery-checkpoint``."""
     from geomprompt.models.io import load_prompt_checkpoint
 
     if (cfg.prompt_checkpoint is None) == (cfg.recovery_checkpoint is None):
@@ -36,15 +36,21 @@ def _prompt_of(cfg: ExportConfig):
         )
     if cfg.recovery_checkpoint is not None:
         return load_prompt_checkpoint(cfg.recovery_checkpoint, "recovery", cfg.segmenter)
-    ckpt = load_prompt_checkpoint(cfg.prompt_checkpoint, None, cfg.segmenter)
-    if ckpt.method == "recovery":
-        print(
-            f"geomprompt: '--prompt-checkpoint {cfg.prompt_checkpoint}' holds a GeomPrompt-Recovery "
-            "module; that is deprecated and goes in the next release; write "
-            f"'--recovery-checkpoint {cfg.prompt_checkpoint}'",
-            file=sys.stderr,
-        )
-    return ckpt
+    return load_prompt_checkpoint(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter)
+
+
+def _require_backend(cfg: ExportConfig) -> None:
+    """The packages ``cfg`` needs, before any work: onnx (its graph is checked with it),
+    onnxruntime (verification), openvino and, for INT8, nncf."""
+    from geomprompt.extras import require
+
+    require("onnx", "geomprompt export")
+    if cfg.format == "openvino":
+        require("openvino", "geomprompt export --format openvino")
+        if cfg.quantize == "int8":
+            require("nncf", "geomprompt export --quantize int8")
+    elif cfg.verify:
+        require("onnxruntime", "verifying the exported graph (--no-verify skips it)")
 
 
 def run_export(
@@ -70,6 +76,7 @@ def run_export(
     from geomprompt.utils import parse_hw
 
     check_config(cfg)
+    _require_backend(cfg)
     hw = parse_hw(cfg.example_size)
     checks.output_file("--out", cfg.out, "geomprompt.onnx")
     if (cfg.segmenter is None) != (cfg.segmenter_checkpoint is None):

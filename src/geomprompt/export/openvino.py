@@ -49,13 +49,9 @@ __all__ = [
 
 
 def _ov():
-    try:
-        import openvino
-    except ImportError as err:  # pragma: no cover - a dependency of the package
-        raise ImportError(
-            "the OpenVINO backend needs the openvino package: pip install 'openvino>=2026.5'"
-        ) from err
-    return openvino
+    from geomprompt.extras import require
+
+    return require("openvino", "the OpenVINO backend")
 
 
 def onnx_to_openvino(path: str | os.PathLike):
