@@ -18,7 +18,7 @@ from geomprompt.demo.plan import (
     SWEEP_SEVERITIES,
     build_demo_plan,
 )
-from geomprompt.demo.scheduler import Job, check_jobs, run_jobs
+from geomprompt.jobs import Execution, Job, check_jobs, run_jobs
 
 
 def _parse_commands(commands):
@@ -190,8 +190,9 @@ def test_scheduler_runs_every_job_once_after_its_needs():
         Job("b", record, ("b",), needs=("a",)),
         Job("d", record, ("d",)),
     ]
-    done = run_jobs(jobs, sequential=True)
-    assert done == {"a": "A", "b": "B", "c": "C", "d": "D"}
+    done = run_jobs(jobs, Execution(log=lambda _: None))
+    assert {k: o.result for k, o in done.items()} == {"a": "A", "b": "B", "c": "C", "d": "D"}
+    assert {o.status for o in done.values()} == {"ran"}
     assert calls == ["a", "b", "c", "d"]  # the first ready job in list order goes first
 
 
@@ -200,7 +201,8 @@ def test_scheduler_process_pool():
         Job(f"j{i}", operator.mul, (i, 10), needs=(f"j{i - 1}",) if i else ()) for i in range(3)
     ]
     jobs.append(Job("free", operator.add, (1, 2)))
-    assert run_jobs(jobs, processes=2, log=lambda _: None) == {
+    done = run_jobs(jobs, Execution(processes=2, log=lambda _: None))
+    assert {k: o.result for k, o in done.items()} == {
         "j0": 0, "j1": 10, "j2": 20, "free": 3
     }  # fmt: skip
 
@@ -228,10 +230,7 @@ def test_demo_command_flags(capsys):
     # --out is required (no default folder)
     with pytest.raises(ValueError, match="--out is required"):
         config_from_args(parser.parse_args(["demo", "--quick"]), DemoConfig)
-    # the old --workers is accepted, ignored and says so
-    args = parser.parse_args(["demo", "--out", "o", "--workers", "4"])
-    assert "deprecated and ignored" in capsys.readouterr().err
-    assert not hasattr(config_from_args(args, DemoConfig), "workers")
+    assert not hasattr(cfg, "workers")  # the jobs are the parallelism
 
 
 def test_segmenters_flag_takes_any_registered_segmenter(tmp_path):

@@ -23,7 +23,7 @@ import pytest
 from geomprompt.demo import DemoPlan
 from geomprompt.demo.plan import build_demo_plan
 from geomprompt.demo.run import _jobs, with_routing_jobs
-from geomprompt.demo.scheduler import Job, job_call, record_path, run_jobs
+from geomprompt.jobs import Execution, Job, job_call, record_path, run_jobs
 from holding import Held, hooks_folder
 
 TINY = DemoPlan(
@@ -141,18 +141,23 @@ def test_job_records_reuse_only_the_same_call_after_reused_needs(tmp_path):
         Job("d", _twice, ("dddd",)),
     ]
     lines: list[str] = []
-    assert run_jobs(jobs, processes=2, records=records, log=lines.append) == {
-        "a": 2, "b": 4, "c": 6, "d": 8,
-    }  # fmt: skip
+    done = run_jobs(jobs, Execution(processes=2, records=records, log=lines.append))
+    assert {k: o.result for k, o in done.items()} == {"a": 2, "b": 4, "c": 6, "d": 8}
+    assert {o.status for o in done.values()} == {"ran"}
     assert sorted(p.name for p in records.iterdir()) == ["a.json", "b.json", "c.json", "d.json"]
     record = json.loads(record_path(records, "b").read_text())
     assert record == {"call": job_call(jobs[1]), "result": 4}  # written by the worker process
     lines.clear()
     changed = [jobs[0], Job("b", _twice, ("xyz!",), needs=("a",)), jobs[2], jobs[3]]
-    assert run_jobs(changed, sequential=True, records=records, log=lines.append) == {
-        "a": 2, "b": 8, "c": 6, "d": 8,
+    done = run_jobs(changed, Execution(records=records, log=lines.append))
+    assert {k: o.result for k, o in done.items()} == {"a": 2, "b": 8, "c": 6, "d": 8}
+    assert {k: o.status for k, o in done.items()} == {
+        "a": "reused", "b": "ran", "c": "ran", "d": "reused",
     }  # fmt: skip
-    assert [line.split(":")[0] for line in lines] == ["[jobs] a", "[jobs] d"]
+    reused = [line.split(":")[0] for line in lines if ": reused" in line]
+    assert reused == ["[jobs] a", "[jobs] d"]
+    ran = [line.split(":")[0] for line in lines if line.endswith(": running")]
+    assert ran == ["[jobs] b", "[jobs] c"]
     assert json.loads(record_path(records, "b").read_text())["result"] == 8
 
 
@@ -188,8 +193,9 @@ def test_killed_scheduler_takes_its_workers_with_it(tmp_path):
 
     script = (
         "import time\n"
-        "from geomprompt.demo.scheduler import Job, run_jobs\n"
-        "run_jobs([Job('a', time.sleep, (120,)), Job('b', time.sleep, (120,))], processes=2)\n"
+        "from geomprompt.jobs import Execution, Job, run_jobs\n"
+        "jobs = [Job('a', time.sleep, (120,)), Job('b', time.sleep, (120,))]\n"
+        "run_jobs(jobs, Execution(processes=2))\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", script])
     workers: list[int] = []

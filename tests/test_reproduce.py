@@ -4,6 +4,8 @@ into the planned configs, the counts add up, and a tiny plan runs end to end, re
 from __future__ import annotations
 
 import json
+import operator
+import os
 import re
 import shlex
 import time
@@ -15,6 +17,7 @@ import torch
 from geomprompt.cli import build_parser, main
 from geomprompt.config import config_from_args
 from geomprompt.evaluation.config import EvalConfig, SweepConfig
+from geomprompt.jobs import Execution, Job, run_jobs
 from geomprompt.reports.cli import ReportConfig
 from geomprompt.reproduce import Segmenter, build_plan, paper_segmenters, run_plan
 from geomprompt.reproduce.plan import commands_of
@@ -331,3 +334,96 @@ def test_dformerv2_joins_main_and_controls_only_when_its_file_is_given(sun, tmp_
     assert sources == {"gt", "zeros", "da2", "da2-metric-indoor", "metric3d", "geomprompt",
                        "luminance", "laplacian", "scharr", "canny"}  # fmt: skip
     assert not any(" sweep " in c or "--method recovery" in c for c in lines)
+
+
+def _worker_call(run, state) -> None:
+    """A fake run for worker processes (module-level, so it pickles): writes what marks the
+    run finished and appends when and where it ran to ``$GP_TEST_CALLS``."""
+    start = time.time()
+    time.sleep(0.2)
+    if run.kind == "train":
+        (run.path / "best").mkdir(parents=True, exist_ok=True)
+        (run.path / "summary.json").write_text("{}")
+    elif run.kind == "eval":
+        run.path.parent.mkdir(parents=True, exist_ok=True)
+        run.path.write_text("{}")
+    else:
+        run.path.mkdir(parents=True, exist_ok=True)
+        (run.path / "sweep.json").write_text("[]")
+    line = {"name": run.name, "state": state, "pid": os.getpid(), "start": start}
+    with open(os.environ["GP_TEST_CALLS"], "a") as f:
+        f.write(json.dumps({**line, "end": time.time()}) + "\n")
+
+
+def _interrupted_plan(sun, out: Path):
+    segs = paper_segmenters({"dformer": str(sun["dformer"])})  # no GeminiFusion file
+    plan = build_plan(out, sun["data"], segs, ["main", "recovery"], report=False)
+    interrupted = plan.get(f"runs/{DFORMER}/recovery").path
+    (interrupted / "last").mkdir(parents=True)
+    (interrupted / "last" / "trainer_state.pt").write_bytes(b"")
+    return plan
+
+
+def test_runner_runs_the_plan_on_worker_processes(sun, tmp_path, monkeypatch) -> None:
+    """``--jobs 2``: the same statuses as one after the other, every run in a worker process
+    after the runs it needs, the interrupted training resumed, nothing run a second time."""
+    calls = tmp_path / "calls.jsonl"
+    monkeypatch.setenv("GP_TEST_CALLS", str(calls))
+    workers = {kind: _worker_call for kind in ("train", "eval", "sweep")}
+    one = run_plan(_interrupted_plan(sun, tmp_path / "one"), log=lambda _: None, executors=workers)
+    calls.unlink()
+    plan = _interrupted_plan(sun, tmp_path / "two")
+    lines: list[str] = []
+    status = run_plan(plan, jobs=2, log=lines.append, executors=workers)
+    assert status == one
+    assert status[f"results/{GEMINI}/gt.json"] == "skipped: needs --geminifusion-checkpoint"
+    assert "[reproduce] running 6 jobs on 2 worker processes" in lines
+    ran = {c["name"]: c for c in map(json.loads, calls.read_text().splitlines())}
+    assert sorted(ran) == sorted(name for name, s in status.items() if s == "ran")
+    assert len(ran) == 6 and ran[f"runs/{DFORMER}/recovery"]["state"] == "resume"
+    assert os.getpid() not in {c["pid"] for c in ran.values()}
+    for name, call in ran.items():
+        for need in plan.get(name).needs:
+            assert call["start"] >= ran[need]["end"], (name, need)
+    calls.unlink()
+    again = run_plan(plan, jobs=2, log=lambda _: None, executors=workers)
+    assert not calls.exists() and {v for v in again.values() if not v.startswith("skipped")} == {
+        "done"
+    }
+
+
+def test_one_executor_runs_reproduce_and_demo(capsys) -> None:
+    """Both commands run their plans with :func:`geomprompt.jobs.run_jobs`; it skips what needs
+    a skipped job, reuses what its caller found finished, and ``--jobs`` is in the help."""
+    import importlib.util
+
+    import geomprompt.demo.run
+    import geomprompt.reproduce.runner
+
+    assert geomprompt.reproduce.runner.run_jobs is run_jobs is geomprompt.demo.run.run_jobs
+    assert importlib.util.find_spec("geomprompt.demo.scheduler") is None
+    jobs = [
+        Job("a", operator.add, (1, 1), skip="needs --x"),
+        Job("b", operator.add, (2, 2), needs=("a",)),
+        Job("c", operator.add, (3, 3), finished="OUT/c"),
+        Job("d", operator.add, (4, 4), needs=("c",), note="adding"),
+    ]
+    lines: list[str] = []
+    done = run_jobs(jobs, Execution(log=lines.append, prefix="reproduce"))
+    assert {k: (o.status, o.result, o.why) for k, o in done.items()} == {
+        "a": ("skipped", None, "needs --x"),
+        "b": ("skipped", None, "needs a"),
+        "c": ("reused", None, "OUT/c"),
+        "d": ("ran", 8, ""),
+    }
+    assert lines[:4] == [
+        "[reproduce] a: skipped, needs --x",
+        "[reproduce] b: skipped, needs a",
+        "[reproduce] c: reused (finished in an earlier run; OUT/c)",
+        "[reproduce] d: adding",
+    ]
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["reproduce", "--help"])
+    assert re.search(r"--jobs JOBS\s+runs at a time", capsys.readouterr().out)
+    assert main(["reproduce", "--print", "--jobs", "0"]) == 2
+    assert "--jobs must be at least 1" in capsys.readouterr().err

@@ -12,9 +12,9 @@
    ``DIR/results.json``.
 
 Modules: :mod:`~geomprompt.demo.plan` (the sizes, the segmenters, the runs),
-:mod:`~geomprompt.demo.scheduler` (jobs with dependencies on a process pool),
-:mod:`~geomprompt.demo.run` (:func:`run_demo`), :mod:`~geomprompt.demo.report` and
-:mod:`~geomprompt.demo.cli` (the command).
+:mod:`~geomprompt.demo.run` (:func:`run_demo`: the runs as jobs of :mod:`geomprompt.jobs`, the
+executor of ``geomprompt reproduce``, on one-thread worker processes), :mod:`~geomprompt.demo.report`
+and :mod:`~geomprompt.demo.cli` (the command).
 """
 
 from geomprompt.demo.plan import DEPTH_SOURCES, FULL, QUICK, SEGMENTERS, DemoPlan

@@ -2,19 +2,18 @@
 
 Its flags are the fields of :class:`DemoConfig` (:func:`geomprompt.config.add_config_arguments`):
 ``--out`` (required), ``--quick``, ``--seed``, ``--data``, ``--device``, ``--sequential``,
-``--segmenters A,B,...`` and ``--config FILE.yaml``; the resolved config is written to ``OUT/config.yaml``.
+``--segmenters A,B,...`` and ``--config FILE.yaml``; the resolved config is written to
+``OUT/config.yaml``.
 
-``--workers`` is gone: every other command's ``--workers`` is its data-loader processes (default
-2), but the demo's jobs are themselves the parallelism (one-thread processes, one per core) and
-read their images in-process, which is how its numbers are made. The flag is still accepted, is
-ignored, and says so.
+The demo has no ``--workers``: every other command's ``--workers`` is its data-loader processes,
+but the demo's jobs are themselves the parallelism (one-thread processes, one per core) and read
+their images in-process, which is how its numbers are made.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,21 +61,8 @@ class DemoConfig:
         check_segmenters(self.segmenters)
 
 
-class _DroppedWorkers(argparse.Action):
-    """The demo's old ``--workers N``: accepted, ignored, with a note."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        print(
-            f"geomprompt demo: '{option_string} {values}' is deprecated and ignored (it goes in "
-            "the next release): the demo's jobs run one per core and read their images "
-            "in-process",
-            file=sys.stderr,
-        )
-
-
 def _add(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, DemoConfig)
-    p.add_argument("--workers", action=_DroppedWorkers, help=argparse.SUPPRESS)
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -1,18 +1,18 @@
 """Running the demo: data, the job graph of its plan, the report.
 
-Jobs (one per run of :func:`~geomprompt.demo.plan.build_demo_plan`, each a one-thread worker
-process, see :mod:`geomprompt.demo.scheduler`): per segmenter ``train-segmenter``; then its
-GeomPrompt and Recovery trainings; after GeomPrompt every evaluation; after Recovery the sweep, as
-one job per corruption so that every core stays busy to the end. The whole sweep is then run once
-more here: it finds every cell cached and writes ``sweep.json``, ``sweep.csv`` and
-``robustness.png`` as ``geomprompt sweep`` does. Last, per segmenter, the routing step
-(:mod:`geomprompt.routing.demo`): ``fit-router`` on validation scenes, then ``stream-eval`` on
-the test split, whose table and figure go into the report.
+Jobs (one per run of :func:`~geomprompt.demo.plan.build_demo_plan`, each on a one-thread worker
+process, run by :func:`geomprompt.jobs.run_jobs`, the executor of ``geomprompt reproduce``): per
+segmenter ``train-segmenter``; then its GeomPrompt and Recovery trainings; after GeomPrompt every
+evaluation; after Recovery the sweep, as one job per corruption so that every core stays busy to
+the end. The whole sweep is then run once more here: it finds every cell cached and writes
+``sweep.json``, ``sweep.csv`` and ``robustness.png`` as ``geomprompt sweep`` does. Last, per
+segmenter, the routing step (:mod:`geomprompt.routing.demo`): ``fit-router`` on validation
+scenes, then ``stream-eval`` on the test split, whose table and figure go into the report.
 
 A demo run again with the same ``out`` resumes: the generated scenes are reused when
 ``data/config.yaml`` holds the same settings, and every job finished by the earlier run with
-the same config is reused from its record in ``out/jobs/`` (see
-:mod:`~geomprompt.demo.scheduler`); the rest run again.
+the same config is reused from its record in ``out/jobs/`` (see :mod:`geomprompt.jobs`); the
+rest run again.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,7 @@ from geomprompt.demo.plan import (
     build_demo_plan,
     command,
 )
-from geomprompt.demo.scheduler import Job, run_jobs
+from geomprompt.jobs import Execution, Job, Outcome, run_jobs
 
 __all__ = ["run_demo"]
 
@@ -55,7 +56,7 @@ def run_demo(
 
     Args:
         out: output folder (``data/``, ``runs/``, ``results/``, ``sweeps/``, ``figures/``,
-            ``data_val/``, ``stream/``, ``report.md``, ``results.json``).
+            ``data_val/``, ``stream/``, ``jobs/``, ``report.md``, ``results.json``).
         quick: the :data:`QUICK` plan instead of :data:`FULL`.
         seed: seed of the generated data and of every training (evaluation draws use the
             evaluation commands' default seed, the authors').
@@ -73,62 +74,87 @@ def run_demo(
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
     plan = demo_precision(plan, where)
     t0 = time.time()
-    timings: dict[str, float] = {}
-    commands: list[str] = []
     print(f"[demo] {'quick' if quick else 'full'} plan on {where}: {dataclasses.asdict(plan)}")
+    made = _Collected()
     generated = data is None
     if data is None:
         data = out / "data"
-        start = time.time()
-        commands.append(_synth(data, plan, seed))
-        timings["synth"] = round(time.time() - start, 1)
+        made.commands.append(_timed(made.timings, "synth", _synth, data, plan, seed))
     demo = build_demo_plan(plan, out, str(data), seed, device, segmenters)
-    results: dict[str, Any] = {
-        "segmenters": {},
-        "plan": dataclasses.asdict(plan),
-        "seed": seed,
-        "data": str(data),
-    }
-    jobs = _jobs(demo, segmenters)
     val_data, first = None, []
     if generated:  # fresh validation scenes for fit-router (routing, per frame)
         from geomprompt.routing.demo import validation_scenes
 
-        start = time.time()
-        val_data, cmd = validation_scenes(out, tuple(plan.size), 2 * plan.n_test, seed)
+        args = (out, tuple(plan.size), 2 * plan.n_test, seed)
+        val_data, cmd = _timed(made.timings, "synth-validation", validation_scenes, *args)
         first.append(cmd)
-        timings["synth-validation"] = round(time.time() - start, 1)
-    jobs = with_routing_jobs(jobs, demo, segmenters, out, val_data, device)
-    done = run_jobs(jobs, sequential=sequential, records=out / "jobs")  # reuses finished jobs
-    all_results: list[dict[str, Any]] = []
-    for name in segmenters:
-        for job in jobs:
-            if job.key.startswith(f"{name}/"):
-                timings.update(done[job.key]["timings"])
-        start = time.time()
-        cells = _sweep(demo.of(name, "sweep")[0].config)
-        timings[f"{name}/sweep-report"] = round(time.time() - start, 1)
-        evaluated = [done[_key(name, r)]["result"] for r in demo.of(name, "eval")]
-        results["segmenters"][name] = _summary(name, evaluated, cells)
-        all_results += evaluated + cells
-        commands += demo.commands(name)
-    from geomprompt.routing.demo import stream_summary
-
-    streams = [done[f"{name}/routing"]["result"] for name in segmenters]
-    for name, stream in zip(segmenters, streams):
-        cmds = first + done[f"{name}/routing"]["commands"]
-        results["segmenters"][name]["stream"] = {**stream_summary(stream), "commands": cmds}
-    results["seconds"] = round(time.time() - t0, 1)
-    results["timings"] = timings
-    results["commands"] = commands
+    jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
+    processes = 0 if sequential else (os.cpu_count() or 1)
+    done = run_jobs(jobs, Execution(processes, records=out / "jobs"))  # reuses finished jobs
+    results: dict[str, Any] = {"segmenters": made.segmenters, "plan": dataclasses.asdict(plan)}
+    results.update(seed=seed, data=str(data))
+    _collect(made, demo, segmenters, done, first)
+    results.update(seconds=round(time.time() - t0, 1), timings=made.timings)
+    results["commands"] = made.commands
     from geomprompt.demo.report import summary_lines, write_demo_report
     from geomprompt.utils import write_json
 
-    write_demo_report(out, results, all_results, device=str(where), streams=streams)
+    write_demo_report(out, results, made.all_results, device=str(where), streams=made.streams)
     write_json(out / "results.json", results)
-    print("\n".join(summary_lines(results, all_results)))
+    print("\n".join(summary_lines(results, made.all_results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
     return results
+
+
+@dataclass
+class _Collected:
+    """What the demo gathers for ``results.json`` and the report, in the order it gathers it."""
+
+    segmenters: dict[str, Any] = field(default_factory=dict)
+    all_results: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    commands: list[str] = field(default_factory=list)
+    streams: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _timed(timings: dict[str, float], key: str, fn: Any, *args: Any) -> Any:
+    """``fn(*args)``, its seconds written to ``timings[key]``."""
+    start = time.time()
+    value = fn(*args)
+    timings[key] = round(time.time() - start, 1)
+    return value
+
+
+def _collect(
+    made: _Collected,
+    demo: DemoRuns,
+    segmenters: tuple[str, ...],
+    done: dict[str, Outcome],
+    first: list[str],
+) -> None:
+    """Add each segmenter's timings, summary, results, commands and stream to ``made`` (its
+    whole sweep is read back from the cells its jobs left)."""
+    from geomprompt.routing.demo import stream_summary
+
+    for name in segmenters:
+        for key, outcome in done.items():
+            if key.startswith(f"{name}/"):
+                made.timings.update(outcome.result["timings"])
+        cells = _timed(
+            made.timings, f"{name}/sweep-report", _sweep, demo.of(name, "sweep")[0].config
+        )
+        evaluated = [done[_key(name, r)].result["result"] for r in demo.of(name, "eval")]
+        made.segmenters[name] = _summary(name, evaluated, cells)
+        made.all_results += evaluated + cells
+        made.commands += demo.commands(name)
+    for name in segmenters:
+        routing = done[f"{name}/routing"].result
+        made.streams.append(routing["result"])
+        commands = first + routing["commands"]
+        made.segmenters[name]["stream"] = {
+            **stream_summary(routing["result"]),
+            "commands": commands,
+        }
 
 
 # ------------------------------------------------------------------------- routing
@@ -274,40 +300,36 @@ def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
     return [job for _, job in sorted(jobs, key=lambda item: item[0])]
 
 
+def _describe(kind: str, cfg: Any) -> tuple[str, str]:
+    """What the log says a demo job does, and its timing key."""
+    if kind == "train-segmenter":
+        return f"train-segmenter ({cfg.epochs} epochs, GT depth)", "train-segmenter"
+    if kind == "train":
+        return f"train --method {cfg.method} ({cfg.epochs} epochs)", f"train-{cfg.method}"
+    if kind == "eval":
+        return f"eval --depth-source {cfg.depth_source}", f"eval-{cfg.depth_source}"
+    if kind == "sweep":
+        return f"sweep {', '.join(cfg.corruptions)}", f"sweep-{'+'.join(cfg.corruptions)}"
+    raise ValueError(f"unknown demo job kind {kind!r}")
+
+
 def run_job(kind: str, cfg: Any) -> dict[str, Any]:
     """Run one command's config in this process on one thread: ``train-segmenter``, ``train``,
-    ``eval`` or ``sweep``. Returns ``{"timings": {...}, "result": ...}``."""
+    ``eval`` or ``sweep`` (a training overwrites what an interrupted earlier run left). Returns
+    ``{"timings": {...}, "result": ...}`` (the result of an evaluation, else ``None``)."""
     import torch
+
+    from geomprompt.reproduce.runner import run_command
 
     torch.set_num_threads(1)  # one core per job: small ops scale badly across threads
     os.environ.setdefault("TQDM_MININTERVAL", "5")
     start = time.time()
     name = cfg.segmenter
-    result: Any = None
-    if kind == "train-segmenter":
-        from geomprompt.training.cli import train_segmenter
-
-        print(f"[demo] {name}: train-segmenter ({cfg.epochs} epochs, GT depth)", flush=True)
-        train_segmenter(cfg, force=True)
-        key = f"{name}/train-segmenter"
-    elif kind == "train":
-        from geomprompt.training.cli import train_prompt
-
-        print(f"[demo] {name}: train --method {cfg.method} ({cfg.epochs} epochs)", flush=True)
-        train_prompt(cfg, force=True)
-        key = f"{name}/train-{cfg.method}"
-    elif kind == "eval":
-        from geomprompt.evaluation.cli import run_eval
-
-        print(f"[demo] {name}: eval --depth-source {cfg.depth_source}", flush=True)
-        result = run_eval(cfg)
-        key = f"{name}/eval-{cfg.depth_source}"
-    elif kind == "sweep":
-        _sweep(cfg)
-        key = f"{name}/sweep-{'+'.join(cfg.corruptions)}"
-    else:
-        raise ValueError(f"unknown demo job kind {kind!r}")
-    return {"timings": {key: round(time.time() - start, 1)}, "result": result}
+    text, key = _describe(kind, cfg)
+    print(f"[demo] {name}: {text}", flush=True)
+    result = run_command(kind, cfg, state="restart")
+    result = result if kind == "eval" else None
+    return {"timings": {f"{name}/{key}": round(time.time() - start, 1)}, "result": result}
 
 
 def _sweep(cfg: Any) -> list[dict[str, Any]]:

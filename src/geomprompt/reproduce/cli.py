@@ -1,8 +1,9 @@
 """``geomprompt reproduce``: the paper's experiment plan as one command.
 
 ``--list`` lists the experiments, ``--print`` writes the plan as a shell script to stdout, and
-without either it runs the plan resumably (see :mod:`geomprompt.reproduce.runner`). The flags are
-the fields of :class:`ReproduceConfig` (``--config FILE`` reads them from YAML).
+without either it runs the plan resumably (see :mod:`geomprompt.reproduce.runner`), one run after
+the other or, with ``--jobs N``, up to N runs at once on worker processes. The flags are the
+fields of :class:`ReproduceConfig` (``--config FILE`` reads them from YAML).
 """
 
 from __future__ import annotations
@@ -58,6 +59,12 @@ class ReproduceConfig:
     )
     metric3d_onnx: str | None = option(None, "metric3d: the Metric3Dv2 ViT-S ONNX file")
     nproc_per_node: int = option(1, "processes per training run (>1: torchrun)")
+    jobs: int = option(
+        1,
+        "runs at a time: 1 runs them one after the other in this process; N runs up to N at "
+        "once on worker processes (each with cores/N threads), each run as soon as the runs it "
+        "needs are done",
+    )
     val_split: str = option(
         "auto",
         "training validation split: auto (carved from train) or test (the authors' choice, "
@@ -97,6 +104,8 @@ def plan_from_config(cfg: ReproduceConfig, out: str | None = None):
     }
     if cfg.nproc_per_node < 1:
         raise ValueError(f"--nproc-per-node must be at least 1, got {cfg.nproc_per_node}")
+    if cfg.jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {cfg.jobs}")
     return build_plan(
         out or cfg.out or "OUT",
         cfg.data,
@@ -152,7 +161,7 @@ def _run(args: argparse.Namespace) -> int:
 
     plan = plan_from_config(cfg)
     print(f"[reproduce] {plan.summary()} -> {plan.out}")
-    status = run_plan(plan, log=lambda line: print(line, flush=True))
+    status = run_plan(plan, jobs=cfg.jobs, log=lambda line: print(line, flush=True))
     skipped = [f"  {name}: {why}" for name, why in status.items() if why.startswith("skipped")]
     ran = sum(1 for v in status.values() if v == "ran")
     done = sum(1 for v in status.values() if v == "done")

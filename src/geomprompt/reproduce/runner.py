@@ -1,4 +1,4 @@
-"""Run a plan resumably: what is done is skipped, an interrupted training resumes.
+"""Run a plan resumably: what is done is reused, an interrupted training resumes.
 
 When is a run done?
 
@@ -10,10 +10,13 @@ When is a run done?
 - ``report``: ``tables.md`` is newer than every result and nothing ran this time.
 
 A finished run made with other settings than the plan's (its ``config.yaml`` /
-``.config.yaml``) is an error, never reused silently. Runs that need a flag that was not given,
-or a run that was skipped, are skipped with a message. The library functions are called in this
-process (``train_prompt``, ``run_eval``, ``run_sweep_config``, ``write_report``); training on
-several processes (``nproc_per_node > 1``) runs ``torchrun`` as a child process.
+``.config.yaml``) is an error, raised before anything runs, never reused silently. Runs that
+need a flag that was not given, or a run that was skipped, are skipped with a message. The runs
+are the jobs of :func:`geomprompt.jobs.run_jobs`: in this process one after the other (``jobs=1``)
+or on up to ``jobs`` worker processes, each as soon as the runs it needs are done; the report is
+written last, in this process. The library functions are called in the process that runs the job
+(``train_prompt``, ``run_eval``, ``run_sweep_config``, ``write_report``); training on several
+processes (``nproc_per_node > 1``) runs ``torchrun`` as a child process.
 """
 
 from __future__ import annotations
@@ -21,14 +24,15 @@ from __future__ import annotations
 import dataclasses
 import subprocess
 import sys
-import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from geomprompt.jobs import Execution, Job, Outcome, run_jobs
 from geomprompt.reproduce.plan import Plan, Run
 
-__all__ = ["IGNORED_FIELDS", "config_path", "run_plan", "run_state"]
+__all__ = ["IGNORED_FIELDS", "RunCall", "config_path", "run_command", "run_plan", "run_state"]
 
 #: Fields that may differ between a finished run and the plan: where and how fast it runs.
 IGNORED_FIELDS = frozenset({"device", "workers", "progress", "log_every", "checkpoint_every"})
@@ -105,51 +109,99 @@ def _report_done(run: Run) -> bool:
     return tables.stat().st_mtime >= newest
 
 
-def _train(run: Run, state: str, nproc: int) -> None:
+def run_command(kind: str, cfg: Any, state: str = "new", nproc_per_node: int = 1) -> Any:
+    """Run one command's config in this process and return what it returns.
+
+    Args:
+        kind: ``train-segmenter``, ``train``, ``eval`` or ``sweep``.
+        cfg: the command's config dataclass.
+        state: a training's :func:`run_state`: ``resume`` continues from its last checkpoint,
+            ``restart`` overwrites what its folder holds, ``new`` (and ``done``) start it.
+        nproc_per_node: ``train`` on more than one process runs ``torchrun`` as a child process
+            (and returns ``None``).
+    """
     resume, force = state == "resume", state == "restart"
-    if nproc > 1:
+    if kind == "train" and nproc_per_node > 1:
         from geomprompt.config import to_flags
 
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
-        cmd += [f"--nproc_per_node={nproc}", "-m", "geomprompt", "train", *to_flags(run.config)]
+        cmd += [f"--nproc_per_node={nproc_per_node}", "-m", "geomprompt", "train", *to_flags(cfg)]
         cmd += ["--resume"] if resume else (["--force"] if force else [])
         subprocess.run(cmd, check=True)
-        return
-    from geomprompt.training.cli import train_prompt
+        return None
+    if kind in ("train-segmenter", "train"):
+        from geomprompt.training.cli import train_prompt, train_segmenter
 
-    train_prompt(run.config, resume=resume, force=force)
+        train = train_segmenter if kind == "train-segmenter" else train_prompt
+        return train(cfg, resume=resume, force=force)
+    from geomprompt.evaluation.cli import run_eval, run_sweep_config
+
+    if kind == "eval":
+        return run_eval(cfg)
+    if kind == "sweep":
+        return run_sweep_config(cfg)
+    raise ValueError(f"unknown command kind {kind!r}: train-segmenter, train, eval or sweep")
 
 
-def _cli(kind: str, cfg: Any) -> None:
-    from geomprompt.cli import main
-    from geomprompt.config import to_flags
-
-    code = main([kind, *to_flags(cfg)])
-    if code != 0:
-        raise RuntimeError(f"geomprompt {kind} exited with {code}")
+#: ``fn(run, state)`` replacing how a kind of run runs (for tests and demos).
+Override = Callable[[Run, str], Any]
 
 
-def _evaluate(run: Run) -> None:
-    from geomprompt.evaluation import cli
+@dataclass(frozen=True)
+class RunCall:
+    """One run of a plan as a job: the run, its :func:`run_state` when the plan started, the
+    processes per training, and the torch threads of the process running it (0: as they are)."""
 
-    fn = getattr(cli, "run_eval", None)
-    if fn is None:
-        _cli("eval", run.config)
+    run: Run
+    state: str
+    nproc_per_node: int = 1
+    threads: int = 0
+
+
+def execute(call: RunCall, override: Override | None = None) -> None:
+    """Run ``call.run`` (a job of :func:`run_plan`) and check that it left a finished output."""
+    run = call.run
+    if call.threads:
+        import torch
+
+        torch.set_num_threads(call.threads)
+    if override is not None:
+        override(run, call.state)
     else:
-        fn(run.config)
+        run_command(run.kind, run.config, call.state, call.nproc_per_node)
+    if run_state(run) != "done":
+        raise RuntimeError(f"{run.name} ran but left no finished output in {run.path}")
 
 
-def _sweep(run: Run) -> None:
-    from geomprompt.evaluation import cli
+def _job(run: Run, plan: Plan, threads: int, executors: dict[str, Override]) -> Job:
+    """``run`` as a job: reused when its output is finished, refused when that output was made
+    with other settings, skipped when it needs a flag that was not given."""
+    if not run.runnable:
+        return Job(run.name, execute, needs=run.needs, skip=f"needs {' '.join(run.missing)}")
+    state = run_state(run)
+    different = [] if state == "restart" else _differences(run)  # nothing to lose there
+    if different:
+        raise ValueError(
+            f"{run.path} was made with other settings than this plan's ("
+            + "; ".join(different)
+            + "): pass another --out, or remove it to redo it"
+        )
+    call = RunCall(run, state, plan.nproc_per_node, threads)
+    what = {"resume": "resuming", "restart": "starting over"}.get(state, "running")
+    return Job(
+        run.name,
+        execute,
+        (call, executors.get(run.kind)),
+        run.needs,
+        finished=str(run.path) if state == "done" else "",
+        note=f"{what}: {run.command(plan.nproc_per_node)}",
+    )
 
-    fn = getattr(cli, "run_sweep_config", None)
-    if fn is None:
-        _cli("sweep", run.config)
-    else:
-        fn(run.config)
 
-
-def _report(run: Run) -> dict[str, Path]:
+def write_plan_report(run: Run, override: Override | None = None) -> dict[str, Path]:
+    """Write the report of a ``report`` run; returns what it wrote (empty: no results)."""
+    if override is not None:
+        return override(run, "new") or {}
     from geomprompt.reports import write_report
     from geomprompt.reports.tables import load_results
 
@@ -160,81 +212,67 @@ def _report(run: Run) -> dict[str, Path]:
     return write_report(results, cfg.out, cfg.metric, cfg.high_severity, cfg.segmenter, cfg.rows)
 
 
+def _report_job(run: Run, ran_any: bool, executors: dict[str, Override]) -> Job:
+    """The report as a job: reused when its tables are up to date and nothing ran this time,
+    skipped when there are no results yet."""
+    finished = str(run.path / "tables.md") if not ran_any and _report_done(run) else ""
+    skip = "" if finished or _report_results(run) else "no results"
+    return Job(run.name, write_plan_report, (run, executors.get("report")), (), skip, finished)
+
+
+def _status(outcome: Outcome) -> str:
+    """``done`` (already), ``ran`` or ``skipped: <why>``, as :func:`run_plan` says it."""
+    if outcome.status == "skipped":
+        return f"skipped: {outcome.why}"
+    return "done" if outcome.status == "reused" else "ran"
+
+
+def _write_report(
+    run: Run, ran_any: bool, execution: Execution, executors: dict[str, Override]
+) -> str:
+    """Run the ``report`` run in this process; returns its :func:`run_plan` status."""
+    here = dataclasses.replace(execution, processes=0)
+    outcome = run_jobs([_report_job(run, ran_any, executors)], here)[run.name]
+    if outcome.status != "ran":
+        return _status(outcome)
+    execution.say(run.name, f"wrote {', '.join(outcome.result) or 'nothing'}")
+    return "ran" if outcome.result else "skipped: no results"
+
+
 def run_plan(
     plan: Plan,
     *,
+    jobs: int = 1,
     log: Callable[[str], None] = print,
-    executors: dict[str, Callable[..., Any]] | None = None,
+    executors: dict[str, Override] | None = None,
 ) -> dict[str, str]:
-    """Run what of ``plan`` is not done yet, in order, and write the report at the end.
+    """Run what of ``plan`` is not done yet and write the report at the end.
 
     Args:
         plan: the plan.
+        jobs: runs at a time: 1 runs them in this process, one after the other, in plan order;
+            N runs up to N at once on worker processes, each with ``cores // N`` torch threads,
+            each run as soon as the runs it needs are done.
         log: where progress lines go.
-        executors: ``kind -> fn(run, state)`` replacing how a kind runs (for tests and demos).
+        executors: ``kind -> fn(run, state)`` replacing how a kind runs (for tests and demos;
+            module-level functions when ``jobs > 1``).
 
     Returns:
-        Run name -> ``done`` (already), ``ran``, ``skipped: <why>``.
+        Run name -> ``done`` (already), ``ran``, ``skipped: <why>``, in plan order.
     """
+    from geomprompt import runtime
+
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
     executors = dict(executors or {})
-    status: dict[str, str] = {}
     plan.out.mkdir(parents=True, exist_ok=True)
     (plan.out / "plan.sh").write_text(plan.script())
-    ran_any = False
-    total = len(plan.runs)
-    for i, run in enumerate(plan.runs, 1):
-        head = f"[reproduce {i}/{total}] {run.kind} {run.name}"
-        if not run.runnable:
-            status[run.name] = f"skipped: needs {' '.join(run.missing)}"
-            log(f"{head}: skipped, needs {' '.join(run.missing)}")
-            continue
-        blocked = [n for n in run.needs if status.get(n, "").startswith("skipped")]
-        if blocked:
-            status[run.name] = f"skipped: needs {', '.join(blocked)}"
-            log(f"{head}: skipped, needs {', '.join(blocked)} (skipped)")
-            continue
+    threads = max(1, runtime.cpu_cores() // jobs) if jobs > 1 else 0
+    work = [_job(r, plan, threads, executors) for r in plan.runs if r.kind != "report"]
+    execution = Execution(processes=0 if jobs == 1 else jobs, log=log, prefix="reproduce")
+    status = {key: _status(o) for key, o in run_jobs(work, execution).items()}
+    ran_any = "ran" in status.values()
+    for run in plan.runs:
         if run.kind == "report":
-            if not ran_any and _report_done(run):
-                status[run.name] = "done"
-                log(f"{head}: done")
-                continue
-            if not _report_results(run):
-                status[run.name] = "skipped: no results"
-                log(f"{head}: skipped, no results yet")
-                continue
-            start = time.time()
-            written = executors.get("report", lambda r, s: _report(r))(run, "new")
-            status[run.name] = "ran" if written else "skipped: no results"
-            log(
-                f"{head}: wrote {', '.join(written or {}) or 'nothing'} in {time.time() - start:.0f} s"
-            )
-            continue
-        state = run_state(run)
-        different = [] if state == "restart" else _differences(run)  # nothing to lose there
-        if different:
-            raise ValueError(
-                f"{run.path} was made with other settings than this plan's ("
-                + "; ".join(different)
-                + "): pass another --out, or remove it to redo it"
-            )
-        if state == "done":
-            status[run.name] = "done"
-            log(f"{head}: done")
-            continue
-        what = {"resume": "resuming", "restart": "starting over"}.get(state, "running")
-        log(f"{head}: {what}: {run.command(plan.nproc_per_node)}")
-        start = time.time()
-        if run.kind in executors:
-            executors[run.kind](run, state)
-        elif run.kind == "train":
-            _train(run, state, plan.nproc_per_node)
-        elif run.kind == "eval":
-            _evaluate(run)
-        else:
-            _sweep(run)
-        if run_state(run) != "done":
-            raise RuntimeError(f"{run.name} ran but left no finished output in {run.path}")
-        ran_any = True
-        status[run.name] = "ran"
-        log(f"{head}: finished in {time.time() - start:.0f} s")
-    return status
+            status[run.name] = _write_report(run, ran_any, execution, executors)
+    return {run.name: status[run.name] for run in plan.runs}
