@@ -143,6 +143,9 @@ def run_command(kind: str, cfg: Any, state: str = "new", nproc_per_node: int = 1
     raise ValueError(f"unknown command kind {kind!r}: train-segmenter, train, eval or sweep")
 
 
+#: Start order among ready runs on worker processes (stable: plan order within a kind).
+_START_ORDER = {"train": 0, "sweep": 1, "eval": 2}
+
 #: ``fn(run, state)`` replacing how a kind of run runs (for tests and demos).
 Override = Callable[[Run, str], Any]
 
@@ -252,7 +255,8 @@ def run_plan(
         plan: the plan.
         jobs: runs at a time: 1 runs them in this process, one after the other, in plan order;
             N runs up to N at once on worker processes, each with ``cores // N`` torch threads,
-            each run as soon as the runs it needs are done.
+            each run as soon as the runs it needs are done (trainings first, then sweeps, then
+            evaluations, in plan order within each).
         log: where progress lines go.
         executors: ``kind -> fn(run, state)`` replacing how a kind runs (for tests and demos;
             module-level functions when ``jobs > 1``).
@@ -269,6 +273,9 @@ def run_plan(
     (plan.out / "plan.sh").write_text(plan.script())
     threads = max(1, runtime.cpu_cores() // jobs) if jobs > 1 else 0
     work = [_job(r, plan, threads, executors) for r in plan.runs if r.kind != "report"]
+    if jobs > 1:  # the long runs first keeps every process busy to the end
+        kinds = {r.name: r.kind for r in plan.runs}
+        work.sort(key=lambda job: _START_ORDER[kinds[job.key]])
     execution = Execution(processes=0 if jobs == 1 else jobs, log=log, prefix="reproduce")
     status = {key: _status(o) for key, o in run_jobs(work, execution).items()}
     ran_any = "ran" in status.values()
