@@ -118,8 +118,8 @@ def _stream_section(
 ) -> list[str]:
     """The routing section: each segmenter's mixed-failure stream table and the commands behind
     it, and the figure."""
-    from geomprompt.evaluation.stream_eval import stream_markdown
-    from geomprompt.routing.figure import stream_figure
+    from geomprompt.evaluation.routed.stream_eval import stream_markdown
+    from geomprompt.reports.stream_figure import stream_figure
 
     figure = stream_figure(list(streams), out / "figures" / "stream.png")
     parts = [

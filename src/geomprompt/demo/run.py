@@ -6,7 +6,7 @@ segmenter ``train-segmenter``; then its GeomPrompt and Recovery trainings; after
 evaluation; after Recovery the sweep, as one job per corruption so that every core stays busy to
 the end. The whole sweep is then run once more here: it finds every cell cached and writes
 ``sweep.json``, ``sweep.csv`` and ``robustness.png`` as ``geomprompt sweep`` does. Last, per
-segmenter, the routing step (:mod:`geomprompt.routing.demo`): ``fit-router`` on validation
+segmenter, the routing step (:mod:`geomprompt.demo.routing`): ``fit-router`` on validation
 scenes, then ``stream-eval`` on the test split, whose table and figure go into the report.
 
 A demo run again with the same ``out`` resumes: the generated scenes are reused when
@@ -83,7 +83,7 @@ def run_demo(
     demo = build_demo_plan(plan, out, str(data), seed, device, segmenters)
     val_data, first = None, []
     if generated:  # fresh validation scenes for fit-router (routing, per frame)
-        from geomprompt.routing.demo import validation_scenes
+        from geomprompt.demo.routing import validation_scenes
 
         args = (out, tuple(plan.size), 2 * plan.n_test, seed)
         val_data, cmd = _timed(made.timings, "synth-validation", validation_scenes, *args)
@@ -134,7 +134,7 @@ def _collect(
 ) -> None:
     """Add each segmenter's timings, summary, results, commands and stream to ``made`` (its
     whole sweep is read back from the cells its jobs left)."""
-    from geomprompt.routing.demo import stream_summary
+    from geomprompt.demo.routing import stream_summary
 
     for name in segmenters:
         for key, outcome in done.items():
@@ -186,7 +186,7 @@ def _routing_configs(
 ) -> tuple[Any, Any]:
     """The ``fit-router`` and ``stream-eval`` configs of segmenter ``name`` of the demo plan
     ``demo`` (router fitted on ``val_data``, else on scenes carved from train)."""
-    from geomprompt.routing.config import FitRouterConfig, StreamEvalConfig
+    from geomprompt.evaluation.routed.config import FitRouterConfig, StreamEvalConfig
 
     out = Path(out)
     train = {r.config.method: r.config.out for r in demo.of(name, "train")}
@@ -217,8 +217,8 @@ def routing_job(fit: Any, stream: Any) -> dict[str, Any]:
     ``stream-eval``. Returns ``{"timings", "result" (stream.json's content), "commands"}``."""
     import torch
 
-    from geomprompt.evaluation.router_fit import fit_router
-    from geomprompt.evaluation.stream_eval import run_stream_eval
+    from geomprompt.evaluation.routed.fit import fit_router
+    from geomprompt.evaluation.routed.stream_eval import run_stream_eval
 
     torch.set_num_threads(1)
     start = time.time()
