@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -160,6 +161,27 @@ def test_non_finite_loss_stops_with_step_and_batch(data, seg_ckpt, tmp_path, mon
         fit(task, _cfg(data, tmp_path / "run", seg_ckpt))
     assert "images [" in str(err.value)
     assert (tmp_path / "run" / "last" / "model.safetensors").is_file()  # step 1 was kept
+
+
+def test_training_runs_without_tensorboard(data, tmp_path, monkeypatch, capsys):
+    """With ``tensorboard`` hidden from the import system a run trains the same weights, writes
+    no ``tb/`` and says in one line how to get the logs."""
+    from geomprompt.training.logs import NO_TENSORBOARD
+
+    with_tb = train_segmenter(_seg_cfg(data, tmp_path / "tb"))
+    assert (tmp_path / "tb" / "tb").is_dir()
+    assert NO_TENSORBOARD not in capsys.readouterr().out
+    with monkeypatch.context() as patch:
+        patch.setitem(sys.modules, "tensorboard", None)
+        patch.setitem(sys.modules, "torch.utils.tensorboard", None)
+        without = train_segmenter(_seg_cfg(data, tmp_path / "none"))
+    out = capsys.readouterr().out
+    assert out.count(NO_TENSORBOARD) == 1 and 'pip install -e ".[train]"' in NO_TENSORBOARD
+    assert not (tmp_path / "none" / "tb").exists()
+    assert without["steps"] == with_tb["steps"] > 0
+    a = load_file(str(tmp_path / "tb" / "last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "none" / "last" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_config_round_trip_and_flag_override(tmp_path):

@@ -1,9 +1,10 @@
 """Run folders and atomic training checkpoints.
 
-A run folder holds ``config.yaml`` (the resolved config), ``last/`` and ``best/`` and ``tb/``
-(TensorBoard). ``last/`` and ``best/`` are our checkpoint format (``model.safetensors`` +
-``config.json``, loadable by :func:`geomprompt.models.io.from_pretrained`); ``last/`` also has
-``ema.safetensors`` and ``trainer_state.pt`` (optimizer, scaler, step, epoch, best metric).
+A run folder holds ``config.yaml`` (the resolved config), ``last/`` and ``best/`` and, when
+``tensorboard`` is installed, ``tb/`` (:class:`~geomprompt.training.logs.ScalarLog`). ``last/``
+and ``best/`` are our checkpoint format (``model.safetensors`` + ``config.json``, loadable by
+:func:`geomprompt.models.io.from_pretrained`); ``last/`` also has ``ema.safetensors`` and
+``trainer_state.pt`` (optimizer, scaler, step, epoch, best metric).
 
 A checkpoint folder is written beside its target as ``.NAME.tmp`` and swapped in with two
 renames (``NAME -> .NAME.old``, ``.NAME.tmp -> NAME``), so a crash at any point leaves either the

@@ -11,7 +11,6 @@ import dataclasses
 from dataclasses import dataclass
 
 from geomprompt.config import (
-    Alias,
     data_field,
     device_field,
     option,
@@ -58,7 +57,7 @@ class TrainConfig:
     ohem_min_kept: int = _f(256, "OHEM minimum kept pixels")
     ema: bool = _f(True, "keep an EMA of the trained weights (validated and saved as best)")
     ema_rate: float = _f(0.001, "EMA update: ema.lerp_(w, rate) per optimizer step")
-    precision: str = precision_field(aliases=(Alias("--amp", values=(("none", "fp32"),)),))
+    precision: str = precision_field()
     device: str = device_field()
     workers: int = workers_field()
     val_split: str = _f("auto", "auto (carve from train), test (authors' choice) or a list file")
@@ -95,7 +94,6 @@ class PromptTrainConfig(TrainConfig):
         "geomprompt",
         "geomprompt (RGB only) or recovery (RGB + degraded depth)",
         choices=("geomprompt", "recovery"),
-        renamed={"prompt": "geomprompt"},
     )
     encoder: str = _f("vit_small_patch16_224", "timm ViT of the prompt module")
     image_size: int = _f(480, "ViT img_size (position-embedding grid)")
