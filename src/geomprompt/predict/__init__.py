@@ -1,8 +1,11 @@
 """Inference on a user's images, folders and videos: :class:`Pipeline` and ``geomprompt predict``.
 
-* :mod:`geomprompt.predict.pipeline`: :class:`Pipeline` (RGB, optionally depth, in; labels out),
-  :class:`PipelineResult`, :func:`save_result`;
-* :mod:`geomprompt.predict.io`: reading images, depth maps and videos;
+* :mod:`geomprompt.predict.pipeline`: :class:`Pipeline` (RGB, optionally depth, in; labels out);
+* :mod:`geomprompt.predict.result`: :class:`PipelineResult`, what one call returns;
+* :mod:`geomprompt.predict.overlay`: :func:`palette`, :func:`colour_overlay` (with a legend);
+* :mod:`geomprompt.predict.saving`: :func:`save_result` (label, overlay and prompt PNGs, json);
+* :mod:`geomprompt.predict.io` and :mod:`~geomprompt.predict.sources`: reading images, depth
+  maps and videos, and the inputs of ``predict`` as frame sources;
 * :mod:`geomprompt.predict.cli`: the ``predict`` command (:class:`PredictConfig`).
 
     from geomprompt.predict import Pipeline
@@ -24,10 +27,10 @@ __all__ = [
 
 _WHERE = {
     "Pipeline": "pipeline",
-    "PipelineResult": "pipeline",
-    "colour_overlay": "pipeline",
-    "palette": "pipeline",
-    "save_result": "pipeline",
+    "PipelineResult": "result",
+    "colour_overlay": "overlay",
+    "palette": "overlay",
+    "save_result": "saving",
     "PredictConfig": "config",
     "run_predict": "cli",
 }

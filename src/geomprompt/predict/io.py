@@ -16,10 +16,14 @@ __all__ = [
     "IMAGE_EXTS",
     "VIDEO_EXTS",
     "DepthFrames",
+    "depth_for",
+    "images_in",
+    "input_jobs",
     "iter_video",
     "read_depth",
     "read_depth_array",
     "read_image",
+    "unique_stem",
 ]
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -71,7 +75,7 @@ class DepthFrames:
 
     def __init__(self, path: str | Path, raw: bool = False) -> None:
         self.path, self.raw = Path(path), raw
-        self.files = _images_in(self.path) if self.path.is_dir() else None
+        self.files = images_in(self.path) if self.path.is_dir() else None
         self._video: Iterator[tuple[int, np.ndarray]] | None = None
         self._last: tuple[int, np.ndarray] | None = None
 
@@ -116,21 +120,25 @@ def iter_video(
         cap.release()
 
 
-def _images_in(folder: Path) -> list[Path]:
+def images_in(folder: Path) -> list[Path]:
+    """The images of ``folder`` in name order; an error naming the folder when it has none."""
     files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS)
     if not files:
         raise ValueError(f"folder {folder} holds no images ({', '.join(sorted(IMAGE_EXTS))})")
     return files
 
 
-def _depth_for(folder: Path, stem: str) -> Path:
+def depth_for(folder: Path, stem: str) -> Path:
+    """The depth image of ``folder`` named like the image ``stem`` (any image extension)."""
     matches = [p for p in folder.iterdir() if p.stem == stem and p.suffix.lower() in IMAGE_EXTS]
     if not matches:
         raise FileNotFoundError(f"no depth named {stem}.* in {folder} for the image {stem}")
     return matches[0]
 
 
-def _jobs(inputs: list[str], depths: list[str] | None) -> Iterator[tuple[str, Path, Path | None]]:
+def input_jobs(
+    inputs: list[str], depths: list[str] | None
+) -> Iterator[tuple[str, Path, Path | None]]:
     """``(kind, path, depth)`` per input, ``kind`` one of ``image``, ``folder``, ``video``;
     every path is checked to exist."""
     if depths is not None and len(depths) != len(inputs):
@@ -158,7 +166,8 @@ def _jobs(inputs: list[str], depths: list[str] | None) -> Iterator[tuple[str, Pa
         yield kind, path, depth
 
 
-def _unique(stem: str, used: set[str]) -> str:
+def unique_stem(stem: str, used: set[str]) -> str:
+    """``stem``, or ``stem_1``, ``stem_2``, ... when already in ``used`` (which gets it)."""
     name, k = stem, 1
     while name in used:
         name, k = f"{stem}_{k}", k + 1

@@ -11,8 +11,8 @@ of 32 (:func:`geomprompt.data.transforms.pad_to_multiple`), and the logits cropp
 image size. A given depth is decoded as the dataset decodes it
 (:func:`geomprompt.data.dataset.decode_depth`), so predict sees the depth evaluation sees.
 DFormer draws random NMF bases on every forward; the pipeline seeds them per call with
-``runtime.eval_seed(seed)`` (``12345 + seed``, evaluation's seed of its first image), so the same
-image gives the same labels, and the labels of evaluation and of the ONNX graph.
+``runtime.eval_seed(seed)`` (evaluation's seed of its first image), so the same image gives the
+same labels, and the labels of evaluation and of the ONNX graph.
 
     from geomprompt.predict import Pipeline
 
@@ -20,16 +20,16 @@ image gives the same labels, and the labels of evaluation and of the ONNX graph.
                                      segmenter_checkpoint="SUNRGBD_DFormer_Base.pth",
                                      prompt_checkpoint="runs/geomprompt")
     result = pipe(rgb_uint8)            # result.labels (H,W), result.prompt (H,W) uint8
+
+The result is a :class:`~geomprompt.predict.result.PipelineResult`; overlays are drawn by
+:mod:`geomprompt.predict.overlay` and files written by :mod:`geomprompt.predict.saving`.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import time
 import warnings
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -40,83 +40,14 @@ from geomprompt import runtime
 from geomprompt.data.dataset import decode_depth
 from geomprompt.data.transforms import normalize_rgb, pad_to_multiple
 from geomprompt.models.depth_space import normalise_depth, prompt_to_depth
+from geomprompt.predict.overlay import colour_overlay, palette
+from geomprompt.predict.result import PipelineResult, default_class_names
+from geomprompt.predict.saving import save_result
 
 __all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_result"]
 
 #: Smallest image side accepted (GeminiFusion needs 29 px, DFormer's last stage 1/32).
 MIN_SIDE = 32
-
-
-@dataclass
-class PipelineResult:
-    """What one call of :class:`Pipeline` returns.
-
-    Attributes:
-        labels: ``(H,W)`` int64 class indices (0-based, into ``class_names``).
-        logits: ``(K,H,W)`` float32 logits at the image size (CPU).
-        prompt: ``(H,W)`` uint8, the depth-like input the segmenter saw (0..255, near = 0).
-        depth_source: ``"geomprompt"``, ``"recovery"`` or ``"depth"``.
-        class_names: names of the ``K`` classes.
-        timings_ms: ``{"prompt", "segmenter", "total"}``.
-        warnings: problems that were handled (e.g. a depth map resized to the image).
-        route: with ``route=`` set, the route taken: ``sensor``, ``recovery`` or ``geomprompt``.
-        health: with ``route=`` set, the depth's health and each route's expected mIoU
-            (:meth:`geomprompt.routing.router.RouteDecision.to_dict`).
-    """
-
-    labels: np.ndarray
-    logits: Tensor
-    prompt: np.ndarray
-    depth_source: str
-    class_names: list[str]
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    warnings: list[str] = field(default_factory=list)
-    route: str | None = None
-    health: dict[str, Any] | None = None
-
-    @property
-    def probabilities(self) -> Tensor:
-        """Softmax over classes, ``(K,H,W)``."""
-        return self.logits.softmax(dim=0)
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready description: size, depth source, class pixel fractions, timings."""
-        counts = np.bincount(self.labels.ravel(), minlength=len(self.class_names))
-        total = max(1, int(counts.sum()))
-        present = {
-            self.class_names[k]: round(int(c) / total, 6)
-            for k, c in sorted(enumerate(counts), key=lambda kc: -kc[1])
-            if c > 0
-        }
-        return {
-            "height": int(self.labels.shape[0]),
-            "width": int(self.labels.shape[1]),
-            "depth_source": self.depth_source,
-            "class_pixel_fractions": present,
-            "prompt_mean": float(self.prompt.mean()),
-            "prompt_std": float(self.prompt.std()),
-            "timings_ms": self.timings_ms,
-            "warnings": self.warnings,
-            **({"route": self.route, "routing": self.health} if self.route is not None else {}),
-        }
-
-
-def _default_class_names(k: int) -> list[str]:
-    from geomprompt.data.classes import NYUV2_CLASSES, SUNRGBD_CLASSES
-
-    if k == len(SUNRGBD_CLASSES):
-        return list(SUNRGBD_CLASSES)
-    if k == len(NYUV2_CLASSES):
-        return list(NYUV2_CLASSES)
-    return [f"class{i}" for i in range(k)]
-
-
-def _config_of(path: str | os.PathLike | None) -> dict[str, Any]:
-    from geomprompt.models.io import is_geomprompt_checkpoint, read_config
-
-    if path is None or not is_geomprompt_checkpoint(path):
-        return {}
-    return read_config(path)
 
 
 class Pipeline:
@@ -130,7 +61,7 @@ class Pipeline:
         device: ``auto``/``None`` (a GPU when there is one), ``cpu``, ``cuda`` or ``cuda:N``.
         trust_depth: feed a given depth directly instead of repairing it.
         strict: raise instead of resizing a depth map whose size differs from the image.
-        seed: DFormer's per-call NMF bases are drawn after ``torch.manual_seed(12345 + seed)``
+        seed: DFormer's per-call NMF bases are drawn after ``torch.manual_seed(eval_seed(seed))``
             (:func:`geomprompt.runtime.eval_seed`), as evaluation draws them for its first image
             and as ``geomprompt export --seed`` fixes them in the graph.
         precision: ``auto`` (float16 autocast on CUDA, fp32 on a CPU), ``fp32``, ``bf16`` or
@@ -143,7 +74,7 @@ class Pipeline:
             ``router.json`` written by ``geomprompt fit-router`` (``None``: the default rules).
         backend: ``torch``, or ``onnxruntime`` / ``openvino`` (CPU): the prompt modules and
             the segmenter run as graphs exported when the pipeline is built
-            (:mod:`geomprompt.export.backends`; same labels as ``torch``); OpenVINO runs
+            (:mod:`geomprompt.predict.graphs`; same labels as ``torch``); OpenVINO runs
             ``precision`` fp32 or bf16 (where the CPU has it).
         prompt_graph: a graph file to run as GeomPrompt instead of the exported module (e.g.
             the INT8 IR of ``geomprompt export --format openvino --quantize int8``).
@@ -165,6 +96,7 @@ class Pipeline:
         backend: str = "torch",
         prompt_graph: str | os.PathLike | None = None,
     ) -> None:
+        from geomprompt.predict.graphs import build_graphs
         from geomprompt.routing.inference import check_route
 
         check_route(route, prompt is not None, recovery is not None)
@@ -173,15 +105,7 @@ class Pipeline:
         self.segmenter = segmenter.to(self.device).eval()
         self.prompt = prompt.to(self.device).eval() if prompt is not None else None
         self.recovery = recovery.to(self.device).eval() if recovery is not None else None
-        k = int(segmenter.num_classes)
-        names = list(class_names) if class_names else _default_class_names(k)
-        if len(names) != k:
-            warnings.warn(
-                f"{len(names)} class names for a {k}-class segmenter; using generic names",
-                stacklevel=2,
-            )
-            names = [f"class{i}" for i in range(k)]
-        self.class_names = names
+        self.class_names = _class_names(class_names, int(segmenter.num_classes))
         self.trust_depth = trust_depth
         self.strict = strict
         self.seed = int(seed)
@@ -192,7 +116,11 @@ class Pipeline:
 
             self.router = load_router(router)
         self.info: dict[str, Any] = {}
-        self._init_backend(backend, prompt_graph)
+        modules = {"segmenter": self.segmenter, "prompt": self.prompt, "recovery": self.recovery}
+        self._graphs = build_graphs(
+            backend, self.device, self.precision, modules, self.seed, prompt_graph
+        )
+        self.backend = backend
 
     @classmethod
     def from_checkpoints(
@@ -211,54 +139,19 @@ class Pipeline:
 
         ``prompt_checkpoint`` must hold a GeomPrompt module and ``recovery_checkpoint`` a
         GeomPrompt-Recovery one, both trained for ``segmenter``. ``kwargs`` go to the
-        constructor (``trust_depth``, ``strict``, ``class_names``).
+        constructor (``trust_depth``, ``strict``, ``class_names``, ``route``, ``backend``, ...).
         """
-        from geomprompt.models.io import load_prompt_checkpoint
-        from geomprompt.models.official import load_segmenter
-        from geomprompt.models.segmenter import FrozenSegmenter
+        from geomprompt.predict.loading import describe, load_modules
 
-        if not Path(segmenter_checkpoint).exists():
-            raise FileNotFoundError(
-                f"--segmenter-checkpoint {segmenter_checkpoint} does not exist (an official "
-                "DFormer/GeminiFusion file, one of our checkpoints, or a run folder)"
-            )
-        loaded = {}
-        for method, path in (("geomprompt", prompt_checkpoint), ("recovery", recovery_checkpoint)):
-            if path is not None:
-                loaded[method] = load_prompt_checkpoint(path, method, segmenter)
-        seg = FrozenSegmenter(load_segmenter(segmenter, segmenter_checkpoint))
-        configs = [c.config for c in loaded.values()] + [_config_of(segmenter_checkpoint)]
-        names = next((c["class_names"] for c in configs if c.get("class_names")), None)
-        if names is not None and len(names) != seg.num_classes:
-            raise ValueError(
-                f"the prompt checkpoint lists {len(names)} classes but {segmenter_checkpoint} "
-                f"predicts {seg.num_classes}: they were not trained together"
-            )
+        seg, prompt, recovery, names = load_modules(
+            segmenter, segmenter_checkpoint, prompt_checkpoint, recovery_checkpoint
+        )
         kwargs.setdefault("class_names", names)
-        prompt = loaded["geomprompt"].module if "geomprompt" in loaded else None
-        recovery = loaded["recovery"].module if "recovery" in loaded else None
         pipe = cls(seg, prompt, recovery, device=device, seed=seed, precision=precision, **kwargs)
-
-        def where(path) -> str | None:
-            return None if path is None or isinstance(path, torch.nn.Module) else str(path)
-
-        pipe.info = {
-            "segmenter": segmenter,
-            "segmenter_checkpoint": str(segmenter_checkpoint),
-            "prompt_checkpoint": where(prompt_checkpoint),
-            "recovery_checkpoint": where(recovery_checkpoint),
-            "device": str(pipe.device),
-            "precision": pipe.precision,
-            "seed": pipe.seed,
-            "backend": pipe.backend,
-        }
-        if pipe.route is not None:
-            router = kwargs.get("router")
-            pipe.info["route"] = pipe.route
-            pipe.info["router"] = (
-                str(router) if isinstance(router, (str, os.PathLike)) else
-                "default rules" if router is None else "a Router object"
-            )  # fmt: skip
+        pipe.info = describe(
+            pipe, segmenter, segmenter_checkpoint, prompt_checkpoint, recovery_checkpoint,
+            kwargs.get("router"),
+        )  # fmt: skip
         return pipe
 
     # ------------------------------------------------------------------------------ inputs
@@ -291,37 +184,29 @@ class Pipeline:
             warnings.warn(notes[-1], stacklevel=4)
         return d
 
-    def _to_tensor(self, rgb: np.ndarray) -> Tensor:
-        """``(H,W,3)`` uint8 -> ``(1,3,H,W)`` ImageNet-normalised, as the data transforms do."""
-        return normalize_rgb(rgb)[None].to(self.device)
+    def _inputs(self, rgb: np.ndarray, depth_u8: np.ndarray | None) -> tuple[Tensor, Tensor | None]:
+        """``(H,W,3)`` uint8 and ``(H,W)`` uint8 -> ``(1,3,H',W')`` ImageNet-normalised and
+        ``(1,1,H',W')`` float 0..255, zero-padded to a multiple of 32, on the device."""
+        x = pad_to_multiple(normalize_rgb(rgb)[None].to(self.device), 32, value=0.0)
+        if depth_u8 is None:
+            return x, None
+        d = torch.from_numpy(depth_u8.astype(np.float32))[None, None].to(self.device)
+        return x, pad_to_multiple(d, 32, value=0.0)
 
-    # ---------------------------------------------------------------------------- backends
-    def _init_backend(self, backend: str, prompt_graph: str | os.PathLike | None) -> None:
-        """Graphs of the prompt modules and the segmenter for a non-torch ``backend``."""
-        from geomprompt.export.backends import GraphRunner, check_backend
-
-        check_backend(backend, self.device, self.precision)
-        self.backend = backend
-        self._graphs: dict[str, GraphRunner] = {}
-        if backend == "torch":
-            if prompt_graph is not None:
-                raise ValueError(
-                    "prompt_graph (--prompt-graph) needs --backend onnxruntime or openvino"
-                )
-            return
-        from geomprompt.export.onnx import PromptOnnxModel, SegmentOnnxModel
-
-        precision = "fp32" if self.precision == "auto" else self.precision
-        seg = SegmentOnnxModel(None, self.segmenter, seed=runtime.eval_seed(self.seed))
-        self._graphs["segmenter"] = GraphRunner(seg, backend, precision)
-        if self.prompt is not None or prompt_graph is not None:
-            wrapper = None if prompt_graph is not None else PromptOnnxModel(self.prompt)
-            self._graphs["prompt"] = GraphRunner(wrapper, backend, precision, prompt_graph)
-        if self.recovery is not None:
-            self._graphs["recovery"] = GraphRunner(
-                PromptOnnxModel(self.recovery), backend, precision
+    def _check_modules(self, d: Tensor | None, trust: bool) -> None:
+        """The module this frame's route needs is loaded, or an error naming the flag."""
+        if d is None and self.prompt is None:
+            raise ValueError(
+                "no depth was given and no GeomPrompt checkpoint is loaded: pass "
+                "--prompt-checkpoint, or --depth (with --recovery-checkpoint or --trust-depth)"
+            )
+        if d is not None and not trust and self.recovery is None:
+            raise ValueError(
+                "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
+                "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
             )
 
+    # ---------------------------------------------------------------------------- forward
     def _run_prompt(self, x: Tensor) -> Tensor:
         """``(1,3,H,W) -> (1,3,H,W)`` GeomPrompt's prompt."""
         graph = self._graphs.get("prompt")
@@ -336,6 +221,36 @@ class Pipeline:
         """``(1,3,H,W), (1,3,H,W) -> (1,K,H,W)`` logits (NMF bases seeded by the caller)."""
         graph = self._graphs.get("segmenter")
         return graph(x, prompt) if graph is not None else self.segmenter(x, prompt=prompt)
+
+    def _forward(
+        self, x: Tensor, d: Tensor | None, trust: bool
+    ) -> tuple[str, Tensor, Tensor, float]:
+        """One frame's route, then the segmenter: GeomPrompt without depth, the depth itself
+        with ``trust``, else Recovery.
+
+        Args:
+            x: ``(1,3,H,W)`` ImageNet-normalised RGB.
+            d: ``(1,1,H,W)`` float depth on the 8-bit scale (near = 0), or ``None``.
+            trust: feed ``d`` as it is.
+
+        Returns:
+            ``(source, prompt (1,3,H,W), logits (1,K,H,W), prompt seconds)``; ``source`` is
+            ``geomprompt``, ``depth`` or ``recovery``.
+        """
+        fork = [self.device] if self.device.type == "cuda" else []
+        with runtime.autocast(self.device, self.precision):
+            t0 = time.perf_counter()
+            if d is None:
+                source, prompt = "geomprompt", self._run_prompt(x)
+            elif trust:
+                source, prompt = "depth", normalise_depth(d)
+            else:
+                source, prompt = "recovery", self._run_recovery(x, d)
+            seconds = time.perf_counter() - t0
+            with torch.random.fork_rng(devices=fork):
+                torch.manual_seed(runtime.eval_seed(self.seed))
+                logits = self._run_segmenter(x, prompt)
+        return source, prompt, logits, seconds
 
     # ------------------------------------------------------------------------------- call
     def reset_sequence(self) -> None:
@@ -369,131 +284,39 @@ class Pipeline:
             decision = route_frame(self, depth, (h, w), sequence)
             trust = decision.route == "sensor"
             depth = None if decision.route == "geomprompt" else decision.depth_u8
-        x = pad_to_multiple(self._to_tensor(rgb), 32, value=0.0)
-        d = None
-        if depth is not None:
-            du8 = self._depth_u8(depth, (h, w), notes)
-            d = torch.from_numpy(du8.astype(np.float32))[None, None].to(self.device)
-            d = pad_to_multiple(d, 32, value=0.0)
-        if d is None and self.prompt is None:
-            raise ValueError(
-                "no depth was given and no GeomPrompt checkpoint is loaded: pass "
-                "--prompt-checkpoint, or --depth (with --recovery-checkpoint or --trust-depth)"
-            )
-        if d is not None and not trust and self.recovery is None:
-            raise ValueError(
-                "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
-                "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
-            )
-        fork = [self.device] if self.device.type == "cuda" else []
-        with runtime.autocast(self.device, self.precision):
-            t0 = time.perf_counter()
-            if d is None:
-                source, prompt = "geomprompt", self._run_prompt(x)
-            elif trust:
-                prompt = normalise_depth(d)
-                source = "depth"
-            else:
-                source, prompt = "recovery", self._run_recovery(x, d)
-            t1 = time.perf_counter()
-            with torch.random.fork_rng(devices=fork):
-                torch.manual_seed(runtime.eval_seed(self.seed))
-                logits = self._run_segmenter(x, prompt)
+        depth_u8 = self._depth_u8(depth, (h, w), notes) if depth is not None else None
+        x, d = self._inputs(rgb, depth_u8)
+        self._check_modules(d, trust)
+        t0 = time.perf_counter()
+        source, prompt, logits, prompt_s = self._forward(x, d, trust)
         logits = logits[0, :, :h, :w].float().cpu()
-        t2 = time.perf_counter()
+        total_s = time.perf_counter() - t0
         grey = prompt_to_depth(prompt[0, 0, :h, :w].float()).clamp(0, 255)
+        timings = {"prompt": prompt_s * 1e3, "segmenter": (total_s - prompt_s) * 1e3}
+        timings["total"] = total_s * 1e3
+        if decision is not None:
+            timings["health"] = decision.health.ms
         return PipelineResult(
             labels=logits.argmax(0).numpy(),
             logits=logits,
             prompt=grey.round().to(torch.uint8).cpu().numpy(),
             depth_source=source,
             class_names=self.class_names,
-            timings_ms={
-                "prompt": (t1 - t0) * 1e3,
-                "segmenter": (t2 - t1) * 1e3,
-                "total": (t2 - t0) * 1e3,
-                **({"health": decision.health.ms} if decision is not None else {}),
-            },
+            timings_ms=timings,
             warnings=notes,
             route=None if decision is None else decision.route,
             health=None if decision is None else decision.to_dict(),
         )
 
 
-# --------------------------------------------------------------------------------- outputs
-def palette(k: int) -> np.ndarray:
-    """``(k,3)`` uint8 distinct colours (golden-angle hues, fixed per class index)."""
-    import cv2
-
-    hues = (np.arange(k) * 137.508) % 180
-    hsv = np.stack([hues, np.full(k, 200), 255 - 60 * (np.arange(k) % 3)], axis=1).astype(np.uint8)
-    return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2RGB)[0]
-
-
-def colour_overlay(
-    rgb: np.ndarray, labels: np.ndarray, class_names: list[str], alpha: float = 0.5
-) -> np.ndarray:
-    """The image blended with class colours, plus a legend of the classes present (most
-    pixels first) on a panel at the right: ``(H,W,3) -> (H,W+panel,3)`` uint8 RGB."""
-    import cv2
-
-    colours = palette(len(class_names))
-    blend = (rgb.astype(np.float32) * (1 - alpha) + colours[labels] * alpha).astype(np.uint8)
-    counts = np.bincount(labels.ravel(), minlength=len(class_names))
-    present = [k for k in np.argsort(-counts) if counts[k] > 0]
-    row = 18
-    rows = max(1, min(len(present), (rgb.shape[0] - 4) // row))
-    panel = np.full((rgb.shape[0], 170, 3), 255, np.uint8)
-    for i, k in enumerate(present[:rows]):
-        y = 4 + i * row
-        panel[y : y + 12, 6:22] = colours[k]
-        text = f"{class_names[k][:16]} {100 * counts[k] / labels.size:.0f}%"
-        cv2.putText(panel, text, (28, y + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
-    return np.concatenate([blend, panel], axis=1)
-
-
-def save_result(
-    result: PipelineResult,
-    rgb: np.ndarray,
-    out_dir: str | os.PathLike,
-    stem: str,
-    extra: dict[str, Any] | None = None,
-    write_json: bool = True,
-) -> dict[str, str]:
-    """Write ``<stem>_labels.png`` (value = class index + 1, the dataset convention; 0 is never
-    written), ``<stem>_overlay.png``, ``<stem>_prompt.png`` and ``<stem>.json`` to ``out_dir``.
-
-    Returns:
-        ``{"labels", "overlay", "prompt"[, "summary"]}`` paths.
-    """
-    from PIL import Image
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "labels": out / f"{stem}_labels.png",
-        "overlay": out / f"{stem}_overlay.png",
-        "prompt": out / f"{stem}_prompt.png",
-    }
-    if len(result.class_names) > 254:
-        raise ValueError("label PNGs hold at most 254 classes")
-    Image.fromarray((result.labels + 1).astype(np.uint8)).save(paths["labels"])
-    overlay = colour_overlay(rgb, result.labels, result.class_names)
-    if result.route is not None:
-        from geomprompt.routing.overlay import route_banner
-
-        overlay = route_banner(overlay, result.route, (result.health or {}).get("health"))
-    Image.fromarray(overlay).save(paths["overlay"])
-    Image.fromarray(result.prompt).save(paths["prompt"])
-    if write_json:
-        from geomprompt.utils import write_json as dump
-
-        summary = {
-            **(extra or {}),
-            **result.summary(),
-            "class_names": result.class_names,
-            "label_png": "value k = class k-1 (class_names index + 1); SUN RGB-D convention",
-            "files": {k: v.name for k, v in paths.items()},
-        }
-        paths["summary"] = dump(out / f"{stem}.json", json.loads(json.dumps(summary)))
-    return {k: str(v) for k, v in paths.items()}
+def _class_names(given: list[str] | None, k: int) -> list[str]:
+    """``given``, or the default names of a ``k``-class segmenter; generic names (with a
+    warning) when ``given`` does not have ``k`` of them."""
+    names = list(given) if given else default_class_names(k)
+    if len(names) != k:
+        warnings.warn(
+            f"{len(names)} class names for a {k}-class segmenter; using generic names",
+            stacklevel=3,
+        )
+        names = [f"class{i}" for i in range(k)]
+    return names

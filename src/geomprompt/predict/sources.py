@@ -1,0 +1,172 @@
+"""The inputs of ``geomprompt predict`` as frame sources: an image, a folder of images and a
+video each yield :class:`Frame` s, so that one loop segments them all.
+
+A still source (an image or a folder) writes each frame's files and ``<stem>.json``; a video
+writes its frames' images under ``OUT/<video>/`` and one ``OUT/<video>.json`` listing them.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geomprompt.predict.io import (
+    DepthFrames,
+    depth_for,
+    images_in,
+    iter_video,
+    read_image,
+    unique_stem,
+)
+
+__all__ = [
+    "FolderSource",
+    "Frame",
+    "FrameSource",
+    "ImageSource",
+    "VideoSource",
+    "frame_sources",
+]
+
+
+@dataclass
+class Frame:
+    """One image to segment, and what its record says.
+
+    Attributes:
+        rgb: ``(H,W,3)`` uint8.
+        depth: its depth as read (decoded 8-bit, or the stored array with ``raw``), or ``None``.
+        stem: the start of its file names.
+        record: ``{"input", "depth"}`` paths (an image) or ``{"frame": index}`` (a video).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    stem: str
+    record: dict[str, Any]
+
+
+class FrameSource:
+    """One input of ``predict``: :meth:`frames` to segment, each written by :meth:`save`, and
+    :meth:`finish` turning the frames' records into the entries of ``predictions.json``.
+
+    Attributes:
+        path: the input; depth: its ``--depth`` path or ``None``; folder: where files go.
+        sequence: the frames are a video (routing hysteresis, reset before the first).
+        bar: ``tqdm`` arguments of the progress bar, ``None`` for a single image.
+    """
+
+    sequence = False
+    bar: dict[str, Any] | None = None
+
+    def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
+        self.path, self.depth, self.folder = path, depth, folder
+
+    def frames(self, raw: bool) -> Iterator[Frame]:
+        """The frames in order; ``raw``: depth as stored (``--route`` judges it), else decoded."""
+        raise NotImplementedError
+
+    def save(self, frame: Frame, result: Any, info: dict[str, Any]) -> dict[str, Any]:
+        """Write ``frame``'s files and ``<stem>.json`` (with ``info``, the pipeline's); its
+        record."""
+        from geomprompt.predict.saving import save_result
+
+        files = save_result(result, frame.rgb, self.folder, frame.stem, {**frame.record, **info})
+        return {**frame.record, **files}
+
+    def finish(self, records: list[dict[str, Any]], pipe: Any) -> list[dict[str, Any]]:
+        """The entries of ``predictions.json``: here, one per frame."""
+        return records
+
+
+def _still(img: Path, depth: Path | None, stem: str, raw: bool) -> Frame:
+    from geomprompt.predict.io import read_depth, read_depth_array
+
+    rgb = read_image(img)
+    d = (read_depth_array if raw else read_depth)(depth) if depth is not None else None
+    return Frame(rgb, d, stem, {"input": str(img), "depth": None if depth is None else str(depth)})
+
+
+class ImageSource(FrameSource):
+    """One image, written to ``OUT/<stem>_*``."""
+
+    def __init__(self, path: Path, depth: Path | None, out: Path, stem: str) -> None:
+        super().__init__(path, depth, out)
+        self.stem = stem
+
+    def frames(self, raw: bool) -> Iterator[Frame]:
+        yield _still(self.path, self.depth, self.stem, raw)
+
+
+class FolderSource(FrameSource):
+    """The images of a folder (its depth: a folder of depth images of the same names),
+    written to ``OUT/<folder>/``."""
+
+    def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
+        super().__init__(path, depth, folder)
+        self.images = images_in(path)
+        self.bar = {"desc": path.name, "unit": "img", "file": sys.stderr, "total": len(self.images)}
+
+    def frames(self, raw: bool) -> Iterator[Frame]:
+        for img in self.images:
+            dpath = depth_for(self.depth, img.stem) if self.depth is not None else None
+            yield _still(img, dpath, img.stem, raw)
+
+
+class VideoSource(FrameSource):
+    """A video: every ``every``-th frame, at most ``max_frames``; its depth is a folder of
+    depth images or a depth video (:class:`~geomprompt.predict.io.DepthFrames`)."""
+
+    sequence = True
+
+    def __init__(self, path: Path, depth: Path | None, out: Path, stem: str,
+                 every: int, max_frames: int | None) -> None:  # fmt: skip
+        super().__init__(path, depth, out / stem)
+        self.summary_file = out / f"{stem}.json"
+        self.every, self.max_frames = every, max_frames
+        self.bar = {"desc": path.name, "unit": "frame", "file": sys.stderr}
+
+    def frames(self, raw: bool) -> Iterator[Frame]:
+        depth_of = DepthFrames(self.depth, raw=raw) if self.depth is not None else None
+        for index, rgb in iter_video(self.path, self.every, self.max_frames):
+            d = depth_of(index) if depth_of is not None else None
+            yield Frame(rgb, d, f"frame_{index:06d}", {"frame": index})
+
+    def save(self, frame: Frame, result: Any, info: dict[str, Any]) -> dict[str, Any]:
+        """Write the frame's images (no json of its own); its record."""
+        from geomprompt.predict.saving import save_result
+
+        files = save_result(result, frame.rgb, self.folder, frame.stem, write_json=False)
+        return {**frame.record, **result.summary(), **files}
+
+    def finish(self, records: list[dict[str, Any]], pipe: Any) -> list[dict[str, Any]]:
+        """Write ``OUT/<video>.json`` (the pipeline's info, every frame's record); one entry."""
+        from geomprompt.utils import write_json
+
+        summary = {"input": str(self.path), **pipe.info, "class_names": pipe.class_names}
+        summary["depth"] = None if self.depth is None else str(self.depth)
+        summary["frames"] = records
+        return [{"input": str(self.path), "summary": str(write_json(self.summary_file, summary))}]
+
+
+def frame_sources(
+    jobs: list[tuple[str, Path, Path | None]], out: Path, every: int, max_frames: int | None
+) -> list[FrameSource]:
+    """One source per ``(kind, path, depth)`` job (:func:`geomprompt.predict.io.input_jobs`), with
+    output names made unique in job order."""
+    used: set[str] = set()
+    sources: list[FrameSource] = []
+    for kind, path, depth in jobs:
+        if kind == "image":
+            sources.append(ImageSource(path, depth, out, unique_stem(path.stem, used)))
+        elif kind == "folder":
+            sources.append(FolderSource(path, depth, out / unique_stem(path.name, used)))
+        else:
+            stem = unique_stem(path.stem, used)
+            sources.append(VideoSource(path, depth, out, stem, every, max_frames))
+    return sources
