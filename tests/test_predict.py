@@ -269,7 +269,7 @@ def test_predict_unreadable_inputs(ckpt, tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
-def test_predict_depth_list_old_spelling_still_works(ckpt, tmp_path, capsys):
+def _two_images_with_depth(ckpt, tmp_path):
     imgs, depths = [], []
     for i in range(2):
         img, d = tmp_path / f"im{i}.png", tmp_path / f"d{i}.png"
@@ -277,9 +277,19 @@ def test_predict_depth_list_old_spelling_still_works(ckpt, tmp_path, capsys):
         Image.fromarray(np.full((64, 64), 50 * i, np.uint8)).save(d)
         imgs.append(str(img))
         depths.append(str(d))
-    base = _args(ckpt, *imgs, "--trust-depth", "--out", str(tmp_path / "o"))
+    return _args(ckpt, *imgs, "--trust-depth", "--out", str(tmp_path / "o")), depths
+
+
+def test_predict_depth_list_is_one_comma_separated_token(ckpt, tmp_path, capsys):
+    base, depths = _two_images_with_depth(ckpt, tmp_path)
     assert main([*base, "--depth", ",".join(depths)]) == 0  # one comma-separated list
     assert "deprecated" not in capsys.readouterr().err
+    summary = json.loads((tmp_path / "o" / "im1.json").read_text())
+    assert summary["depth_source"] == "depth" and summary["depth"] == depths[1]
+
+
+def test_predict_depth_list_old_spelling_still_works(ckpt, tmp_path, capsys):
+    base, depths = _two_images_with_depth(ckpt, tmp_path)
     assert main([*base, "--depth", *depths]) == 0  # the old space-separated spelling
     err = capsys.readouterr().err
     assert "deprecated" in err and f"--depth {','.join(depths)}" in err
