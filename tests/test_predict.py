@@ -154,7 +154,7 @@ def test_one_loader_reads_old_and_new_checkpoints(ckpt):
 
 
 def test_pipeline_seeds_dformer_as_evaluation_does(pipe):
-    """``seed`` s draws DFormer's NMF bases after torch.manual_seed(12345 + s)."""
+    """``seed`` s draws DFormer's NMF bases after torch.manual_seed(eval_seed(s))."""
     from geomprompt.data.transforms import normalize_rgb
     from geomprompt.runtime import eval_seed
 

@@ -70,8 +70,8 @@ class PredictConfig:
         "module (e.g. the INT8 .xml of geomprompt export --format openvino --quantize int8)",
     )
     seed: int = seed_field(
-        "DFormer's NMF bases: torch seed 12345 + seed per image, as in eval and export "
-        "(0: the authors')"
+        "DFormer's NMF bases: drawn per image after the torch seed eval uses for --seed, as in "
+        "eval and export (0: the authors')"
     )
     out: str | None = out_field("output folder (per-input files, predictions.json, config.yaml)")
 
