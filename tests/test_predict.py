@@ -288,13 +288,12 @@ def test_predict_depth_list_is_one_comma_separated_token(ckpt, tmp_path, capsys)
     assert summary["depth_source"] == "depth" and summary["depth"] == depths[1]
 
 
-def test_predict_depth_list_old_spelling_still_works(ckpt, tmp_path, capsys):
+def test_predict_depth_list_space_separated_is_refused(ckpt, tmp_path):
     base, depths = _two_images_with_depth(ckpt, tmp_path)
-    assert main([*base, "--depth", *depths]) == 0  # the old space-separated spelling
-    err = capsys.readouterr().err
-    assert "deprecated" in err and f"--depth {','.join(depths)}" in err
-    summary = json.loads((tmp_path / "o" / "im1.json").read_text())
-    assert summary["depth_source"] == "depth" and summary["depth"] == depths[1]
+    with pytest.raises(SystemExit) as exc:
+        main([*base, "--depth", *depths])  # lists are one comma-separated token
+    assert exc.value.code == 2
+    assert not (tmp_path / "o" / "im1.json").exists()
 
 
 def test_decode_depth_is_the_dataset_s_rule():
