@@ -34,9 +34,9 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     prompt = None
     if args.prompt_checkpoint:
-        from geomprompt.models.io import load_prompt_checkpoint
+        from geomprompt.models.io import load_prompt
 
-        prompt = load_prompt_checkpoint(args.prompt_checkpoint, "geomprompt").module
+        prompt = load_prompt(args.prompt_checkpoint, "geomprompt").module
     result = health_latency(
         parse_hw(args.size), prompt=prompt, router=args.router, runs=args.runs, device=args.device
     )

@@ -20,7 +20,7 @@ from geomprompt.models.io import CheckpointError
 from geomprompt.models.official import (
     OFFICIAL_CHECKPOINTS,
     load_official_checkpoint,
-    load_segmenter,
+    load_segmenter_model,
     official_filename,
 )
 from geomprompt.models.registry import _MODELS
@@ -336,7 +336,7 @@ def test_official_format_loads_strictly(tmp_path: Path) -> None:
     torch.manual_seed(1)
     source = v2.dformerv2_small(num_classes=40).eval()  # NYUv2 config: decoder 512
     path = _official_file(tmp_path / "DFormerv2_Small_NYU.pth", source)
-    loaded = load_segmenter("dformerv2_small", path)  # class count and width from the file
+    loaded = load_segmenter_model("dformerv2_small", path)  # class count and width from the file
     assert loaded.num_classes == 40 and loaded.rgb_order == "BGR"
     target = load_official_checkpoint(v2.dformerv2_small(num_classes=40), path)
     bare = load_official_checkpoint(

@@ -59,9 +59,9 @@ def world(tmp_path_factory) -> dict[str, Path]:
 
 
 def _segmenter(world) -> FrozenSegmenter:
-    from geomprompt.models.official import load_segmenter
+    from geomprompt.models.official import load_segmenter_model
 
-    return FrozenSegmenter(load_segmenter("dformer_tiny", world["seg"]))
+    return FrozenSegmenter(load_segmenter_model("dformer_tiny", world["seg"]))
 
 
 def _record(seg: FrozenSegmenter) -> list[torch.Tensor]:
@@ -116,10 +116,10 @@ def test_every_depth_source_reaches_the_segmenter(world, source: str) -> None:
     depth_in = seen[0]
     assert depth_in.shape == (1, 3, 32, 64)
     if source in ("geomprompt", "recovery"):
-        from geomprompt.models.io import load_prompt_checkpoint
+        from geomprompt.models.io import load_prompt
 
         key = "recovery" if source == "recovery" else "prompt"
-        module = load_prompt_checkpoint(world[key], source, "dformer_tiny").module
+        module = load_prompt(world[key], source, "dformer_tiny").module
         rgb = EvalTransform("single")(raw)["rgb"][None]
         rgb = torch.nn.functional.pad(rgb, (0, 16))
         if source == "recovery":

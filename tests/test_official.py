@@ -12,7 +12,7 @@ from geomprompt.models.io import CheckpointError, from_pretrained, save_pretrain
 from geomprompt.models.official import (
     OFFICIAL_CHECKPOINTS,
     load_official_checkpoint,
-    load_segmenter,
+    load_segmenter_model,
 )
 
 SEGMENTERS = [f"dformer_{s}" for s in ("tiny", "small", "base", "large")] + [
@@ -59,7 +59,7 @@ def test_official_round_trip(tmp_path, name, wrapper, extra):
     torch.manual_seed(1)
     source = create_model(name, num_classes=13).eval()
     path = _official_file(tmp_path, source, wrapper, extra)
-    target = load_segmenter(name, path)  # class count read from the file
+    target = load_segmenter_model(name, path)  # class count read from the file
     assert target.num_classes == 13
     for k, v in source.state_dict().items():
         assert torch.equal(target.state_dict()[k], v), k
@@ -123,12 +123,12 @@ def test_own_format_round_trip_and_run_folder(tmp_path):
     for k, v in model.state_dict().items():
         assert torch.equal(back.state_dict()[k], v)
     with pytest.raises(CheckpointError, match="asked for"):
-        load_segmenter("dformer_small", tmp_path / "run")
+        load_segmenter_model("dformer_small", tmp_path / "run")
 
 
 def test_missing_checkpoint_errors(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
-        load_segmenter("dformer_tiny", tmp_path / "nope.pth")
+        load_segmenter_model("dformer_tiny", tmp_path / "nope.pth")
     (tmp_path / "empty").mkdir()
     with pytest.raises(CheckpointError):
         from_pretrained(tmp_path / "empty")

@@ -14,7 +14,7 @@ from PIL import Image
 
 from geomprompt.cli import main
 from geomprompt.models import create_model
-from geomprompt.models.io import CheckpointError, load_prompt_checkpoint, save_pretrained
+from geomprompt.models.io import CheckpointError, load_prompt, save_pretrained
 from geomprompt.predict import Pipeline
 
 TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64}
@@ -134,23 +134,23 @@ def test_checkpoint_for_another_segmenter_is_refused(ckpt):
 
 
 def test_one_loader_reads_old_and_new_checkpoints(ckpt):
-    new = load_prompt_checkpoint(ckpt / "prompt", "geomprompt", "dformer_tiny")
-    old = load_prompt_checkpoint(ckpt / "prompt_old", segmenter="dformer_tiny")  # task="prompt"
-    rec = load_prompt_checkpoint(ckpt / "rec")  # task="recovery", any method
+    new = load_prompt(ckpt / "prompt", "geomprompt", "dformer_tiny")
+    old = load_prompt(ckpt / "prompt_old", segmenter="dformer_tiny")  # task="prompt"
+    rec = load_prompt(ckpt / "rec")  # task="recovery", any method
     assert (new.method, old.method, rec.method) == ("geomprompt", "geomprompt", "recovery")
     assert new.segmenter == "dformer_tiny" and new.flag == "--prompt-checkpoint"
     assert rec.flag == "--recovery-checkpoint" and rec.module.is_recovery
     assert not new.module.training and new.config["class_names"] == NAMES
     assert set(new.info) == {"prompt_checkpoint", "prompt_variant", "prompt_options"}
     assert new.info["prompt_variant"] == "full"
-    built = load_prompt_checkpoint(rec.module, "recovery")  # a module passes through
+    built = load_prompt(rec.module, "recovery")  # a module passes through
     assert built.module is rec.module and built.info["prompt_checkpoint"] is None
     with pytest.raises(CheckpointError, match="pass it as --recovery-checkpoint"):
-        load_prompt_checkpoint(rec.module, "geomprompt")
+        load_prompt(rec.module, "geomprompt")
     with pytest.raises(CheckpointError, match="--segmenter-checkpoint"):
-        load_prompt_checkpoint(ckpt / "seg")  # a segmenter's weights
+        load_prompt(ckpt / "seg")  # a segmenter's weights
     with pytest.raises(CheckpointError, match="--recovery-checkpoint .*missing does not exist"):
-        load_prompt_checkpoint(ckpt / "missing", "recovery")
+        load_prompt(ckpt / "missing", "recovery")
 
 
 def test_pipeline_seeds_dformer_as_evaluation_does(pipe):

@@ -44,18 +44,12 @@ def load_segmenter(
         ``seg(rgb, depth=d)`` with ImageNet-normalised RGB ``(B,3,H,W)`` and depth ``(B,1,H,W)``
         on the 0..255 scale gives logits ``(B,K,H,W)``.
     """
-    from geomprompt.models.io import CheckpointError, is_geomprompt_checkpoint, read_config
-    from geomprompt.models.official import load_segmenter as load_weights
+    from geomprompt.models.io import segmenter_name
+    from geomprompt.models.official import load_segmenter_model
     from geomprompt.models.segmenter import FrozenSegmenter
 
-    if name is None:
-        if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):
-            raise CheckpointError(
-                "name the segmenter (e.g. load_segmenter('dformer_base', 'file.pth')): only "
-                "this package's own checkpoints record which model they hold"
-            )
-        name = str(read_config(checkpoint)["model"])
-    return FrozenSegmenter(load_weights(name, checkpoint, **kwargs), freeze=freeze).eval()
+    model = load_segmenter_model(segmenter_name(name, checkpoint), checkpoint, **kwargs)
+    return FrozenSegmenter(model, freeze=freeze).eval()
 
 
 def synth(out: str | os.PathLike, **options: Any) -> Path:
@@ -135,20 +129,13 @@ def train_prompt(
         The run summary.
     """
     from geomprompt.config import config_from_mapping
-    from geomprompt.models.io import CheckpointError, is_geomprompt_checkpoint, read_config
+    from geomprompt.models.io import segmenter_name
     from geomprompt.training.cli import train_prompt as run
     from geomprompt.training.config import PromptTrainConfig
 
-    if segmenter is None:
-        if not is_geomprompt_checkpoint(segmenter_checkpoint):
-            raise CheckpointError(
-                f"{segmenter_checkpoint} is not one of this package's checkpoints, so it does not "
-                "say which segmenter it holds: pass segmenter='dformer_base' (or the variant)"
-            )
-        segmenter = str(read_config(segmenter_checkpoint)["model"])
     values = {
         "data": str(data),
-        "segmenter": segmenter,
+        "segmenter": segmenter_name(segmenter, segmenter_checkpoint),
         "segmenter_checkpoint": str(segmenter_checkpoint),
         "out": str(out),
         "method": method,

@@ -76,8 +76,8 @@ def load_judge(
     segmenters (default: the first with both checkpoints, DFormer first)."""
     from geomprompt.data.dataset import RGBDDataset
     from geomprompt.data.transforms import normalize_rgb, pad_to_multiple
-    from geomprompt.models.io import load_prompt_checkpoint
-    from geomprompt.models.official import load_segmenter
+    from geomprompt.models.io import load_prompt
+    from geomprompt.models.official import load_segmenter_model
     from geomprompt.models.segmenter import FrozenSegmenter
 
     root = Path(folder)
@@ -98,8 +98,8 @@ def load_judge(
             f"--judge {root}: no segmenter with both a trained segmenter and a GeomPrompt "
             f"checkpoint ({layout}); wait for the demo to train them"
         )
-    seg = FrozenSegmenter(load_segmenter(name, runs / "segmenter")).eval()
-    prompt = load_prompt_checkpoint(prompt_dir, "geomprompt", name).module.eval()
+    seg = FrozenSegmenter(load_segmenter_model(name, runs / "segmenter")).eval()
+    prompt = load_prompt(prompt_dir, "geomprompt", name).module.eval()
     ds = RGBDDataset(root / "data", "test")
     count = len(ds) if max_images is None else min(max_images, len(ds))
     raw = [ds.load(i) for i in range(count)]

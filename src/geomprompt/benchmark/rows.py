@@ -119,11 +119,11 @@ def input_sizes(
 # ------------------------------------------------------------------------------ model builders
 def build_prompt(spec: dict, checkpoint: str | None, device: torch.device) -> tuple[nn.Module, str]:
     from geomprompt.models import create_model
-    from geomprompt.models.io import load_prompt_checkpoint
+    from geomprompt.models.io import load_prompt
 
     if checkpoint:
         method = "recovery" if spec["model"].startswith("geomprompt_recovery") else "geomprompt"
-        return load_prompt_checkpoint(checkpoint, method).module.to(device).eval(), checkpoint
+        return load_prompt(checkpoint, method).module.to(device).eval(), checkpoint
     return create_model(spec["model"], **spec.get("kwargs", {})).to(device).eval(), "random"
 
 
@@ -173,9 +173,11 @@ def _da2_from(spec: dict, local: str | None, device: torch.device) -> tuple[nn.M
 def build_segmenter(
     spec: dict, checkpoint: str | None, device: torch.device
 ) -> tuple[nn.Module, str]:
-    from geomprompt.models.official import load_segmenter
+    from geomprompt.models.official import load_segmenter_model
 
-    model = load_segmenter(spec["model"], checkpoint, **({} if checkpoint else spec["kwargs"]))
+    model = load_segmenter_model(
+        spec["model"], checkpoint, **({} if checkpoint else spec["kwargs"])
+    )
     return model.to(device).eval(), checkpoint or "random"
 
 

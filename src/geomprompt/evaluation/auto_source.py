@@ -130,7 +130,7 @@ def build_auto_source(
     """The ``auto`` source: both prompt modules (checked by the package's one loader) and the
     router (``router.json``, its folder, or ``None`` for the default rules); ``seed`` is the
     evaluation's ``--seed``."""
-    from geomprompt.models.io import load_prompt_checkpoint
+    from geomprompt.models.io import load_prompt
     from geomprompt.routing.router import load_router
 
     if prompt_checkpoint is None or recovery_checkpoint is None:
@@ -141,8 +141,8 @@ def build_auto_source(
         )
     _check_corruption(corruption, severity)
     seg_name = getattr(getattr(segmenter, "model", segmenter), "model_name", None)
-    gp = load_prompt_checkpoint(prompt_checkpoint, "geomprompt", seg_name)
-    rec = load_prompt_checkpoint(recovery_checkpoint, "recovery", seg_name)
+    gp = load_prompt(prompt_checkpoint, "geomprompt", seg_name)
+    rec = load_prompt(recovery_checkpoint, "recovery", seg_name)
     info = {
         "prompt_checkpoint": gp.info["prompt_checkpoint"],
         "recovery_checkpoint": rec.info["prompt_checkpoint"],

@@ -52,17 +52,17 @@ def _load_prompt(
     prompt: str | os.PathLike | nn.Module, source: str, segmenter_name: str | None
 ) -> tuple[nn.Module, dict[str, Any]]:
     """The prompt module of ``source`` (``geomprompt`` / ``recovery``) and its info, through
-    :func:`geomprompt.models.io.load_prompt_checkpoint` (method and segmenter checked there;
+    :func:`geomprompt.models.io.load_prompt` (method and segmenter checked there;
     a checkpoint of the other method also gets the ``--depth-source`` to use it with).
 
     Returns:
         ``(module in eval mode, info)`` where ``info`` has ``prompt_checkpoint``,
         ``prompt_variant`` and ``prompt_options``.
     """
-    from geomprompt.models.io import PromptMethodError, load_prompt_checkpoint
+    from geomprompt.models.io import PromptMethodError, load_prompt
 
     try:
-        ckpt = load_prompt_checkpoint(prompt, source, segmenter_name)
+        ckpt = load_prompt(prompt, source, segmenter_name)
     except PromptMethodError as err:
         raise PromptMethodError(
             f"{err}, or use --depth-source {err.found} with it", err.found, err.wanted
@@ -170,7 +170,7 @@ def build_depth_source(
         name: the source.
         segmenter: a :class:`~geomprompt.models.segmenter.FrozenSegmenter`.
         prompt_checkpoint: ``geomprompt`` / ``auto``: the GeomPrompt checkpoint path or built
-            module (checked by :func:`geomprompt.models.io.load_prompt_checkpoint`).
+            module (checked by :func:`geomprompt.models.io.load_prompt`).
         recovery_checkpoint: ``recovery`` / ``auto``: the GeomPrompt-Recovery checkpoint or module.
         corruption, severity: ``broken`` / ``recovery``: which corruption, how strong.
         depth_model: ``da2*``: a local folder, cached HF id or built ``transformers`` model;

@@ -54,9 +54,9 @@ def load_frozen_segmenter(
             "--segmenter-checkpoint is required: an official DFormer/GeminiFusion file (see "
             "`geomprompt models --official`), one of our checkpoints or a train-segmenter run"
         )
-    from geomprompt.models.official import load_segmenter
+    from geomprompt.models.official import load_segmenter_model
 
-    return FrozenSegmenter(load_segmenter(segmenter, checkpoint)).to(device).eval()
+    return FrozenSegmenter(load_segmenter_model(segmenter, checkpoint)).to(device).eval()
 
 
 def _dataset(data: Any, split: str):

@@ -241,10 +241,10 @@ def run_sweep(
             prompt = None
             if source_name == "recovery":
                 if recovery_module is None:
-                    from geomprompt.models.io import load_prompt_checkpoint
+                    from geomprompt.models.io import load_prompt
 
                     seg_name = getattr(seg.model, "model_name", None)
-                    loaded = load_prompt_checkpoint(recovery_checkpoint, "recovery", seg_name)
+                    loaded = load_prompt(recovery_checkpoint, "recovery", seg_name)
                     recovery_module = loaded.module.to(dev)
                     recovery_info = loaded.info
                 prompt = recovery_module

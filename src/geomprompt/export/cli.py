@@ -27,7 +27,7 @@ __all__ = ["COMMANDS", "run_export"]
 def _prompt_of(cfg: ExportConfig):
     """The prompt checkpoint of ``cfg``, loaded and checked: a GeomPrompt module from
     ``--prompt-checkpoint`` or a GeomPrompt-Recovery one from ``--recovery-checkpoint``."""
-    from geomprompt.models.io import load_prompt_checkpoint
+    from geomprompt.models.io import load_prompt
 
     if (cfg.prompt_checkpoint is None) == (cfg.recovery_checkpoint is None):
         raise ValueError(
@@ -35,8 +35,8 @@ def _prompt_of(cfg: ExportConfig):
             "--recovery-checkpoint (a GeomPrompt-Recovery module)"
         )
     if cfg.recovery_checkpoint is not None:
-        return load_prompt_checkpoint(cfg.recovery_checkpoint, "recovery", cfg.segmenter)
-    return load_prompt_checkpoint(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter)
+        return load_prompt(cfg.recovery_checkpoint, "recovery", cfg.segmenter)
+    return load_prompt(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter)
 
 
 def _require_backend(cfg: ExportConfig) -> None:
@@ -92,10 +92,10 @@ def run_export(
             f"--out {target} already exists: pass --force to replace it, or choose another --out"
         )
     if cfg.segmenter:
-        from geomprompt.models.official import load_segmenter
+        from geomprompt.models.official import load_segmenter_model
         from geomprompt.models.segmenter import FrozenSegmenter
 
-        seg = FrozenSegmenter(load_segmenter(cfg.segmenter, cfg.segmenter_checkpoint))
+        seg = FrozenSegmenter(load_segmenter_model(cfg.segmenter, cfg.segmenter_checkpoint))
         bases_seed = runtime.eval_seed(cfg.seed)
         wrapper = gx.SegmentOnnxModel(ckpt.module, seg, nmf_bases=cfg.nmf_bases, seed=bases_seed)
     else:

@@ -5,7 +5,7 @@
 wherever a checkpoint is asked for: its ``best/`` checkpoint is used (else ``last/``).
 
 Prompt checkpoints (GeomPrompt, GeomPrompt-Recovery) are loaded and checked by one function,
-:func:`load_prompt_checkpoint`, wherever a command takes ``--prompt-checkpoint`` or
+:func:`load_prompt`, wherever a command takes ``--prompt-checkpoint`` or
 ``--recovery-checkpoint``.
 """
 
@@ -106,6 +106,20 @@ def _config_in(directory: Path) -> dict[str, Any]:
     if config.get("format") != FORMAT or "model" not in config:
         raise CheckpointError(f"{directory / CONFIG_NAME} is not a geomprompt checkpoint config")
     return config
+
+
+def segmenter_name(name: str | None, checkpoint: str | os.PathLike | None) -> str:
+    """``name``, or the model one of our segmenter checkpoints records when ``name`` is
+    ``None`` (official files record none: then the name is required)."""
+    if name is not None:
+        return name
+    if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):
+        raise CheckpointError(
+            f"name the segmenter (e.g. segmenter='dformer_base', --segmenter dformer_base) for "
+            f"{checkpoint or 'random weights'}: only this package's own checkpoints record "
+            "which model they hold"
+        )
+    return str(read_config(checkpoint)["model"])
 
 
 def from_pretrained(
@@ -370,6 +384,3 @@ def load_prompt(
         "prompt_options": options,
     }
     return PromptCheckpoint(module, found, trained_for or None, info, config)
-
-
-load_prompt_checkpoint = load_prompt

@@ -295,7 +295,7 @@ def _strict_load(model: nn.Module, state: dict[str, torch.Tensor], path: str | o
     return model
 
 
-def load_segmenter(name: str, checkpoint: str | os.PathLike | None, **kwargs) -> nn.Module:
+def load_segmenter_model(name: str, checkpoint: str | os.PathLike | None, **kwargs) -> nn.Module:
     """Build segmenter ``name`` and load ``checkpoint``: one of ours (folder, weights file or run
     folder) or an official ``.pth`` / ``.pth.tar`` (class count read from the file unless
     ``num_classes`` is given). ``checkpoint=None`` gives random weights."""

@@ -1,7 +1,7 @@
 """The pipeline's modules as onnxruntime / OpenVINO graphs (``Pipeline(backend=...)``).
 
 The one place :mod:`geomprompt.predict` uses :mod:`geomprompt.export`: each module is exported
-once, when the pipeline is built, and run by a :class:`~geomprompt.export.backends.GraphRunner`.
+once, when the pipeline is built, and run by a :class:`~geomprompt.export.runner.GraphRunner`.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def build_graphs(
             ``torch.manual_seed(runtime.eval_seed(seed))``.
         prompt_graph: a graph file run as GeomPrompt instead of exporting ``modules["prompt"]``.
     """
-    from geomprompt.export.backends import GraphRunner, check_backend
+    from geomprompt.export.runner import GraphRunner, check_backend
 
     check_backend(backend, device, precision)
     if backend == "torch":
@@ -51,8 +51,8 @@ def build_graphs(
     graphs: dict[str, Any] = {"segmenter": GraphRunner(seg, backend, precision)}
     prompt, recovery = modules.get("prompt"), modules.get("recovery")
     if prompt is not None or prompt_graph is not None:
-        wrapper = None if prompt_graph is not None else PromptOnnxModel(prompt)
-        graphs["prompt"] = GraphRunner(wrapper, backend, precision, prompt_graph)
+        source = prompt_graph if prompt_graph is not None else PromptOnnxModel(prompt)
+        graphs["prompt"] = GraphRunner(source, backend, precision)
     if recovery is not None:
         graphs["recovery"] = GraphRunner(PromptOnnxModel(recovery), backend, precision)
     return graphs

@@ -25,8 +25,8 @@ def load_modules(
     The class names come from the first checkpoint that lists them (prompt, Recovery,
     segmenter); a list of another length than the segmenter's classes is an error.
     """
-    from geomprompt.models.io import load_prompt_checkpoint
-    from geomprompt.models.official import load_segmenter
+    from geomprompt.models.io import load_prompt
+    from geomprompt.models.official import load_segmenter_model
     from geomprompt.models.segmenter import FrozenSegmenter
 
     if not Path(segmenter_checkpoint).exists():
@@ -37,8 +37,8 @@ def load_modules(
     loaded = {}
     for method, path in (("geomprompt", prompt_checkpoint), ("recovery", recovery_checkpoint)):
         if path is not None:
-            loaded[method] = load_prompt_checkpoint(path, method, segmenter)
-    seg = FrozenSegmenter(load_segmenter(segmenter, segmenter_checkpoint))
+            loaded[method] = load_prompt(path, method, segmenter)
+    seg = FrozenSegmenter(load_segmenter_model(segmenter, segmenter_checkpoint))
     configs = [c.config for c in loaded.values()] + [_config_of(segmenter_checkpoint)]
     names = next((c["class_names"] for c in configs if c.get("class_names")), None)
     if names is not None and len(names) != seg.num_classes:

@@ -43,6 +43,7 @@ from geomprompt.models.depth_space import normalise_depth, prompt_to_depth
 from geomprompt.predict.overlay import colour_overlay, palette
 from geomprompt.predict.result import PipelineResult, default_class_names
 from geomprompt.predict.saving import save_result
+from geomprompt.routing.inference import route_prompt
 
 __all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_result"]
 
@@ -125,8 +126,8 @@ class Pipeline:
     @classmethod
     def from_checkpoints(
         cls,
-        segmenter: str,
-        segmenter_checkpoint: str | os.PathLike,
+        segmenter: str | None = None,
+        segmenter_checkpoint: str | os.PathLike | None = None,
         prompt_checkpoint: str | os.PathLike | torch.nn.Module | None = None,
         recovery_checkpoint: str | os.PathLike | torch.nn.Module | None = None,
         device: str | torch.device | None = None,
@@ -135,13 +136,23 @@ class Pipeline:
         **kwargs: Any,
     ) -> Pipeline:
         """Build from checkpoint files (official segmenter ``.pth`` or ours; our prompt folders /
-        run folders), loaded by :func:`geomprompt.models.io.load_prompt_checkpoint`.
+        run folders), loaded by :func:`geomprompt.models.io.load_prompt`.
 
-        ``prompt_checkpoint`` must hold a GeomPrompt module and ``recovery_checkpoint`` a
-        GeomPrompt-Recovery one, both trained for ``segmenter``. ``kwargs`` go to the
-        constructor (``trust_depth``, ``strict``, ``class_names``, ``route``, ``backend``, ...).
+        ``segmenter`` is the registered name (``None``: read from one of our checkpoints; an
+        official file needs it). ``prompt_checkpoint`` must hold a GeomPrompt module and
+        ``recovery_checkpoint`` a GeomPrompt-Recovery one, both trained for ``segmenter``.
+        ``kwargs`` go to the constructor (``trust_depth``, ``strict``, ``class_names``,
+        ``route``, ``backend``, ...).
         """
+        from geomprompt.models.io import segmenter_name
         from geomprompt.predict.loading import describe, load_modules
+
+        if segmenter_checkpoint is None:
+            raise ValueError(
+                "segmenter_checkpoint is required: an official DFormer/GeminiFusion file, one of "
+                "our checkpoints or a train-segmenter run folder"
+            )
+        segmenter = segmenter_name(segmenter, segmenter_checkpoint)
 
         seg, prompt, recovery, names = load_modules(
             segmenter, segmenter_checkpoint, prompt_checkpoint, recovery_checkpoint
@@ -210,12 +221,16 @@ class Pipeline:
     def _run_prompt(self, x: Tensor) -> Tensor:
         """``(1,3,H,W) -> (1,3,H,W)`` GeomPrompt's prompt."""
         graph = self._graphs.get("prompt")
-        return graph(x) if graph is not None else self.prompt(x)[0]
+        if graph is not None:
+            return graph(x)
+        return route_prompt("geomprompt", x, None, prompt=self.prompt).prompt
 
     def _run_recovery(self, x: Tensor, d: Tensor) -> Tensor:
         """``(1,3,H,W), (1,1,H,W) 0..255 -> (1,3,H,W)`` Recovery's prompt."""
         graph = self._graphs.get("recovery")
-        return graph(x, d) if graph is not None else self.recovery.forward_u8(x, d)[0]
+        if graph is not None:
+            return graph(x, d)
+        return route_prompt("recovery", x, d, recovery=self.recovery).prompt
 
     def _run_segmenter(self, x: Tensor, prompt: Tensor) -> Tensor:
         """``(1,3,H,W), (1,3,H,W) -> (1,K,H,W)`` logits (NMF bases seeded by the caller)."""

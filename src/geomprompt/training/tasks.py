@@ -261,7 +261,7 @@ class PromptTask(Task):
 
     def build(self, cfg: PromptTrainConfig, device, info):
         from geomprompt.models import create_model
-        from geomprompt.models.official import load_segmenter
+        from geomprompt.models.official import load_segmenter_model
         from geomprompt.models.segmenter import FrozenSegmenter
 
         if not cfg.segmenter_checkpoint:
@@ -271,7 +271,7 @@ class PromptTask(Task):
             )
         train, val = split_train_val(cfg)
         self.num_classes, self.class_names = train.num_classes, train.classes
-        seg = load_segmenter(cfg.segmenter, cfg.segmenter_checkpoint)
+        seg = load_segmenter_model(cfg.segmenter, cfg.segmenter_checkpoint)
         if seg.num_classes != self.num_classes:
             raise ValueError(
                 f"{cfg.segmenter_checkpoint} predicts {seg.num_classes} classes but {cfg.data} "

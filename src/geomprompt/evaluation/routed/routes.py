@@ -57,7 +57,7 @@ def load_routing(cfg: RoutingOptions) -> RoutingModules:
     the package's one loader for its kind) and evaluation protocol of ``cfg``."""
     from geomprompt.evaluation.evaluate import load_frozen_segmenter
     from geomprompt.evaluation.protocols import default_protocol, make_protocol
-    from geomprompt.models.io import load_prompt_checkpoint
+    from geomprompt.models.io import load_prompt
 
     device = runtime.resolve_device(cfg.device)
     precision = runtime.resolve_precision(cfg.precision, device)
@@ -66,8 +66,8 @@ def load_routing(cfg: RoutingOptions) -> RoutingModules:
             f"--segmenter-checkpoint {cfg.segmenter_checkpoint} does not exist (an official "
             "DFormer/GeminiFusion file, one of our checkpoints, or a run folder)"
         )
-    prompt = load_prompt_checkpoint(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter).module
-    recovery = load_prompt_checkpoint(cfg.recovery_checkpoint, "recovery", cfg.segmenter).module
+    prompt = load_prompt(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter).module
+    recovery = load_prompt(cfg.recovery_checkpoint, "recovery", cfg.segmenter).module
     seg = load_frozen_segmenter(cfg.segmenter, cfg.segmenter_checkpoint, device)
     protocol = make_protocol(cfg.protocol or default_protocol(seg.family))
     return RoutingModules(
