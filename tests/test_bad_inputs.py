@@ -40,13 +40,13 @@ def world(tmp_path_factory) -> dict[str, str]:
     paths["seg"] = save_pretrained(seg, root / "seg", task="segmenter")
     prompt = create_model("geomprompt_vits16", encoder="vit_tiny_patch16_224", image_size=64)
     paths["prompt"] = save_pretrained(
-        prompt, root / "prompt", task="prompt", segmenter="dformer_tiny"
+        prompt, root / "prompt", method="geomprompt", segmenter="dformer_tiny"
     )
     recovery = create_model(
         "geomprompt_recovery_vits16", encoder="vit_tiny_patch16_224", image_size=64
     )
     paths["recovery"] = save_pretrained(
-        recovery, root / "recovery", task="recovery", segmenter="dformer_tiny"
+        recovery, root / "recovery", method="recovery", segmenter="dformer_tiny"
     )
     paths["file"] = root / "a_file"
     paths["file"].write_text("not a folder")

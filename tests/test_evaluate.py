@@ -48,7 +48,8 @@ def world(tmp_path_factory) -> dict[str, Path]:
     out = {"data": data, "seg": root / "seg", "root": root}
     for task, name in (("prompt", "geomprompt_vits16"), ("recovery", "geomprompt_recovery_vits16")):
         module = create_model(name, **TINY_PROMPT)
-        save_pretrained(module, root / task, task=task, segmenter="dformer_tiny")
+        method = "recovery" if task == "recovery" else "geomprompt"
+        save_pretrained(module, root / task, method=method, segmenter="dformer_tiny")
         out[task] = root / task
     from test_baselines import _tiny_da2, _tiny_onnx
 
@@ -198,7 +199,7 @@ def test_protocol_defaults_and_geminifusion_resizing(world) -> None:
 def test_prompt_checkpoint_and_argument_checks(world, tmp_path: Path) -> None:
     seg = _segmenter(world)
     wrong = create_model("geomprompt_vits16", **TINY_PROMPT)
-    save_pretrained(wrong, tmp_path / "gf_prompt", task="prompt", segmenter="geminifusion_mit_b3")
+    save_pretrained(wrong, tmp_path / "gf_prompt", method="geomprompt", segmenter="geminifusion_mit_b3")
     with pytest.raises(ValueError, match="trained for the frozen segmenter geminifusion_mit_b3"):
         evaluate(world["data"], seg, None, "geomprompt", prompt_checkpoint=tmp_path / "gf_prompt")
     with pytest.raises(ValueError, match="--depth-source geomprompt with it"):

@@ -55,7 +55,8 @@ def _run_hidden(argvs: list[list[str]], cwd: Path) -> tuple[list[dict], list[str
 
 
 def test_require_names_the_extra(monkeypatch):
-    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    for name in ("matplotlib", "matplotlib.pyplot"):  # as if never installed (nor imported)
+        monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(
         MissingExtraError, match=r"matplotlib is not installed \(drawing needs it\).*\[reports\]"
     ):

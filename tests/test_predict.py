@@ -25,15 +25,15 @@ NAMES = ["wall", "floor", "chair", "table"]
 def ckpt(tmp_path_factory):
     root = tmp_path_factory.mktemp("predict_ckpt")
     meta = {"segmenter": "dformer_tiny", "class_names": NAMES}
-    # "method" is what `geomprompt train` writes now; "task" is the older spelling
+    # "method" is what `geomprompt train` writes; without it the model name says the method
     save_pretrained(
         create_model("geomprompt_vits16", **TINY), root / "prompt", method="geomprompt", **meta
     )
     save_pretrained(
-        create_model("geomprompt_recovery_vits16", **TINY), root / "rec", task="recovery", **meta
+        create_model("geomprompt_recovery_vits16", **TINY), root / "rec", method="recovery", **meta
     )
     save_pretrained(
-        create_model("geomprompt_vits16", **TINY), root / "prompt_old", task="prompt", **meta
+        create_model("geomprompt_vits16", **TINY), root / "prompt_bare", **meta
     )
     save_pretrained(
         create_model("geomprompt_vits16", **TINY),
@@ -133,10 +133,10 @@ def test_checkpoint_for_another_segmenter_is_refused(ckpt):
         Pipeline.from_checkpoints("dformer_tiny", ckpt / "seg", recovery_checkpoint=ckpt / "prompt")
 
 
-def test_one_loader_reads_old_and_new_checkpoints(ckpt):
+def test_one_loader_reads_the_method_or_the_model_name(ckpt):
     new = load_prompt(ckpt / "prompt", "geomprompt", "dformer_tiny")
-    old = load_prompt(ckpt / "prompt_old", segmenter="dformer_tiny")  # task="prompt"
-    rec = load_prompt(ckpt / "rec")  # task="recovery", any method
+    old = load_prompt(ckpt / "prompt_bare", segmenter="dformer_tiny")  # no method recorded
+    rec = load_prompt(ckpt / "rec")  # any method
     assert (new.method, old.method, rec.method) == ("geomprompt", "geomprompt", "recovery")
     assert new.segmenter == "dformer_tiny" and new.flag == "--prompt-checkpoint"
     assert rec.flag == "--recovery-checkpoint" and rec.module.is_recovery

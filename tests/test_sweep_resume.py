@@ -50,7 +50,7 @@ def world(tmp_path_factory) -> dict[str, Path]:
         "data": write_tiny_dataset(root / "data", n_train=2, n_test=3, size=(64, 64)),
         "seg": save_pretrained(seg, root / "seg", task="segmenter"),
         "recovery": save_pretrained(
-            recovery, root / "recovery", task="recovery", segmenter="dformer_tiny"
+            recovery, root / "recovery", method="recovery", segmenter="dformer_tiny"
         ),
         "hooks": hooks_folder(root / "hooks"),
     }
@@ -168,7 +168,7 @@ def test_sweep_rerun_with_other_settings_recomputes_and_says_why(world, tmp_path
         "geomprompt_recovery_vits16", encoder="vit_tiny_patch16_224", image_size=64
     )
     other = save_pretrained(
-        recovery, tmp_path / "other_recovery", task="recovery", segmenter="dformer_tiny"
+        recovery, tmp_path / "other_recovery", method="recovery", segmenter="dformer_tiny"
     )
     args[args.index("--recovery-checkpoint") + 1] = str(other)
     assert main([*args, "--seed", "1"]) == 0

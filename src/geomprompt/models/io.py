@@ -195,8 +195,6 @@ class StateDictDiff:
 
 
 # ------------------------------------------------------------------- prompt checkpoints
-#: ``task`` values of checkpoints written before ``method`` was stored.
-_OLD_TASKS = {"prompt": "geomprompt", "geomprompt": "geomprompt", "recovery": "recovery"}
 _VARIANT_NAMES = {
     "constant_scale": "constant s=80",
     "no_adapter": "no PromptAdapter",
@@ -247,17 +245,10 @@ class PromptCheckpoint:
 
 def checkpoint_method(config: dict[str, Any]) -> str | None:
     """The prompt method of a checkpoint config: ``"geomprompt"``, ``"recovery"``, or ``None``
-    when it holds no prompt module.
-
-    Reads ``method`` (written by ``geomprompt train`` now), else the older ``task``
-    (``"prompt"``/``"recovery"``), else the registered model name.
-    """
-    method = config.get("method")
-    if method in _OLD_TASKS:
-        return _OLD_TASKS[method]
-    task = config.get("task")
-    if task in _OLD_TASKS:
-        return _OLD_TASKS[task]
+    when it holds no prompt module (``method`` as ``geomprompt train`` writes it, else the
+    registered model)."""
+    if config.get("method") in PROMPT_METHODS:
+        return str(config["method"])
     name = str(config.get("model", ""))
     if not name.startswith("geomprompt"):
         return None
