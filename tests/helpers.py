@@ -67,7 +67,11 @@ def write_tiny_checkpoints(root: Path) -> Path:
 
     names = ["a", "b", "c", "d"]
     save_pretrained(
-        tiny_prompt(), root / "prompt", method="geomprompt", segmenter="dformer_tiny", class_names=names
+        tiny_prompt(),
+        root / "prompt",
+        method="geomprompt",
+        segmenter="dformer_tiny",
+        class_names=names,
     )
     save_pretrained(
         tiny_prompt("geomprompt_recovery_vits16"),

@@ -199,7 +199,9 @@ def test_protocol_defaults_and_geminifusion_resizing(world) -> None:
 def test_prompt_checkpoint_and_argument_checks(world, tmp_path: Path) -> None:
     seg = _segmenter(world)
     wrong = create_model("geomprompt_vits16", **TINY_PROMPT)
-    save_pretrained(wrong, tmp_path / "gf_prompt", method="geomprompt", segmenter="geminifusion_mit_b3")
+    save_pretrained(
+        wrong, tmp_path / "gf_prompt", method="geomprompt", segmenter="geminifusion_mit_b3"
+    )
     with pytest.raises(ValueError, match="trained for the frozen segmenter geminifusion_mit_b3"):
         evaluate(world["data"], seg, None, "geomprompt", prompt_checkpoint=tmp_path / "gf_prompt")
     with pytest.raises(ValueError, match="--depth-source geomprompt with it"):

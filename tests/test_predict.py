@@ -32,9 +32,7 @@ def ckpt(tmp_path_factory):
     save_pretrained(
         create_model("geomprompt_recovery_vits16", **TINY), root / "rec", method="recovery", **meta
     )
-    save_pretrained(
-        create_model("geomprompt_vits16", **TINY), root / "prompt_bare", **meta
-    )
+    save_pretrained(create_model("geomprompt_vits16", **TINY), root / "prompt_bare", **meta)
     save_pretrained(
         create_model("geomprompt_vits16", **TINY),
         root / "prompt_gf",

@@ -38,7 +38,9 @@ def judge_dir(tmp_path_factory):
     torch.manual_seed(0)
     runs = root / "runs" / "dformer_tiny"
     save_pretrained(create_model("dformer_tiny", num_classes=4), runs / "segmenter")
-    save_pretrained(tiny_prompt(), runs / "geomprompt", method="geomprompt", segmenter="dformer_tiny")
+    save_pretrained(
+        tiny_prompt(), runs / "geomprompt", method="geomprompt", segmenter="dformer_tiny"
+    )
     return root
 
 
