@@ -8,6 +8,7 @@ writes its frames' images under ``OUT/<video>/`` and one ``OUT/<video>.json`` li
 from __future__ import annotations
 
 import sys
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +52,7 @@ class Frame:
     record: dict[str, Any]
 
 
-class FrameSource:
+class FrameSource(ABC):
     """One input of ``predict``: :meth:`frames` to segment, each written by :meth:`save`, and
     :meth:`finish` turning the frames' records into the entries of ``predictions.json``.
 
@@ -67,9 +68,9 @@ class FrameSource:
     def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
         self.path, self.depth, self.folder = path, depth, folder
 
+    @abstractmethod
     def frames(self, raw: bool) -> Iterator[Frame]:
         """The frames in order; ``raw``: depth as stored (``--route`` judges it), else decoded."""
-        raise NotImplementedError
 
     def save(self, frame: Frame, result: Any, info: dict[str, Any]) -> dict[str, Any]:
         """Write ``frame``'s files and ``<stem>.json`` (with ``info``, the pipeline's); its
