@@ -67,14 +67,6 @@ def _dataset(data: Any, split: str):
     return data
 
 
-def _transform(protocol: Protocol):
-    from geomprompt.data import EvalTransform
-
-    if protocol.name == "geminifusion":
-        return EvalTransform("geminifusion", short_side=protocol.short_side or 480)
-    return EvalTransform(protocol.name)
-
-
 def _class_names(dataset: Any) -> list[str]:
     names = getattr(dataset, "class_names", None) or getattr(dataset, "classes", None)
     if names is None:
@@ -214,7 +206,7 @@ def _confusion(run: _Run, req: EvalRequest, base_seed: int) -> tuple[Tensor, lis
     """This process's confusion matrix ``(K,K)`` and its kept examples."""
     from tqdm import tqdm
 
-    transform = _transform(run.protocol)
+    transform = run.protocol.transform()
     k = run.segmenter.num_classes
     cm = torch.zeros(k, k, dtype=torch.long)
     kept: list[dict[str, Any]] = []

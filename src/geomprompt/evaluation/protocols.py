@@ -72,6 +72,15 @@ class Protocol:
     def num_passes(self) -> int:
         return len(self.scales) * (2 if self.flip else 1)
 
+    def transform(self):
+        """The :class:`~geomprompt.data.EvalTransform` that loads an image for this protocol
+        (GeminiFusion's resizes the short side, 480 unless ``short_side`` says otherwise)."""
+        from geomprompt.data import EvalTransform
+
+        if self.name == "geminifusion":
+            return EvalTransform("geminifusion", short_side=self.short_side or 480)
+        return EvalTransform(self.name)
+
     def describe(self) -> dict[str, object]:
         out: dict[str, object] = {"scales": list(self.scales), "flip": self.flip}
         if self.short_side is not None:

@@ -91,14 +91,6 @@ def stream_of(
     )  # fmt: skip
 
 
-def _transform(protocol: Any) -> Any:
-    from geomprompt.data import EvalTransform
-
-    if protocol.name == "geminifusion":
-        return EvalTransform("geminifusion", short_side=protocol.short_side or 480)
-    return EvalTransform(protocol.name)
-
-
 def run_routes(
     dataset: Any,
     segmenter: nn.Module,
@@ -139,7 +131,7 @@ def run_routes(
     if len(conditions) != len(images):
         raise ValueError(f"{len(conditions)} conditions for {len(images)} frames")
     base = runtime.eval_seed(seed)
-    transform = _transform(protocol)
+    transform = protocol.transform()
     gp, rec = prompt.to(dev).eval(), recovery.to(dev).eval()
     k = int(segmenter.num_classes)
     cms = np.zeros((len(images), len(ROUTES), k, k), np.int64)
