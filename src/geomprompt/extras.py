@@ -12,6 +12,9 @@ deploy     onnx, onnxruntime, openvino,     ``export``, ``predict --backend``, b
 baselines  transformers                     ``eval --depth-source da2`` (Depth Anything V2)
 train      tensorboard                      training logs for TensorBoard
 reports    matplotlib                       ``report``, the figures of ``sweep`` and ``demo``
+robot      rosbags, mcap                    ROS 1 / ROS 2 bags and MCAP files in ``predict``
+rerun      rerun-sdk                        ``predict --rerun FILE.rrd``
+app        gradio                           ``geomprompt app``, the local web app
 all        all of the above
 ========== ================================ ===========================================
 """
@@ -32,6 +35,11 @@ EXTRAS: dict[str, str] = {
     "transformers": "baselines",
     "tensorboard": "train",
     "matplotlib": "reports",
+    "rosbags": "robot",
+    "mcap": "robot",
+    "rerun": "rerun",
+    "gradio": "app",
+    "gradio_client": "app",
 }
 
 #: Packages a single option needs beyond its extra (``export --dynamo``).
