@@ -20,6 +20,7 @@ that decodes depth, :func:`geomprompt.data.dataset.decode_depth`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import sys
 from collections.abc import Iterable, Sequence
@@ -41,9 +42,11 @@ __all__ = [
     "in_range",
     "output_file",
     "output_folder",
+    "own_output",
     "positive",
     "warn",
     "warn_once",
+    "writable",
 ]
 
 
@@ -67,10 +70,17 @@ def _values(value: Any) -> list[Any]:
     return list(value) if isinstance(value, (list, tuple)) else [value]
 
 
+def _check_finite(cfg: Any, name: str) -> None:
+    """The field ``name`` holds no ``inf`` / ``nan`` (YAML ``.inf`` included)."""
+    if not all(not isinstance(v, float) or math.isfinite(v) for v in _values(getattr(cfg, name))):
+        raise _fail(cfg, name, "a finite number")
+
+
 def at_least(cfg: Any, low: float, *names: str) -> None:
     """Each field ``names`` of ``cfg`` (a number or a list of them) is ``>= low`` (``None``
     passes: it means "default")."""
     for name in names:
+        _check_finite(cfg, name)
         if not all(v >= low for v in _values(getattr(cfg, name))):
             raise _fail(cfg, name, f"a value >= {low:g}")
 
@@ -79,6 +89,7 @@ def positive(cfg: Any, *names: str) -> None:
     """Each field ``names`` of ``cfg`` (a number or a list of them) is ``> 0`` (``None``
     passes)."""
     for name in names:
+        _check_finite(cfg, name)
         if not all(v > 0 for v in _values(getattr(cfg, name))):
             raise _fail(cfg, name, "a positive value (> 0)")
 
@@ -89,6 +100,7 @@ def in_range(cfg: Any, low: float, high: float, *names: str, open_low: bool = Fa
     for name in names:
         value = getattr(cfg, name)
         values = _values(value)
+        _check_finite(cfg, name)
         lower_ok = (lambda v: v > low) if open_low else (lambda v: v >= low)
         if not all(lower_ok(v) and v <= high for v in values):
             bracket = "(" if open_low else "["
@@ -174,6 +186,90 @@ def output_folder(flag_name: str, path: str | os.PathLike | None) -> None:
                     "wrote before): choose another path"
                 )
             break
+
+
+#: What marks a folder as a dataset or a training run (see :func:`own_output`), and the
+#: commands that write each.
+_FOLDER_KINDS = (
+    ("a training run folder (best/, last/)", ("best", "last", ".last.old"), ("train", "train-segmenter")),
+    ("a dataset folder (RGB/, Depth/, train.txt)", ("RGB", "train.txt", "test.txt"), ("synth",)),
+)  # fmt: skip
+#: Room left in a file name for what is written beside an output (``.config.yaml``, ...).
+_NAME_ROOM = 20
+
+
+def own_output(cfg: Any) -> None:
+    """``cfg.out`` (when ``cfg`` has one) can be written and is this command's to write: its
+    name fits the file system, the nearest existing folder above it is writable, and it holds
+    no other command's results (a dataset, a training run, a ``config.yaml`` written by
+    another command); else a ``ValueError`` naming ``--out``. The same output of the same
+    command is left to the command (``--resume``, ``--force``)."""
+    from geomprompt.config import command_of, written_by
+
+    out = getattr(cfg, "out", None)
+    if not out:
+        return
+    p = Path(out)
+    writable("--out", p)
+    command = command_of(type(cfg))
+    if p.is_dir():
+        for what, markers, commands in _FOLDER_KINDS:
+            if command not in commands and any((p / m).exists() for m in markers):
+                raise ValueError(
+                    f"--out {p} is {what}, which `geomprompt {command}` does not write: choose "
+                    "a new folder (nothing there was changed)"
+                )
+    config = p / "config.yaml" if p.is_dir() else p.with_suffix(".config.yaml")
+    other = written_by(config, type(cfg)) if config.is_file() else None
+    if other is not None:
+        whose = "another command" if other == "another command" else f"`geomprompt {other}`"
+        raise ValueError(
+            f"--out {p} holds the results of {whose} ({config}), which `geomprompt {command}` "
+            "would overwrite: choose a new --out (nothing there was changed)"
+        )
+
+
+def writable(flag_name: str, path: str | os.PathLike) -> None:
+    """``path`` (a file or folder to write, existing or not) can be created: each name in it
+    fits the file system and the nearest existing folder above it (or ``path``) is writable;
+    else a ``ValueError`` naming ``flag_name``."""
+    p = Path(path)
+    existing = next((c for c in (p, *p.parents) if c.exists()), Path("."))
+    folder = existing if existing.is_dir() else existing.parent
+    try:
+        name_max = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in p.parts:
+        room = _NAME_ROOM if part == p.name else 0
+        if len(part.encode()) + room > name_max:
+            raise ValueError(
+                f"{flag_name}: the name {part[:40]}... is {len(part.encode())} bytes, longer "
+                f"than the {name_max - room} this file system allows here: choose a shorter name"
+            )
+    if existing.is_file():
+        ok = os.access(existing, os.W_OK)
+    else:
+        ok = _can_create_in(existing)
+    if not ok:
+        raise ValueError(
+            f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
+            "no permission): choose a folder you can write to"
+        )
+
+
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried, as permissions alone do not say
+    it for read-only file systems or root)."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".geomprompt-write-test-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(name)
+    return True
 
 
 def checkpoint_in_use(
@@ -317,8 +413,10 @@ def crop_note(
         return None
     h, w = largest
     sh, sw = max(1, round(h * top)), max(1, round(w * top))
+    fit = (h, w) if top >= 1 else (sh, sw)  # a crop every scaled image fills
     return (
         f"--crop {crop[0]}x{crop[1]} (HxW) is larger than every training image even at the "
         f"largest --scales {top:g} (largest image {h}x{w}, {sh}x{sw} scaled): every crop is "
-        f"mostly padding; pass --crop {min(crop[0], h)}x{min(crop[1], w)} or smaller"
+        f"mostly padding; pass --crop {min(crop[0], fit[0])}x{min(crop[1], fit[1])} or smaller"
+        + ("" if top >= 1 else " (or --scales up to 1)")
     )

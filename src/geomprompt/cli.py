@@ -55,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
 _USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError)
 
 
+def _for_user(err: BaseException) -> bool:
+    """Whether ``err`` carries a message for the user: our errors (``ValueError`` and file
+    errors) and errors that say so (``for_user = True``, e.g. a training that stopped)."""
+    return isinstance(err, _USER_ERRORS) or getattr(err, "for_user", False) is True
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -74,8 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"geomprompt {args.command}: {message}", file=sys.stderr)
         return 2
-    except _USER_ERRORS as err:
-        if os.environ.get("GEOMPROMPT_DEBUG"):
+    except Exception as err:
+        if not _for_user(err) or os.environ.get("GEOMPROMPT_DEBUG"):
             raise
         print(f"geomprompt {args.command}: error: {err}", file=sys.stderr)
         print("(set GEOMPROMPT_DEBUG=1 for the full traceback)", file=sys.stderr)

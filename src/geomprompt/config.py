@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Callable, Sequence
@@ -27,13 +28,16 @@ import yaml
 __all__ = [
     "add_config_arguments",
     "check_config",
+    "command_of",
     "config_from_args",
     "config_from_mapping",
+    "config_differences",
     "config_from_yaml_text",
     "data_field",
     "device_field",
     "dump_yaml",
     "flag",
+    "given",
     "load_yaml",
     "option",
     "out_field",
@@ -46,6 +50,7 @@ __all__ = [
     "to_flags",
     "workers_field",
     "write_config",
+    "written_by",
 ]
 
 
@@ -267,10 +272,14 @@ def config_from_args(args: argparse.Namespace, cls: type) -> Any:
         positional = getattr(args, f"_{f.name}_positional", None)
         if positional not in (None, []):
             values[f.name] = positional
-        given = getattr(args, f.name, None)
-        if given is not None:
-            values[f.name] = given
-    return config_from_mapping(values, cls)
+        flag_value = getattr(args, f.name, None)
+        if flag_value is not None:
+            values[f.name] = flag_value
+    cfg = config_from_mapping(values, cls)
+    from geomprompt.checks import own_output
+
+    own_output(cfg)
+    return cfg
 
 
 def config_from_mapping(values: dict[str, Any], cls: type) -> Any:
@@ -284,6 +293,7 @@ def config_from_mapping(values: dict[str, Any], cls: type) -> Any:
         hints = ", ".join(f"{u} (did you mean {c[0]}?)" if c else u for u, c in close.items())
         raise ValueError(f"unknown setting(s) {hints}; valid ones: {', '.join(names)}")
     cfg = cls(**values)
+    cfg._given = frozenset(values)  # read by given(): checks of flags that conflict
     for f in fields(cls):
         value = getattr(cfg, f.name)
         if f.metadata.get("required") and value in (None, "", []):
@@ -313,8 +323,10 @@ def check_config(cfg: Any) -> Any:
 def load_yaml(path: str | Path, cls: type) -> dict[str, Any]:
     """Read a YAML config and check its keys and value types against ``cls``."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"--config {path} is a folder; expected a YAML file of settings")
     if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
+        raise FileNotFoundError(f"--config {path} does not exist; expected a YAML file of settings")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as err:
@@ -374,8 +386,48 @@ def _typed_value(path: Path, key: str, value: Any, kind: type, item: type | None
     return value
 
 
+#: The first line of every ``config.yaml`` written here: which command's settings it holds.
+_HEADER = "# geomprompt {command}: the resolved settings (a --config file for it)\n"
+_HEADER_RE = re.compile(r"# geomprompt ([\w.-]+): the resolved settings")
+
+
+def command_of(cls: type) -> str:
+    """The command a config class is for (``SynthConfig`` -> ``synth``), read from its
+    docstring (which starts with ````geomprompt CMD````); the class name for other classes."""
+    found = re.match(r"\s*``geomprompt ([\w-]+)", cls.__dict__.get("__doc__") or "")
+    return found.group(1) if found else cls.__name__
+
+
 def dump_yaml(cfg: Any) -> str:
-    return yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
+    """``cfg`` as YAML text, headed by a comment naming its command (:func:`written_by`)."""
+    header = _HEADER.format(command=command_of(type(cfg)))
+    return header + yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
+
+
+def written_by(path: str | Path, cls: type) -> str | None:
+    """The command whose settings the config file ``path`` holds when it is not ``cls``'s
+    command; ``None`` when it is (or ``path`` is no readable mapping). A file without our
+    header counts as ``cls``'s unless it has keys ``cls`` does not know."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+    header = _HEADER_RE.match(text)
+    if header:
+        return None if header.group(1) == command_of(cls) else header.group(1)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError:
+        return None
+    if isinstance(data, dict) and set(data) - {f.name for f in fields(cls)}:
+        return "another command"
+    return None
+
+
+def given(cfg: Any) -> frozenset[str]:
+    """The fields of ``cfg`` set explicitly (a flag or a ``--config`` key), when ``cfg`` was
+    made by :func:`config_from_args` / :func:`config_from_mapping`; else empty."""
+    return getattr(cfg, "_given", frozenset())
 
 
 def config_from_yaml_text(text: str, cls: type) -> Any:
@@ -385,9 +437,46 @@ def config_from_yaml_text(text: str, cls: type) -> Any:
     return cls(**{k: v for k, v in data.items() if k in known})
 
 
+def _same(a: Any, b: Any) -> bool:
+    """Equal settings; two paths are equal when they name the same file."""
+    if a == b:
+        return True
+    if isinstance(a, str) and isinstance(b, str):
+        return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
+        return all(_same(x, y) for x, y in zip(a, b))
+    return False
+
+
+def config_differences(path: str | Path, cfg: Any, ignore: Sequence[str] = ()) -> list[str]:
+    """The fields (but ``ignore``) whose value in the config file ``path`` (as
+    :func:`write_config` wrote it) differs from ``cfg``'s, as ``"--flag OLD there, NEW now"``;
+    empty when ``path`` does not exist."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    written = config_from_yaml_text(path.read_text(), type(cfg))
+    out = []
+    for f in fields(cfg):
+        if f.name in ignore or f.name.startswith("_"):
+            continue
+        old, new = getattr(written, f.name), getattr(cfg, f.name)
+        if not _same(old, new):
+            out.append(f"{flag(f.name)} {_show(old)} there, {_show(new)} now")
+    return out
+
+
 def write_config(cfg: Any, path: str | Path) -> Path:
-    """Write the resolved ``cfg`` as YAML to ``path``, atomically."""
+    """Write the resolved ``cfg`` as YAML to ``path``, atomically; a ``path`` that holds
+    another command's settings is refused (``FileExistsError``), never replaced."""
     from geomprompt.utils import atomic_write
+
+    other = written_by(path, type(cfg)) if Path(path).is_file() else None
+    if other is not None:
+        raise FileExistsError(
+            f"{path} holds the settings of `geomprompt {other}`, not of "
+            f"`geomprompt {command_of(type(cfg))}`: write to another --out"
+        )
 
     text = dump_yaml(cfg)
     return atomic_write(path, lambda p: p.write_text(text))

@@ -96,13 +96,17 @@ def _split_file(root: Path, split: str | os.PathLike) -> Path:
             return path
         raise DatasetError(
             f"split file {path} does not exist; expected root/{split}.txt with one line per "
-            "image (RGB/<name>.jpg), or pass split= a path to a list file"
+            "image (RGB/<name>.jpg), or give the split as a path to a list file (--split, "
+            "--val-split of training)"
         )
     path = Path(split)
     if not path.is_absolute() and not path.is_file():
         path = root / path
     if not path.is_file():
-        raise DatasetError(f"split list {split} does not exist (looked at {path})")
+        raise DatasetError(
+            f"split list {split} does not exist (looked at {path}); expected a list file with "
+            "one line per image (RGB/<name>.jpg), given to --split (--val-split of training)"
+        )
     return path
 
 
@@ -112,6 +116,11 @@ def read_split(root: Path, split: str | os.PathLike) -> list[Entry]:
     Raises:
         DatasetError: missing folder or split file, malformed line, missing files, empty split.
     """
+    if root.exists() and not root.is_dir():
+        raise DatasetError(
+            f"dataset folder {root} is a file; expected a folder in the SUN RGB-D / NYUv2 layout "
+            "(RGB/, Depth/, labels/, train.txt, test.txt): pass the folder to --data"
+        )
     if not root.is_dir():
         raise DatasetError(f"dataset folder {root} does not exist")
     path = _split_file(root, split)
@@ -293,7 +302,8 @@ def load_label(path: Path, num_classes: int, source: str = "") -> np.ndarray:
         raise DatasetError(
             f"label map {path} holds value {value}, but there are {num_classes} classes "
             f"(from {source or 'the class list'}), so stored labels must be 0..{num_classes} "
-            "(or 255); add a classes.txt listing all classes or pass classes="
+            f"(or 255); add a classes.txt to {path.parent.parent} listing every class, one "
+            "name per line"
         )
     return np.where((raw == 0) | (raw == 255), IGNORE_INDEX, raw - 1)
 

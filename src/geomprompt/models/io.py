@@ -103,6 +103,12 @@ def _config_in(directory: Path) -> dict[str, Any]:
         config = json.loads((directory / CONFIG_NAME).read_text())
     except json.JSONDecodeError as err:
         raise CheckpointError(f"{directory / CONFIG_NAME} is not valid JSON: {err}") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(
+            f"{directory / CONFIG_NAME} holds a JSON {type(config).__name__}, not the mapping a "
+            "geomprompt checkpoint config is: pass the folder `geomprompt train` or "
+            "`train-segmenter` wrote (or save_pretrained)"
+        )
     if config.get("format") != FORMAT or "model" not in config:
         raise CheckpointError(f"{directory / CONFIG_NAME} is not a geomprompt checkpoint config")
     return config

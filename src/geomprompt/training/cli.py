@@ -62,12 +62,35 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
                 "checkpoint (config.yaml, no last/ or best/): starting it again"
             )
         force = True
+    if resume:
+        _check_resume(cfg, force)
     if cfg.data is not None and not resume:
         entries = RGBDDataset(cfg.data, "train").entries
         note = checks.crop_note(checks.hw(cfg, "crop"), cfg.scales, (e.rgb for e in entries))
         if note:
             checks.warn(command, note)
     return force
+
+
+#: Settings a resumed run may change: where and how fast it runs, how often it reports.
+RESUME_MAY_CHANGE = ("out", "device", "workers", "precision", "log_every", "checkpoint_every")
+
+
+def _check_resume(cfg: TrainConfig, force: bool) -> None:
+    """``--resume`` continues the run in ``cfg.out`` with the settings it was started with:
+    other settings (but :data:`RESUME_MAY_CHANGE`) are an error unless ``force``."""
+    from geomprompt.config import config_differences
+
+    written = Path(str(cfg.out)) / "config.yaml"
+    if isinstance(cfg, PromptTrainConfig):
+        cfg = apply_ablation(cfg)  # what the run wrote
+    changed = config_differences(written, cfg, RESUME_MAY_CHANGE)
+    if changed and not force:
+        raise ValueError(
+            f"--resume: {cfg.out} was started with other settings ({'; '.join(changed)}): "
+            f"resume with its own (--config {written} --resume), or add --force to go on with "
+            "these"
+        )
 
 
 def _check_encoder(cfg: PromptTrainConfig) -> None:

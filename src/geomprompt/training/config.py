@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 from geomprompt.config import (
     data_field,
@@ -27,6 +28,7 @@ __all__ = [
     "PromptTrainConfig",
     "SegmenterTrainConfig",
     "TrainConfig",
+    "ABLATION_SETTINGS",
     "apply_ablation",
 ]
 
@@ -120,6 +122,8 @@ class PromptTrainConfig(TrainConfig):
 
         super().check()
         c.positive(self, "lr_encoder", "lr_decoder", "scale_start", "scale_end")
+        c.in_range(self, 0, 1, "lr_encoder", "lr_decoder", open_low=True)
+        _check_ablation(self)
         c.at_least(self, 0, "tv_weight", "l1_weight")
         c.at_least(self, 1, "input_scale")
         c.at_least(self, 16, "image_size")
@@ -160,6 +164,7 @@ class SegmenterTrainConfig(TrainConfig):
 
         super().check()
         c.positive(self, "lr")
+        c.in_range(self, 0, 1, "lr", open_low=True)
         c.at_least(self, 0, "decoder_channels")
         c.positive(self, "depth_prior_weight")
         if self.depth_prior_weight != 1.0 and not self.segmenter.startswith("dformerv2"):
@@ -174,14 +179,36 @@ class SegmenterTrainConfig(TrainConfig):
             )
 
 
+#: The switches each ``--ablation`` stands for.
+ABLATION_SETTINGS: dict[str, dict[str, Any]] = {
+    "": {},
+    "constant_scale": {"constant_scale": True},
+    "no_adapter": {"use_adapter": False},
+    "no_lowpass": {"use_lowpass": False},
+    "no_regularisers": {"tv_weight": 0.0, "l1_weight": 0.0},
+    "frozen_vit": {"freeze_encoder": True},
+}
+
+
+def _check_ablation(cfg: PromptTrainConfig) -> None:
+    """A flag given explicitly (or in ``--config``) that ``--ablation`` would override with
+    another value is an error naming both."""
+    from geomprompt.config import flag, given
+
+    for name, value in ABLATION_SETTINGS[cfg.ablation].items():
+        if name in given(cfg) and getattr(cfg, name) != value:
+            shown = getattr(cfg, name)
+            text = (
+                (flag(name) if shown else "--no-" + flag(name)[2:])
+                if isinstance(shown, bool)
+                else f"{flag(name)} {shown}"
+            )
+            raise ValueError(
+                f"--ablation {cfg.ablation} sets {flag(name)} to {value}, but {text} was given: "
+                "drop one of the two"
+            )
+
+
 def apply_ablation(cfg: PromptTrainConfig) -> PromptTrainConfig:
     """Turn ``cfg.ablation`` into the switches it stands for."""
-    changes = {
-        "": {},
-        "constant_scale": {"constant_scale": True},
-        "no_adapter": {"use_adapter": False},
-        "no_lowpass": {"use_lowpass": False},
-        "no_regularisers": {"tv_weight": 0.0, "l1_weight": 0.0},
-        "frozen_vit": {"freeze_encoder": True},
-    }[cfg.ablation]
-    return dataclasses.replace(cfg, **changes)
+    return dataclasses.replace(cfg, **ABLATION_SETTINGS[cfg.ablation])

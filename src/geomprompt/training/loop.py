@@ -49,6 +49,15 @@ from geomprompt.utils import write_json
 class TrainingError(RuntimeError):
     """Training stopped; the message says at which step and batch, and what was kept."""
 
+    for_user = True  # the console script prints the message as one line (exit 2)
+
+
+def _kept(run: Path) -> str:
+    """What a stopped run keeps: its ``last/`` checkpoint, or nothing yet."""
+    if (run / "last").is_dir():
+        return f"the last good checkpoint is {run / 'last'}"
+    return f"no checkpoint was written to {run} yet"
+
 
 @torch.no_grad()
 def ema_update(ema: nn.Module, model: nn.Module, rate: float) -> None:
@@ -148,7 +157,6 @@ def _set_up(
     run = Path(cfg.out)
     if info.is_main:
         prepare_run_dir(run, resume, force)
-        write_config(cfg, run / "config.yaml")
     D.barrier()
     seed_everything(cfg.seed)  # identical initialisation on every rank
     train_set, val_set = task.build(cfg, device, info)
@@ -181,6 +189,9 @@ def _set_up(
         log=ScalarLog(None),
     )
     progress = _restore(t) if resume else Progress()
+    if info.is_main:  # only once the run is known to start (a refused --resume keeps its own)
+        write_config(cfg, run / "config.yaml")
+    D.barrier()
     if info.enabled:
         t.net = DDP(module, device_ids=[device.index] if device.type == "cuda" else None)
     t.log = ScalarLog(run / "tb" if info.is_main else None)
@@ -284,7 +295,7 @@ def _forward_backward(
             names = list(batch.get("name", []))
             raise TrainingError(
                 f"non-finite loss at optimizer step {step} (epoch {epoch}, micro-batch "
-                f"{m}) on images {names}; the last good checkpoint is {t.run / 'last'}. "
+                f"{m}) on images {names}; {_kept(t.run)}. "
                 "Lower the learning rate, or try --precision fp32."
             )
         t.scaler.scale(loss / t.accum).backward()
