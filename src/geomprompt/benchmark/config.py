@@ -94,6 +94,10 @@ class BenchConfig:
         """``--models``, ``--fast-paths`` and ``--segmenter`` name things bench has."""
         from geomprompt.benchmark.fast import FAST_PATHS
 
+        if not self.models:
+            raise ValueError(
+                f"--models: expected at least one row to measure, from {', '.join(DEFAULT_MODELS)}"
+            )
         unknown = sorted(set(self.models) - set(DEFAULT_MODELS))
         if unknown:
             raise ValueError(

@@ -53,12 +53,46 @@ def _add(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, SynthConfig)
 
 
+#: Memory the generator holds per pixel of one image (measured: about 115 bytes at 960x1280).
+_BYTES_PER_PIXEL = 150
+
+
+def _available_memory() -> int:
+    """Bytes of memory available now (``MemAvailable``), else the physical memory."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _check_memory(cfg: SynthConfig) -> None:
+    """``--size`` (times ``--jobs``) fits in memory: else an error with the estimate, before
+    anything is written."""
+    from geomprompt.utils import parse_hw
+
+    h, w = parse_hw(cfg.size)
+    need = h * w * _BYTES_PER_PIXEL * cfg.jobs
+    have = _available_memory()
+    if need > have:
+        raise ValueError(
+            f"--size {cfg.size}: generating {cfg.jobs} image(s) at a time needs about "
+            f"{need / 2**30:.3g} GiB of memory, but {have / 2**30:.3g} GiB are available: choose "
+            "a smaller --size (or fewer --jobs)"
+        )
+
+
 def synth(cfg: SynthConfig) -> Path:
     """Write the scenes ``cfg`` describes (and its ``config.yaml``); returns the folder."""
     from geomprompt.data.synth import generate_dataset
     from geomprompt.data.synth.writer import prepare_dataset_dir
     from geomprompt.utils import parse_hw
 
+    _check_memory(cfg)
     prepare_dataset_dir(cfg.out, cfg.force)
     out = generate_dataset(
         cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs

@@ -67,8 +67,10 @@ def _add(p: argparse.ArgumentParser) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from geomprompt.demo import run_demo
+    from geomprompt.demo.run import check_demo_inputs
 
     cfg = config_from_args(args, DemoConfig)
+    check_demo_inputs(cfg.out, cfg.data)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     write_config(cfg, Path(cfg.out) / "config.yaml")
     run_demo(**{**dataclasses.asdict(cfg), "segmenters": tuple(cfg.segmenters)})

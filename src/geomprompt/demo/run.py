@@ -69,6 +69,7 @@ def run_demo(
     from geomprompt import runtime
 
     plan = plan or (QUICK if quick else FULL)
+    check_demo_inputs(out, data)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
@@ -246,6 +247,22 @@ def demo_precision(plan: DemoPlan, device: Any) -> DemoPlan:
         print("[demo] this CPU has no bf16 hardware (AVX512-BF16/AMX): the demo runs in fp32")
         return dataclasses.replace(plan, precision="fp32")
     return plan
+
+
+def check_demo_inputs(out: str | os.PathLike, data: str | os.PathLike | None) -> None:
+    """``out`` can be the demo's folder and ``data`` (when given) is a dataset with a train and
+    a test split, checked before any job starts (errors name ``--out`` / ``--data``)."""
+    from geomprompt import checks
+    from geomprompt.data import RGBDDataset
+
+    checks.output_folder("--out", out)
+    if data is None:
+        return
+    try:
+        for split in ("train", "test"):
+            RGBDDataset(data, split)
+    except ValueError as err:
+        raise ValueError(f"--data {data}: {err}") from None
 
 
 def _synth(data: Path, plan: DemoPlan, seed: int) -> str:

@@ -40,16 +40,53 @@ def _check_inputs(cfg: EvalOptions, command: str, reads_depth: bool) -> None:
     if reads_depth and isinstance(cfg.data, str) and Path(cfg.data).is_dir():
         from geomprompt.data import RGBDDataset
 
-        RGBDDataset(cfg.data, cfg.split)
+        dataset = RGBDDataset(cfg.data, cfg.split)
+        if cfg.scales and len(dataset):
+            _check_scales(cfg.scales, dataset.entries[0].rgb)
+
+
+#: The smallest side (pixels) a test-time scale may make of an image.
+_MIN_SCALED_SIDE = 8
+
+
+def _check_scales(scales: list[float], image: Path) -> None:
+    """The smallest of ``--scales`` leaves the image (its first one) at least
+    :data:`_MIN_SCALED_SIDE` pixels a side."""
+    from PIL import Image
+
+    with Image.open(image) as img:
+        w, h = img.size
+    low = min(scales)
+    sh, sw = round(h * low), round(w * low)
+    if min(sh, sw) < _MIN_SCALED_SIDE:
+        smallest = _MIN_SCALED_SIDE / min(h, w)
+        raise ValueError(
+            f"--scales {low:g} makes the {h}x{w} images {sh}x{sw}: expected scales of at least "
+            f"{smallest:.2g} (each side {_MIN_SCALED_SIDE} pixels or more)"
+        )
 
 
 def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     """Evaluate as ``cfg`` says and write ``cfg.out`` (the result), its ``.config.yaml`` and,
     with ``examples``, its ``.examples.npz``; returns the result (on every process)."""
     from geomprompt import checks, runtime
+    from geomprompt.evaluation.depth_sources import DEPTH_SOURCES, check_source_arguments
     from geomprompt.evaluation.evaluate import evaluate, write_result
 
     checks.output_file("--out", cfg.out, "result.json")
+    if Path(cfg.out).is_file() and not cfg.force:
+        raise FileExistsError(
+            f"--out {cfg.out} already holds a result: pass --force to replace it (and its "
+            ".config.yaml), or choose another --out"
+        )
+    if cfg.depth_source in DEPTH_SOURCES:  # auto checks its own flags
+        check_source_arguments(
+            cfg.depth_source,
+            cfg.corruption,
+            cfg.severity,
+            cfg.prompt_checkpoint,
+            cfg.recovery_checkpoint,
+        )
     _check_inputs(cfg, "eval", cfg.depth_source in _READS_DEPTH)
     with runtime.process_group(cfg.device) as info:
         options = evaluate_kwargs(cfg)

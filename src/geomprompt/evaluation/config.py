@@ -94,6 +94,7 @@ class EvalConfig(EvalOptions):
     out: str | None = out_field(
         "result JSON to write (the resolved config goes beside it as .config.yaml)"
     )
+    force: bool = option(False, "replace a result already at --out")
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -114,7 +115,10 @@ class SweepConfig(EvalOptions):
     corruptions: list[str] | None = option(None, "corruptions to sweep (none: all seven)")
     severities: list[float] = option(list(DEFAULT_SEVERITIES), "severities per corruption")
     sources: list[str] = option(["broken", "recovery"], "corrupted-depth sources to compare")
-    references: list[str] = option([], "clean reference lines, e.g. gt,zeros")
+    references: list[str] = option(
+        [],
+        "clean reference lines: gt, zeros or the handcrafted luminance, laplacian, scharr, canny",
+    )
     resume: bool = option(True, "reuse cells already computed with the same settings")
     figure: bool = option(True, "draw robustness.png")
     out: str | None = out_field("output folder (cells/, sweep.json, sweep.csv, robustness.png)")
@@ -129,6 +133,24 @@ class SweepConfig(EvalOptions):
         bad = [s for s in self.sources if s not in ("broken", "recovery")]
         if bad:
             raise ValueError(f"--sources takes broken and/or recovery, got {bad}")
+        if not self.sources:
+            raise ValueError("--sources: expected broken and/or recovery")
+        if self.corruptions is not None and not self.corruptions:
+            raise ValueError("--corruptions: expected at least one corruption (none given: all)")
+        from geomprompt.baselines.sources import source_names
+
+        allowed = source_names("reference", "control")
+        bad = [r for r in self.references if r not in allowed]
+        if bad:
+            import difflib
+
+            close = difflib.get_close_matches(bad[0], allowed, n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(
+                f"--references {','.join(bad)}{hint}: a sweep draws clean references that need "
+                f"no model: {', '.join(allowed)}; evaluate the others with `geomprompt eval` "
+                "and pass both to `geomprompt report`"
+            )
 
 
 def evaluate_kwargs(cfg: EvalOptions) -> dict[str, Any]:

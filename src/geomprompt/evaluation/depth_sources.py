@@ -32,6 +32,7 @@ __all__ = [
     "DepthFrame",
     "DepthSource",
     "build_depth_source",
+    "check_source_arguments",
 ]
 
 #: Every ``--depth-source``, with a one-line description (from the registry,
@@ -70,7 +71,7 @@ def _load_prompt(
     return ckpt.module, ckpt.info
 
 
-def _check_arguments(
+def check_source_arguments(
     name: str, corruption: str | None, severity: float | None, prompt: Any, recovery: Any
 ) -> None:
     """The flags ``name`` takes and needs: a ``ValueError`` naming the one to add or drop."""
@@ -88,10 +89,11 @@ def _check_arguments(
             raise ValueError(
                 f"unknown corruption {corruption!r}; choose one of {', '.join(list_corruptions())}"
             )
-    elif corruption is not None:
+    elif corruption is not None or severity is not None:
+        given = "--corruption" if corruption is not None else "--severity"
         raise ValueError(
-            f"--corruption applies to the broken and recovery sources only, not {name}; use "
-            "--depth-source broken to evaluate the corrupted depth itself"
+            f"{given} applies to the broken and recovery sources only, not {name}: drop it, or "
+            "use --depth-source broken to evaluate the corrupted depth itself"
         )
     for flag, given in (("--prompt-checkpoint", prompt), ("--recovery-checkpoint", recovery)):
         if given is not None and name not in PROMPT_SOURCES:
@@ -190,7 +192,7 @@ def build_depth_source(
             segmenter, prompt_checkpoint, recovery_checkpoint, router, corruption, severity,
             device, seed,
         )  # fmt: skip
-    _check_arguments(name, corruption, severity, prompt_checkpoint, recovery_checkpoint)
+    check_source_arguments(name, corruption, severity, prompt_checkpoint, recovery_checkpoint)
     prompt, info = None, {}
     if name in PROMPT_SOURCES:
         checkpoint = prompt_checkpoint if name == "geomprompt" else recovery_checkpoint

@@ -39,6 +39,24 @@ def _prompt_of(cfg: ExportConfig):
     return load_prompt(cfg.prompt_checkpoint, "geomprompt", cfg.segmenter)
 
 
+def _check_calibration_data(cfg: ExportConfig) -> None:
+    """``--calibration-data`` is used by an INT8 OpenVINO export only, and is a dataset with a
+    train split: both checked before the conversion."""
+    if cfg.calibration_data is None:
+        return
+    if cfg.format != "openvino" or cfg.quantize != "int8":
+        raise ValueError(
+            "--calibration-data is read by --format openvino --quantize int8 only: drop it, or "
+            "add those flags"
+        )
+    from geomprompt.data import RGBDDataset
+
+    try:
+        RGBDDataset(cfg.calibration_data, "train")
+    except ValueError as err:
+        raise ValueError(f"--calibration-data {cfg.calibration_data}: {err}") from None
+
+
 def _require_backend(cfg: ExportConfig) -> None:
     """The packages ``cfg`` needs, before any work: onnx (its graph is checked with it),
     onnxruntime (verification), openvino and, for INT8, nncf."""
@@ -84,6 +102,7 @@ def run_export(
     if cfg.segmenter_checkpoint is not None and not Path(cfg.segmenter_checkpoint).exists():
         raise FileNotFoundError(f"--segmenter-checkpoint {cfg.segmenter_checkpoint} does not exist")
     checks.checkpoints_in_use(cfg, "export")
+    _check_calibration_data(cfg)
     ckpt = _prompt_of(cfg)
     suffix = ".xml" if cfg.format == "openvino" else ".onnx"
     target = Path(str(cfg.out)).with_suffix(suffix)

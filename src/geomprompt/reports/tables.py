@@ -127,6 +127,29 @@ def _is_result(obj: Any) -> bool:
     return isinstance(obj, dict) and "miou" in obj and "depth_source" in obj
 
 
+#: Keys every result needs and keys that must be numbers (``None`` allowed) where present.
+_NEEDED = ("segmenter", "depth_source", "miou")
+_NUMBERS = ("miou", "miou_present", "pixel_accuracy", "mean_accuracy", "severity")
+
+
+def _check_result(file: Path, r: dict[str, Any]) -> None:
+    """A result as ``geomprompt eval`` / ``sweep`` write it, else a ``ValueError`` naming the
+    file and the key."""
+    missing = [k for k in _NEEDED if r.get(k) in (None, "")]
+    if missing:
+        raise ValueError(
+            f"result {file} has no {', '.join(repr(k) for k in missing)}; expected a JSON as "
+            "`geomprompt eval` / `sweep` write it (write it again, or leave the file out)"
+        )
+    for key in _NUMBERS:
+        value = r.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ValueError(
+                f"result {file}: {key!r} is {value!r}, expected a number; write the result "
+                "again with `geomprompt eval`, or leave the file out"
+            )
+
+
 def load_results(
     paths: Iterable[str | os.PathLike], skipped: list[tuple[str, str]] | None = None
 ) -> list[dict[str, Any]]:
@@ -162,6 +185,8 @@ def load_results(
             if why is None:
                 items = obj if isinstance(obj, list) else [obj]
                 results = [item for item in items if _is_result(item)]
+                for item in results:
+                    _check_result(f, item)
                 found += [{**item, "_file": str(f)} for item in results]
                 if not results:
                     why = "holds no eval / sweep result (no 'miou' and 'depth_source' keys)"

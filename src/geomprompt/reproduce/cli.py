@@ -78,6 +78,15 @@ class ReproduceConfig:
     seed: int = seed_field("seed of every training and evaluation")
     workers: int = workers_field()
 
+    def check(self) -> None:
+        """An empty ``--experiments`` plans nothing: an error (see
+        :func:`geomprompt.config.check_config`)."""
+        if not self.experiments:
+            raise ValueError(
+                f"--experiments: expected at least one experiment, e.g. {', '.join(EXPERIMENTS)} "
+                "(`geomprompt reproduce --list`)"
+            )
+
 
 def plan_from_config(cfg: ReproduceConfig, out: str | None = None):
     """The plan of ``cfg``: the paper's segmenters with the given files and settings."""

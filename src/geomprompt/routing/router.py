@@ -163,9 +163,16 @@ class Router:
         policies = {k: RoutePolicy.from_dict(v) for k, v in data["policies"].items()}
         smooth = data.get("smoothing", {})
         smoother = RouteSmoother(int(smooth.get("to_safer", 2)), int(smooth.get("to_riskier", 3)))
-        return cls(
-            estimators, policies, data.get("estimator", "stats"), smoother, data.get("info", {})
-        )
+        estimator = data.get("estimator", "stats")
+        for name, where_from in ((estimator, estimators), (estimator, policies)):
+            if name not in where_from:
+                kind = "health estimator" if where_from is estimators else "fitted policy"
+                raise ValueError(
+                    f"{where} uses the estimator {name!r}, but holds no {kind} of that name (it "
+                    f"has {', '.join(where_from) or 'none'}); fit it again with "
+                    "`geomprompt fit-router`"
+                )
+        return cls(estimators, policies, estimator, smoother, data.get("info", {}))
 
 
 def load_router(path: str | os.PathLike | Router | None) -> Router:

@@ -54,6 +54,7 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
     from geomprompt.data import RGBDDataset
 
     check_config(cfg)
+    _check_segmenter(cfg.segmenter)
     checks.output_folder("--out", cfg.out)
     if _restartable(cfg.out, resume, force):
         if os.environ.get("RANK", "0") == "0":
@@ -70,6 +71,22 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
         if note:
             checks.warn(command, note)
     return force
+
+
+def _check_segmenter(name: str | None) -> None:
+    """``--segmenter`` names a registered segmenter (DFormer, DFormerv2 or GeminiFusion)."""
+    from geomprompt.models import list_models
+    from geomprompt.models.segmenter import SEGMENTER_FAMILIES
+
+    names = [n for n in list_models() if n.split("_")[0] in SEGMENTER_FAMILIES]
+    if name not in names:
+        import difflib
+
+        close = difflib.get_close_matches(str(name), names, n=3, cutoff=0.5) or names[:3]
+        raise ValueError(
+            f"--segmenter {name} is not a segmenter; expected a registered DFormer, DFormerv2 "
+            f"or GeminiFusion name (`geomprompt models`), e.g. {', '.join(close)}"
+        )
 
 
 #: Settings a resumed run may change: where and how fast it runs, how often it reports.

@@ -68,7 +68,29 @@ class Subset(Dataset):
 
 
 def split_train_val(cfg: TrainConfig):
-    """``(train, val)`` datasets as ``cfg.val_split`` asks (raw samples, no transform)."""
+    """``(train, val)`` datasets as ``cfg.val_split`` asks (raw samples, no transform); the
+    validation labels are read once here, so a bad one stops the run before its first
+    epoch, not after it."""
+    train, val = _split(cfg)
+    _check_labels(val)
+    return train, val
+
+
+def _check_labels(dataset) -> None:
+    """Read every label map of ``dataset`` (an ``RGBDDataset`` or a :class:`Subset` of one):
+    a value above the class count raises the dataset's error naming the file."""
+    from geomprompt.data.dataset import load_label
+
+    base, indices = (
+        (dataset.base, dataset.indices)
+        if isinstance(dataset, Subset)
+        else (dataset, range(len(dataset)))
+    )
+    for i in indices:
+        load_label(base.entries[i].label, base.num_classes, base._class_source)
+
+
+def _split(cfg: TrainConfig):
     from geomprompt.data import RGBDDataset
 
     full = RGBDDataset(cfg.data, "train")
