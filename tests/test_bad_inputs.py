@@ -295,6 +295,7 @@ def test_16_bit_millimetres_are_said_once_per_command_run_by_the_decoder(world, 
         Image.fromarray(depth).save(png)
     argv = _argv(EVAL.replace("{data}", str(data)), world, tmp_path)
     argv = [*argv, "--depth-source", "gt", "--workers", "2", "--out", str(tmp_path / "r.json")]
+    argv.append("--force")  # the second run replaces the first one's result
     for _ in range(2):  # the second run of a command in the same process says it again
         assert main(argv) == 0
         err = capfd.readouterr().err

@@ -234,7 +234,7 @@ def writable(flag_name: str, path: str | os.PathLike) -> None:
     fits the file system and the nearest existing folder above it (or ``path``) is writable;
     else a ``ValueError`` naming ``flag_name``."""
     p = Path(path)
-    existing = next((c for c in (p, *p.parents) if c.exists()), Path("."))
+    existing = next((c for c in (p, *p.parents) if _exists(c)), Path("."))
     folder = existing if existing.is_dir() else existing.parent
     try:
         name_max = os.pathconf(folder, "PC_NAME_MAX")
@@ -256,6 +256,14 @@ def writable(flag_name: str, path: str | os.PathLike) -> None:
             f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
             "no permission): choose a folder you can write to"
         )
+
+
+def _exists(path: Path) -> bool:
+    """``path.exists()``, ``False`` for a name the file system refuses (too long)."""
+    try:
+        return path.exists()
+    except OSError:
+        return False
 
 
 def _can_create_in(folder: Path) -> bool:

@@ -87,6 +87,10 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
             cfg.prompt_checkpoint,
             cfg.recovery_checkpoint,
         )
+    if cfg.router is not None:  # a damaged router is said now, not after the images
+        from geomprompt.routing.router import load_router
+
+        load_router(cfg.router)
     _check_inputs(cfg, "eval", cfg.depth_source in _READS_DEPTH)
     with runtime.process_group(cfg.device) as info:
         options = evaluate_kwargs(cfg)

@@ -89,8 +89,17 @@ def _check_segmenter(name: str | None) -> None:
         )
 
 
-#: Settings a resumed run may change: where and how fast it runs, how often it reports.
-RESUME_MAY_CHANGE = ("out", "device", "workers", "precision", "log_every", "checkpoint_every")
+#: Settings a resumed run may change: how long it trains, where and how fast it runs, how
+#: often it reports.
+RESUME_MAY_CHANGE = (
+    "out",
+    "epochs",
+    "device",
+    "workers",
+    "precision",
+    "log_every",
+    "checkpoint_every",
+)
 
 
 def _check_resume(cfg: TrainConfig, force: bool) -> None:

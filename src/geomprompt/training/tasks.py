@@ -98,7 +98,7 @@ def _split(cfg: TrainConfig):
         warnings.warn(
             "validating on the test split (the authors' choice): the best checkpoint is then "
             "picked on test data; use --val-split auto for a held-out split",
-            stacklevel=2,
+            stacklevel=3,
         )
         return full, RGBDDataset(cfg.data, "test")
     if cfg.val_split != "auto":
