@@ -161,7 +161,7 @@ def test_eval_config_is_evaluate_s_signature():
     from geomprompt.evaluation.evaluate import evaluate
 
     params = inspect.signature(evaluate).parameters
-    cli_only = {"out", "config"}
+    cli_only = {"out", "config", "force"}
     # deliberate: the library reads images in-process unless asked (a notebook or the demo's
     # one-thread jobs should not spawn loader processes); the command's default is 2
     own_default = {"workers"}

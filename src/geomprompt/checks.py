@@ -27,7 +27,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from geomprompt.config import flag
+from geomprompt.config import flag, own_output, writable
 from geomprompt.constants import METHOD_LABELS
 
 __all__ = [
@@ -186,98 +186,6 @@ def output_folder(flag_name: str, path: str | os.PathLike | None) -> None:
                     "wrote before): choose another path"
                 )
             break
-
-
-#: What marks a folder as a dataset or a training run (see :func:`own_output`), and the
-#: commands that write each.
-_FOLDER_KINDS = (
-    ("a training run folder (best/, last/)", ("best", "last", ".last.old"), ("train", "train-segmenter")),
-    ("a dataset folder (RGB/, Depth/, train.txt)", ("RGB", "train.txt", "test.txt"), ("synth",)),
-)  # fmt: skip
-#: Room left in a file name for what is written beside an output (``.config.yaml``, ...).
-_NAME_ROOM = 20
-
-
-def own_output(cfg: Any) -> None:
-    """``cfg.out`` (when ``cfg`` has one) can be written and is this command's to write: its
-    name fits the file system, the nearest existing folder above it is writable, and it holds
-    no other command's results (a dataset, a training run, a ``config.yaml`` written by
-    another command); else a ``ValueError`` naming ``--out``. The same output of the same
-    command is left to the command (``--resume``, ``--force``)."""
-    from geomprompt.config import command_of, written_by
-
-    out = getattr(cfg, "out", None)
-    if not out:
-        return
-    p = Path(out)
-    writable("--out", p)
-    command = command_of(type(cfg))
-    if p.is_dir():
-        for what, markers, commands in _FOLDER_KINDS:
-            if command not in commands and any((p / m).exists() for m in markers):
-                raise ValueError(
-                    f"--out {p} is {what}, which `geomprompt {command}` does not write: choose "
-                    "a new folder (nothing there was changed)"
-                )
-    config = p / "config.yaml" if p.is_dir() else p.with_suffix(".config.yaml")
-    other = written_by(config, type(cfg)) if config.is_file() else None
-    if other is not None:
-        whose = "another command" if other == "another command" else f"`geomprompt {other}`"
-        raise ValueError(
-            f"--out {p} holds the results of {whose} ({config}), which `geomprompt {command}` "
-            "would overwrite: choose a new --out (nothing there was changed)"
-        )
-
-
-def writable(flag_name: str, path: str | os.PathLike) -> None:
-    """``path`` (a file or folder to write, existing or not) can be created: each name in it
-    fits the file system and the nearest existing folder above it (or ``path``) is writable;
-    else a ``ValueError`` naming ``flag_name``."""
-    p = Path(path)
-    existing = next((c for c in (p, *p.parents) if _exists(c)), Path("."))
-    folder = existing if existing.is_dir() else existing.parent
-    try:
-        name_max = os.pathconf(folder, "PC_NAME_MAX")
-    except (OSError, ValueError):
-        name_max = 255
-    for part in p.parts:
-        room = _NAME_ROOM if part == p.name else 0
-        if len(part.encode()) + room > name_max:
-            raise ValueError(
-                f"{flag_name}: the name {part[:40]}... is {len(part.encode())} bytes, longer "
-                f"than the {name_max - room} this file system allows here: choose a shorter name"
-            )
-    if existing.is_file():
-        ok = os.access(existing, os.W_OK)
-    else:
-        ok = _can_create_in(existing)
-    if not ok:
-        raise ValueError(
-            f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
-            "no permission): choose a folder you can write to"
-        )
-
-
-def _exists(path: Path) -> bool:
-    """``path.exists()``, ``False`` for a name the file system refuses (too long)."""
-    try:
-        return path.exists()
-    except OSError:
-        return False
-
-
-def _can_create_in(folder: Path) -> bool:
-    """Whether a file can be created in ``folder`` (tried, as permissions alone do not say
-    it for read-only file systems or root)."""
-    import tempfile
-
-    try:
-        fd, name = tempfile.mkstemp(prefix=".geomprompt-write-test-", dir=folder)
-    except OSError:
-        return False
-    os.close(fd)
-    os.unlink(name)
-    return True
 
 
 def checkpoint_in_use(

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import re
 import types
 import typing
@@ -40,6 +41,7 @@ __all__ = [
     "given",
     "load_yaml",
     "option",
+    "own_output",
     "out_field",
     "precision_field",
     "prompt_checkpoint_field",
@@ -50,6 +52,7 @@ __all__ = [
     "to_flags",
     "workers_field",
     "write_config",
+    "writable",
     "written_by",
 ]
 
@@ -276,8 +279,6 @@ def config_from_args(args: argparse.Namespace, cls: type) -> Any:
         if flag_value is not None:
             values[f.name] = flag_value
     cfg = config_from_mapping(values, cls)
-    from geomprompt.checks import own_output
-
     own_output(cfg)
     return cfg
 
@@ -435,6 +436,97 @@ def config_from_yaml_text(text: str, cls: type) -> Any:
     data = yaml.safe_load(text) or {}
     known = {f.name for f in fields(cls)}
     return cls(**{k: v for k, v in data.items() if k in known})
+
+
+# ---------------------------------------------------------------------------- outputs
+#: What marks a folder as a dataset or a training run (see :func:`own_output`), and the
+#: commands that write each.
+_FOLDER_KINDS = (
+    ("a training run folder (best/, last/)", ("best", "last", ".last.old"), ("train", "train-segmenter")),
+    ("a dataset folder (RGB/, Depth/, train.txt)", ("RGB", "train.txt", "test.txt"), ("synth",)),
+)  # fmt: skip
+#: Room left in a file name for what is written beside an output (``.config.yaml``, ...).
+_NAME_ROOM = 20
+
+
+def own_output(cfg: Any) -> None:
+    """``cfg.out`` (when ``cfg`` has one) can be written and is this command's to write: its
+    name fits the file system, the nearest existing folder above it is writable, and it holds
+    no other command's results (a dataset, a training run, a ``config.yaml`` written by
+    another command); else a ``ValueError`` naming ``--out``. The same output of the same
+    command is left to the command (``--resume``, ``--force``)."""
+    out = getattr(cfg, "out", None)
+    if not out:
+        return
+    p = Path(out)
+    writable("--out", p)
+    command = command_of(type(cfg))
+    if p.is_dir():
+        for what, markers, commands in _FOLDER_KINDS:
+            if command not in commands and any((p / m).exists() for m in markers):
+                raise ValueError(
+                    f"--out {p} is {what}, which `geomprompt {command}` does not write: choose "
+                    "a new folder (nothing there was changed)"
+                )
+    config = p / "config.yaml" if p.is_dir() else p.with_suffix(".config.yaml")
+    other = written_by(config, type(cfg)) if config.is_file() else None
+    if other is not None:
+        whose = "another command" if other == "another command" else f"`geomprompt {other}`"
+        raise ValueError(
+            f"--out {p} holds the results of {whose} ({config}), which `geomprompt {command}` "
+            "would overwrite: choose a new --out (nothing there was changed)"
+        )
+
+
+def writable(flag_name: str, path: str | os.PathLike) -> None:
+    """``path`` (a file or folder to write, existing or not) can be created: each name in it
+    fits the file system and the nearest existing folder above it (or ``path``) is writable;
+    else a ``ValueError`` naming ``flag_name``."""
+    p = Path(path)
+    existing = next((c for c in (p, *p.parents) if _exists(c)), Path("."))
+    folder = existing if existing.is_dir() else existing.parent
+    try:
+        name_max = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in p.parts:
+        room = _NAME_ROOM if part == p.name else 0
+        if len(part.encode()) + room > name_max:
+            raise ValueError(
+                f"{flag_name}: the name {part[:40]}... is {len(part.encode())} bytes, longer "
+                f"than the {name_max - room} this file system allows here: choose a shorter name"
+            )
+    if existing.is_file():
+        ok = os.access(existing, os.W_OK)
+    else:
+        ok = _can_create_in(existing)
+    if not ok:
+        raise ValueError(
+            f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
+            "no permission): choose a folder you can write to"
+        )
+
+
+def _exists(path: Path) -> bool:
+    """``path.exists()``, ``False`` for a name the file system refuses (too long)."""
+    try:
+        return path.exists()
+    except OSError:
+        return False
+
+
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried, as permissions alone do not say
+    it for read-only file systems or root)."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".geomprompt-write-test-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(name)
+    return True
 
 
 def _same(a: Any, b: Any) -> bool:
