@@ -173,6 +173,10 @@ CASES = [
     ("eval-split-missing", GT + " --split nosuch --out {new}", "(--split, --val-split of training)"),
     ("demo-data-not-dataset", "demo --out {new} --data {S} --quick --sequential", "--data {S}: "),
     ("export-calibration-onnx", EXPORT + " --calibration-data {d} --out {new}.onnx", "--calibration-data is read by --format openvino --quantize int8 only"),
+    # found while trying the commands above
+    ("eval-scales-huge", GT + " --scales 0.5,300 --out {new}", "--scales 300 makes the 32x48 images 9600x14400, more than fits in memory"),
+    ("train-scales-tiny", SEG + " --scales 0.1,1 --out {new}", "--scales 0.1 makes the 32x48 images 3x5"),
+    ("seg-val-split-missing", SEG + " --val-split nosuch.txt --out {new}", "given to --split (--val-split of training)"),
     ("export-calibration-file", EXPORT + " --format openvino --quantize int8 --calibration-data {file} --out {new}.xml", "--calibration-data {file}: dataset folder {file} is a file"),
 ]  # fmt: skip
 
@@ -287,3 +291,24 @@ def test_a_run_refused_before_training_writes_no_config(world, tmp_path, capsys)
     code, err, lines = run_cli(shlex.split(argv), capsys)
     assert code == 2 and len(lines) == 1 and "one optimizer step needs 64 images" in lines[0]
     assert not (run / "config.yaml").exists()
+
+
+def test_a_training_that_stops_is_one_line_naming_what_was_kept(
+    world, tmp_path, monkeypatch, capsys
+):
+    """A training stopped by a non-finite loss says so in one line (exit 2, no traceback), and
+    names ``last/`` only when the run has one."""
+    import geomprompt.training.loop as loop
+
+    run = tmp_path / "run"
+
+    def diverge(task, cfg, **kw):
+        raise loop.TrainingError(f"non-finite loss at optimizer step 1; {loop._kept(run)}")
+
+    monkeypatch.setattr(loop, "fit", diverge)
+    argv = shlex.split(SEG.format(**world) + f" --out {run} --lr 0.5")
+    code, err, lines = run_cli(argv, capsys)
+    assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert f"no checkpoint was written to {run} yet" in lines[0] and "last" not in lines[0]
+    (run / "last").mkdir(parents=True)
+    assert f"the last good checkpoint is {run / 'last'}" in loop._kept(run)

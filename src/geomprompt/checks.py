@@ -44,6 +44,7 @@ __all__ = [
     "output_folder",
     "own_output",
     "positive",
+    "scales_fit",
     "warn",
     "warn_once",
     "writable",
@@ -302,6 +303,34 @@ def checkpoint_kind(cfg: Any, name: str, command: str) -> None:
         f"{flag(name)} {path} holds {what}, but {flag(name)} takes {_KIND_SOURCES[wanted]}: "
         f"{advice}"
     )
+
+
+#: The sides (pixels) a scale of ``--scales`` may make of an image: at least a few pixels,
+#: at most what fits in memory.
+SCALED_SIDES = (8, 8192)
+
+
+def scales_fit(scales: Sequence[float], image: str | os.PathLike) -> None:
+    """The smallest and largest of ``--scales`` keep ``image`` (read from its header) between
+    :data:`SCALED_SIDES` pixels a side; else a ``ValueError`` with the sizes they make."""
+    from PIL import Image
+
+    with Image.open(image) as img:
+        w, h = img.size
+    low, high = SCALED_SIDES
+    for scale in (min(scales), max(scales)):
+        sh, sw = round(h * scale), round(w * scale)
+        if min(sh, sw) < low:
+            raise ValueError(
+                f"--scales {scale:g} makes the {h}x{w} images {sh}x{sw}: expected scales of at "
+                f"least {low / min(h, w):.2g} (each side {low} pixels or more)"
+            )
+        if max(sh, sw) > high:
+            raise ValueError(
+                f"--scales {scale:g} makes the {h}x{w} images {sh}x{sw}, more than fits in "
+                f"memory: expected scales of at most {high / max(h, w):.3g} (each side {high} "
+                "pixels or less)"
+            )
 
 
 def crop_note(

@@ -42,28 +42,7 @@ def _check_inputs(cfg: EvalOptions, command: str, reads_depth: bool) -> None:
 
         dataset = RGBDDataset(cfg.data, cfg.split)
         if cfg.scales and len(dataset):
-            _check_scales(cfg.scales, dataset.entries[0].rgb)
-
-
-#: The smallest side (pixels) a test-time scale may make of an image.
-_MIN_SCALED_SIDE = 8
-
-
-def _check_scales(scales: list[float], image: Path) -> None:
-    """The smallest of ``--scales`` leaves the image (its first one) at least
-    :data:`_MIN_SCALED_SIDE` pixels a side."""
-    from PIL import Image
-
-    with Image.open(image) as img:
-        w, h = img.size
-    low = min(scales)
-    sh, sw = round(h * low), round(w * low)
-    if min(sh, sw) < _MIN_SCALED_SIDE:
-        smallest = _MIN_SCALED_SIDE / min(h, w)
-        raise ValueError(
-            f"--scales {low:g} makes the {h}x{w} images {sh}x{sw}: expected scales of at least "
-            f"{smallest:.2g} (each side {_MIN_SCALED_SIDE} pixels or more)"
-        )
+            checks.scales_fit(cfg.scales, dataset.entries[0].rgb)
 
 
 def run_eval(cfg: EvalConfig) -> dict[str, Any]:

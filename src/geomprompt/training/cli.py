@@ -67,6 +67,10 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
         _check_resume(cfg, force)
     if cfg.data is not None and not resume:
         entries = RGBDDataset(cfg.data, "train").entries
+        if entries:
+            checks.scales_fit(cfg.scales, entries[0].rgb)
+        if cfg.val_split != "auto":  # its list is read now, not after the run folder is made
+            RGBDDataset(cfg.data, cfg.val_split)
         note = checks.crop_note(checks.hw(cfg, "crop"), cfg.scales, (e.rgb for e in entries))
         if note:
             checks.warn(command, note)
