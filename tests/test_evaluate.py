@@ -293,7 +293,7 @@ def test_cli_eval_writes_the_result_and_examples(world, tmp_path: Path, capsys) 
     assert len(ex) == 2 and ex[0]["rgb"].shape == (32, 48, 3)
     assert ex[0]["prediction"].shape == ex[0]["label"].shape == ex[0]["depth_view"].shape
     assert "mIoU" in capsys.readouterr().out
-    bad = _eval_args(world, out)
+    bad = _eval_args(world, tmp_path / "other.json")  # not the result above: eval keeps it
     bad[bad.index("broken")] = "geomprompt"
     del bad[bad.index("--corruption") : bad.index("--corruption") + 4]
     assert main(bad) == 2  # user error, printed without a traceback

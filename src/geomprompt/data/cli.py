@@ -11,6 +11,7 @@ from geomprompt.config import (
     config_from_args,
     option,
     out_field,
+    own_output,
     seed_field,
     write_config,
 )
@@ -92,6 +93,7 @@ def synth(cfg: SynthConfig) -> Path:
     from geomprompt.data.synth.writer import prepare_dataset_dir
     from geomprompt.utils import parse_hw
 
+    own_output(cfg)  # what the command line checked, for library calls too
     _check_memory(cfg)
     prepare_dataset_dir(cfg.out, cfg.force)
     out = generate_dataset(

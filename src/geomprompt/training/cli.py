@@ -9,7 +9,7 @@ import argparse
 import os
 from pathlib import Path
 
-from geomprompt.config import add_config_arguments, check_config, config_from_args
+from geomprompt.config import add_config_arguments, check_config, config_from_args, own_output
 from geomprompt.training.config import (
     PromptTrainConfig,
     SegmenterTrainConfig,
@@ -54,6 +54,7 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
     from geomprompt.data import RGBDDataset
 
     check_config(cfg)
+    own_output(cfg)  # what the command line checked, for library calls too
     _check_segmenter(cfg.segmenter)
     checks.output_folder("--out", cfg.out)
     if _restartable(cfg.out, resume, force):
