@@ -31,6 +31,14 @@ class SynthConfig:
     force: bool = option(
         False, "replace a dataset already in --out (its RGB/, Depth/, labels/, split files)"
     )
+    sequences: int | None = option(
+        None,
+        "render N camera paths through rooms instead of single images, with depth failures on "
+        "the stream (--train/--test unused; adds DepthMetric/, DepthSensor/, sequences.json)",
+        metavar="N",
+    )
+    frames: int = option(60, "frames per sequence (with --sequences)")
+    fps: float = option(10.0, "frame rate of the sequences' time stamps (with --sequences)")
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
@@ -39,7 +47,7 @@ class SynthConfig:
         for name, low in (("train", 0), ("test", 0), ("seed", 0), ("jobs", 1)):
             if getattr(self, name) < low:
                 raise ValueError(f"--{name} {getattr(self, name)}: expected a value >= {low}")
-        if self.train + self.test == 0:
+        if self.sequences is None and self.train + self.test == 0:
             raise ValueError("--train 0 --test 0: expected at least one image")
         try:
             h, w = parse_hw(self.size)
@@ -47,6 +55,17 @@ class SynthConfig:
             raise ValueError(f"--size: {err}") from None
         if min(h, w) < 16:
             raise ValueError(f"--size {self.size}: expected at least 16x16 (HxW)")
+        if self.sequences is not None:
+            self.sequence_options().check()
+
+    def sequence_options(self):
+        """The :class:`~geomprompt.data.synth.sequences.SequenceOptions` of ``--sequences``."""
+        from geomprompt.data.synth.sequences import SequenceOptions
+        from geomprompt.utils import parse_hw
+
+        return SequenceOptions(
+            int(self.sequences or 0), self.frames, parse_hw(self.size), self.seed, self.fps
+        )
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -59,6 +78,13 @@ def synth(cfg: SynthConfig) -> Path:
     from geomprompt.data.synth.writer import prepare_dataset_dir
     from geomprompt.utils import parse_hw
 
+    if cfg.sequences is not None:
+        from geomprompt.data.synth.sequences import generate_sequences, prepare_sequences_dir
+
+        prepare_sequences_dir(cfg.out, cfg.force)
+        out = generate_sequences(cfg.out, cfg.sequence_options(), workers=cfg.jobs)
+        write_config(cfg, out / "config.yaml")
+        return out
     prepare_dataset_dir(cfg.out, cfg.force)
     out = generate_dataset(
         cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs
@@ -70,6 +96,15 @@ def synth(cfg: SynthConfig) -> Path:
 def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, SynthConfig)
     out = synth(cfg)
+    if cfg.sequences is not None:
+        from geomprompt.data.synth.sequences import n_test_sequences
+
+        n_test = n_test_sequences(cfg.sequences)
+        print(
+            f"wrote {cfg.sequences} sequences of {cfg.frames} frames ({cfg.sequences - n_test} "
+            f"train, {n_test} test) to {out}"
+        )
+        return 0
     print(f"wrote {cfg.train} train + {cfg.test} test scenes to {out}")
     return 0
 

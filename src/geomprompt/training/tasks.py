@@ -241,6 +241,8 @@ class SegmenterTask(Task):
             "task": "segmenter",
             "class_names": list(self.class_names),
             "depth_input": cfg.depth_input,
+            # the depth it was trained on: the datasets' 8-bit per-image min-max, near = 0
+            "depth_encoding": "minmax8",
         }
 
     def loss(self, net, batch, device, cfg):
