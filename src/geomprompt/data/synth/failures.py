@@ -28,7 +28,7 @@ import numpy as np
 
 from geomprompt.corruptions import CORRUPTIONS
 
-__all__ = ["HOLE_KINDS", "draw_depth_states", "sensor_depth_mm"]
+__all__ = ["HOLE_KINDS", "draw_depth_states", "sensor_depth_mm", "streamed_depth_u8"]
 
 #: Mean lengths (frames) of a clean stretch, a drop burst and a degraded episode.
 CLEAN_MEAN, DROP_MEAN, EPISODE_MEAN = 8.0, 3.0, 10.0
@@ -83,6 +83,21 @@ def draw_depth_states(rng: np.random.Generator, n: int) -> list[dict[str, Any]]:
         else:
             out += _episode(rng, _length(rng, EPISODE_MEAN, 3))
     return out[:n]
+
+
+def streamed_depth_u8(clean_u8: np.ndarray, state: dict[str, Any]) -> np.ndarray | None:
+    """The 8-bit depth a frame's stream carries: ``(H,W)`` uint8 clean depth -> the same map
+    (``ok``), :func:`geomprompt.corrupt` of it with the record's kind, severity and seed
+    (``degraded``), or ``None`` (``dropped``: no depth message)."""
+    from geomprompt.corruptions import corrupt
+
+    if state["state"] == "dropped":
+        return None
+    if state["state"] == "degraded":
+        return corrupt(clean_u8, state["kind"], state["severity"], int(state["seed"]))
+    if state["state"] != "ok":
+        raise ValueError(f"unknown depth state {state['state']!r} (ok, dropped or degraded)")
+    return clean_u8
 
 
 def sensor_depth_mm(

@@ -18,8 +18,9 @@ states of :mod:`.failures` drawn on its stream. Written under ``out``::
 
 ``<stem>`` is ``seq<k:03d>_<frame:05d>``. The last ``ceil(N/4)`` sequences are the test split.
 A degraded frame's 8-bit depth is ``geomprompt.corrupt(Depth/<stem>.png, kind, severity, seed)``
-with the values its record holds. Sequence ``k`` is drawn from ``SeedSequence([seed, 2, k])``
-alone: the same seed gives the same files, whatever the number of processes.
+with the values its record holds. Sequence ``k`` is drawn from ``SeedSequence([seed, 2, k, ...])``
+alone (:func:`sequence_rng`): the same seed gives the same files, whatever the number of
+processes, and a longer sequence starts with the frames of a shorter one.
 
 Part of geomprompt, a reimplementation of the paper "GeomPrompt" (MIT licence); this generator is
 our own (no original counterpart).
@@ -39,7 +40,7 @@ import cv2
 import numpy as np
 
 from geomprompt.data.synth.camera_path import Intrinsics, sample_path
-from geomprompt.data.synth.failures import draw_depth_states, sensor_depth_mm
+from geomprompt.data.synth.failures import draw_depth_states, sensor_depth_mm, streamed_depth_u8
 from geomprompt.data.synth.layout import sample_scene
 from geomprompt.data.synth.render import depth_to_uint8, render
 from geomprompt.data.synth.scene import SYNTH_CLASSES, Scene
@@ -102,9 +103,12 @@ def n_test_sequences(n: int) -> int:
     return math.ceil(n / 4)
 
 
-def sequence_rng(seed: int, index: int) -> np.random.Generator:
-    """The generator that draws sequence ``index`` (room, path, failures, noise)."""
-    return np.random.default_rng(np.random.SeedSequence([int(seed), _SEQUENCE_KEY, int(index)]))
+def sequence_rng(seed: int, index: int, part: int, *more: int) -> np.random.Generator:
+    """The generator of one part of sequence ``index``: 0 the room, 1 the camera path, 2 the
+    depth states, 3 the exposure, ``(4, i)`` frame ``i``'s sensor noise. Separate streams keep
+    each frame independent of the number of frames: a longer sequence starts as a shorter one."""
+    key = [int(seed), _SEQUENCE_KEY, int(index), int(part), *map(int, more)]
+    return np.random.default_rng(np.random.SeedSequence(key))
 
 
 class _LockedExposure:
@@ -125,8 +129,6 @@ class _LockedExposure:
 
 def _write_frame(root: Path, stem: str, scene: Scene, shading: Any, state: dict) -> None:
     """Render ``scene`` and write the frame's five (or four, when dropped) files."""
-    from geomprompt.corruptions import corrupt
-
     frame = render(scene, shading)
     metric = np.clip(np.round(frame.depth * 1000.0), 1, 65535).astype(np.uint16)
     clean = depth_to_uint8(metric.astype(np.float32))
@@ -134,13 +136,10 @@ def _write_frame(root: Path, stem: str, scene: Scene, shading: Any, state: dict)
     _imwrite(root / "Depth" / f"{stem}.png", clean, _PNG)
     _imwrite(root / "labels" / f"{stem}.png", frame.label, _PNG)
     _imwrite(root / "DepthMetric" / f"{stem}.png", metric, _PNG)
-    if state["state"] == "dropped":
+    streamed = streamed_depth_u8(clean, state)
+    if streamed is None:  # dropped: no depth message
         return
-    if state["state"] == "degraded":
-        degraded = corrupt(clean, state["kind"], state["severity"], state["seed"])
-        sensor = sensor_depth_mm(metric, degraded, state["kind"])
-    else:
-        sensor = metric
+    sensor = metric if streamed is clean else sensor_depth_mm(metric, streamed, state.get("kind"))
     _imwrite(root / "DepthSensor" / f"{stem}.png", sensor, _PNG)
 
 
@@ -149,12 +148,11 @@ def _write_sequence(job: tuple[str, int, SequenceOptions, str]) -> dict[str, Any
     out, index, opts, split = job
     root = Path(out)
     h, w = opts.size
-    rng = sequence_rng(opts.seed, index)
-    scene = sample_scene(rng, h, w)
-    path = sample_path(rng, scene.camera, scene.room, Intrinsics.for_size(h, w))
-    states = draw_depth_states(rng, opts.frames)
-    exposure_seed = int(rng.integers(0, 2**63))
-    noise_seeds = rng.integers(0, 2**63, size=opts.frames)
+    scene = sample_scene(sequence_rng(opts.seed, index, 0), h, w)
+    intrinsics = Intrinsics.for_size(h, w)
+    path = sample_path(sequence_rng(opts.seed, index, 1), scene.camera, scene.room, intrinsics)
+    states = draw_depth_states(sequence_rng(opts.seed, index, 2), opts.frames)
+    exposure_seed = int(sequence_rng(opts.seed, index, 3).integers(0, 2**63))
     name = f"seq{index:03d}"
     start = START_NS + index * 3_600_000_000_000
     frames = []
@@ -162,7 +160,7 @@ def _write_sequence(job: tuple[str, int, SequenceOptions, str]) -> dict[str, Any
         stem = f"{name}_{i:05d}"
         t = i / opts.fps
         scene.camera = path.at(t)
-        shading = _LockedExposure(exposure_seed, np.random.default_rng(int(noise_seeds[i])))
+        shading = _LockedExposure(exposure_seed, sequence_rng(opts.seed, index, 4, i))
         _write_frame(root, stem, scene, shading, state)
         frames.append({"stem": stem, "stamp_ns": start + round(t * 1e9), "depth": state})
     return {"name": name, "split": split, "frame_id": FRAME_ID, "frames": frames}

@@ -93,13 +93,24 @@ class StreamEvalConfig(RoutingOptions):
     always-Recovery, always-GeomPrompt, auto and the oracle, the routing and health confusion
     matrices, and the health check's cost next to GeomPrompt's."""
 
+    data: str | None = data_field(
+        required=False, help="dataset folder in the SUN RGB-D / NYUv2 layout (none: --sequences)"
+    )
+    sequences: str | None = option(
+        None,
+        "a folder written by `geomprompt synth --sequences`: evaluate on its sequences' own "
+        "depth failures, per kind, frame by frame vs with the video hysteresis",
+        metavar="DIR",
+    )
     split: str = option("test", "split file to stream")
     router: str | None = option(
         None, "router folder or router.json from `geomprompt fit-router` (none: default rules)"
     )
-    latency: bool = option(True, "time the health check and GeomPrompt at --latency-size")
+    latency: bool = option(
+        True, "time the health check and GeomPrompt at --latency-size (not with --sequences)"
+    )
     latency_size: str = option("480x640", "frame size (HxW) of the latency measurement")
-    figure: bool = option(True, "draw stream.png (per-frame route and mIoU)")
+    figure: bool = option(True, "draw stream.png (per-frame route and mIoU; not with --sequences)")
     out: str | None = out_field("output folder (stream.json, stream.md, stream.png, config.yaml)")
 
     def check(self) -> None:
@@ -107,3 +118,9 @@ class StreamEvalConfig(RoutingOptions):
 
         super().check()
         c.hw(self, "latency_size")
+        if self.sequences is None and self.data is None:
+            raise ValueError("--data is required (a dataset folder), or --sequences DIR")
+        if self.sequences is not None and self.data is not None:
+            raise ValueError(
+                "--data and --sequences: give one (the --sequences folder is the dataset)"
+            )

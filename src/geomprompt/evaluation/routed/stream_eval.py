@@ -154,6 +154,10 @@ def _latency(cfg: StreamEvalConfig, mods: Any, router: Any) -> dict[str, Any]:
 def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     """Run the stream evaluation ``cfg`` describes and write its files; returns
     ``stream.json``'s content."""
+    if cfg.sequences is not None:  # the per-kind table of a sequence folder's own failures
+        from geomprompt.evaluation.routed.sequences import run_sequence_eval
+
+        return run_sequence_eval(cfg)
     from geomprompt.config import write_config
     from geomprompt.data import RGBDDataset
     from geomprompt.routing.router import load_router
@@ -192,6 +196,10 @@ def _condition_counts(conditions) -> dict[str, int]:
 
 def stream_markdown(result: dict[str, Any]) -> str:
     """The stream table, the routing confusion, the health scores and the latency (Markdown)."""
+    if result.get("mode") == "sequences":
+        from geomprompt.evaluation.routed.sequences import sequences_markdown
+
+        return sequences_markdown(result)
     from geomprompt.routing.policy import ROUTES
 
     lines = [
