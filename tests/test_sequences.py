@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from functools import partial
 
 import cv2
 import numpy as np
@@ -20,10 +21,11 @@ from geomprompt.data.synth.sequences import SequenceOptions, generate_sequences
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
 from geomprompt.routing.health import KINDS
-from geomprompt.routing.policy import ROUTES, RoutePolicy, RouteSmoother
+from geomprompt.routing.policy import RoutePolicy, RouteSmoother
 from geomprompt.routing.router import Router
 
-N, F, SIZE, SEED = 5, 12, (48, 64), 8  # seed 8: the test split has clean, dropped, hole, blur
+# seed 95: the test split has clean, dropped and quantize frames, and seq003 ends dropped
+N, F, SIZE, SEED = 5, 8, (48, 64), 95
 TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64}
 
 
@@ -209,9 +211,11 @@ def test_synth_sequences_flags(tmp_path, capsys):
 # ------------------------------------------------------------------------------ stream-eval
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    """GeomPrompt, Recovery and a random DFormer-tiny whose layer scales are 1, so that its
-    output depends on the depth it is given."""
+    """GeomPrompt, Recovery and a random DFormer-tiny with its layer scales at 1 and a zero-mean
+    classifier (seed 2), so that its labels vary over the image and with the depth it is given
+    (the test that needs it checks it)."""
     root = tmp_path_factory.mktemp("seq_models")
+    torch.manual_seed(2)  # a module fixture is made before the autouse seed of its test
     meta = {"segmenter": "dformer_tiny"}
     save_pretrained(
         create_model("geomprompt_vits16", **TINY), root / "prompt", method="geomprompt", **meta
@@ -224,6 +228,8 @@ def models(tmp_path_factory):
         for name, p in seg.named_parameters():
             if "layer_scale" in name:
                 p.fill_(1.0)
+        w = seg.decode_head.conv_seg.weight
+        w.sub_(w.mean(1, keepdim=True))
     save_pretrained(seg, root / "seg")
     always = Router.default()
     always.policies["stats"] = RoutePolicy(dict.fromkeys(KINDS, (0.0, 1.01)))
@@ -263,37 +269,52 @@ def test_stream_eval_table_per_kind(evaluated, meta):
     assert "auto + hysteresis" in text and "switches hysteresis" in text
 
 
-def test_stream_eval_known_relations(evaluated, seqs, models):
-    # sabotage: dropped frames given their clean depth -> the sensor row differs from zeros
+def test_stream_eval_known_relations(evaluated):
+    # sabotage: the oracle's routes taken from the policy -> a frame's oracle is not its best
     res, _ = evaluated
     drop = res["kinds"]["dropped"]["miou"]
     # no depth: the router sends dropped frames to GeomPrompt at once, with or without hysteresis
     assert drop["auto"] == drop["auto-hysteresis"] == drop["always-geomprompt"]
-    zeros = _zeros_depth_sensor_miou(seqs, models, res)
-    assert drop["always-sensor"] == pytest.approx(zeros, abs=0.006)
     for d in res["frames_detail"]:  # the oracle's route is the best of the frame
         assert d["miou"][d["oracle"]] >= max(d["miou"].values()) - 0.011
 
 
-def _zeros_depth_sensor_miou(seqs, models, res):
-    """The sensor route on the dropped frames with an all-zero depth, computed on its own."""
+def test_each_frame_gets_the_depth_its_stream_carried(seqs, models, meta, tmp_path):
+    # sabotage: dropped frames given their clean depth -> the sensor route sees geometry
     from geomprompt.data import RGBDDataset
-    from geomprompt.evaluation.evaluate import load_frozen_segmenter
-    from geomprompt.evaluation.protocols import make_protocol
-    from geomprompt.evaluation.routed.routes import run_routes
-    from geomprompt.models.io import load_prompt
-    from geomprompt.routing.scoring import stream_miou
+    from geomprompt.evaluation.routed.config import StreamEvalConfig
+    from geomprompt.evaluation.routed.routes import load_routing, run_routes
+    from geomprompt.evaluation.routed.sequences import sequence_frames, sequence_stream
     from geomprompt.routing.stream import Condition
 
+    cfg = StreamEvalConfig(sequences=str(seqs), segmenter="dformer_tiny",
+                           segmenter_checkpoint=str(models / "seg"),
+                           prompt_checkpoint=str(models / "prompt"),
+                           recovery_checkpoint=str(models / "rec"), protocol="single",
+                           device="cpu", progress=False, out=str(tmp_path))  # fmt: skip
+    mods = load_routing(cfg)
+    frames = sequence_frames(meta, "test", str(seqs))
+    stream = sequence_stream(cfg, mods, str(seqs), frames)
+    dropped = []
+    for i, (_, f) in enumerate(frames):
+        d, clean = f["depth"], _png(seqs / "Depth" / f"{f['stem']}.png")
+        if d["state"] == "dropped":
+            dropped.append(i)
+            assert stream.depths[i] is None and stream.conditions[i] == Condition("missing", 1.0)
+        elif d["state"] == "degraded":
+            want = corrupt(clean, d["kind"], d["severity"], d["seed"])
+            assert np.array_equal(stream.depths[i], want)
+            assert stream.conditions[i] == Condition(d["kind"], d["severity"])
+        else:
+            assert np.array_equal(stream.depths[i], clean)
     data = RGBDDataset(seqs, "test")
-    stems = [d["stem"] for d in res["frames_detail"] if d["depth"]["state"] == "dropped"]
-    images = [data.names.index(s) for s in stems]
-    seg = load_frozen_segmenter("dformer_tiny", models / "seg", "cpu")
-    gp = load_prompt(models / "prompt", "geomprompt", "dformer_tiny").module
-    rec = load_prompt(models / "rec", "recovery", "dformer_tiny").module
-    frames = run_routes(data, seg, gp, rec, make_protocol("single"), images=images,
-                        conditions=[Condition("missing", 1.0)] * len(images), progress=False)  # fmt: skip
-    return stream_miou(frames.cms, [ROUTES.index("sensor")] * len(images))
+    images = [data.names.index(frames[i][1]["stem"]) for i in dropped]
+    run = partial(run_routes, data, mods.segmenter, mods.prompt, mods.recovery, mods.protocol,
+                  images=images, device="cpu", progress=False)  # fmt: skip
+    zeros = run(conditions=[Condition("missing", 1.0)] * len(images))
+    clean = run(conditions=[Condition("clean")] * len(images))
+    assert np.array_equal(stream.cms[dropped], zeros.cms)  # every route as with no depth
+    assert not np.array_equal(zeros.cms[:, 0], clean.cms[:, 0])  # the segmenter sees depth
 
 
 def test_stream_eval_hysteresis_and_switches(evaluated):
@@ -315,13 +336,14 @@ def test_stream_eval_hysteresis_and_switches(evaluated):
             )
     assert res["kinds"]["all"]["switches"] == switches
     assert switches["auto-hysteresis"] <= switches["auto"]
-    assert any(d["route"] != d["route_hysteresis"] for d in detail)
+    # the first sequence ends away from the sensor, the second starts on it: the reset matters
+    assert detail[F - 1]["route_hysteresis"] != "sensor" and detail[F]["route"] == "sensor"
 
 
 def test_stream_eval_with_an_always_recovery_router(seqs, models, tmp_path):
     # sabotage: auto scored on the oracle's routes -> auto differs from always-Recovery
     res = _eval(seqs, models, tmp_path / "r", "--router", str(models / "recovery_router"),
-                "--max-images", "8")  # fmt: skip
+                "--max-images", "4")  # fmt: skip
     for row in res["kinds"].values():
         m = row["miou"]
         assert m["auto"] == m["auto-hysteresis"] == m["always-recovery"]

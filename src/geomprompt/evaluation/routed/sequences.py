@@ -24,7 +24,14 @@ import numpy as np
 
 from geomprompt.evaluation.routed.config import StreamEvalConfig
 
-__all__ = ["GROUP_ORDER", "read_sequences", "run_sequence_eval", "sequences_markdown"]
+__all__ = [
+    "GROUP_ORDER",
+    "read_sequences",
+    "run_sequence_eval",
+    "sequence_frames",
+    "sequence_stream",
+    "sequences_markdown",
+]
 
 #: Columns of the table: policy key -> header.
 COLUMNS = {
@@ -69,7 +76,9 @@ def read_sequences(root: str | os.PathLike) -> dict[str, Any]:
     return meta
 
 
-def _frames_of(meta: dict[str, Any], split: str, root: str) -> list[tuple[int, dict[str, Any]]]:
+def sequence_frames(
+    meta: dict[str, Any], split: str, root: str
+) -> list[tuple[int, dict[str, Any]]]:
     """``(sequence number, frame record)`` of every frame of ``split``'s sequences, in order."""
     chosen = [s for s in meta["sequences"] if s.get("split") == split]
     if not chosen:
@@ -96,8 +105,10 @@ def _group_of(depth: dict[str, Any]) -> str:
     return {"ok": "clean", "dropped": "dropped"}.get(depth["state"]) or str(depth["kind"])
 
 
-def _stream(cfg: StreamEvalConfig, mods: Any, root: str, frames: list) -> Any:
-    """Every route on every frame, with the depth each frame's stream carried."""
+def sequence_stream(cfg: StreamEvalConfig, mods: Any, root: str, frames: list) -> Any:
+    """Every route on every frame of ``frames`` (:func:`sequence_frames`), each with the depth
+    its stream carried: a :class:`~geomprompt.routing.stream.StreamFrames` whose ``depths`` are
+    ``None`` for dropped frames and whose conditions say each frame's state."""
     from geomprompt.data import RGBDDataset
     from geomprompt.data.synth.failures import streamed_depth_u8
     from geomprompt.evaluation.routed.routes import stream_of
@@ -211,10 +222,10 @@ def run_sequence_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     start = start_command(cfg, "stream-eval")
     root = str(cfg.sequences)
     meta = read_sequences(root)
-    frames = _frames_of(meta, cfg.split, root)
+    frames = sequence_frames(meta, cfg.split, root)
     router = load_router(cfg.router)
     mods = load_routing(cfg)
-    stream = _stream(cfg, mods, root, frames)
+    stream = sequence_stream(cfg, mods, root, frames)
     n = len(stream.cms)
     sequence = np.array([k for k, _ in frames[:n]], np.int64)
     groups = np.array([_group_of(f["depth"]) for _, f in frames[:n]])
