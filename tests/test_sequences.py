@@ -348,6 +348,10 @@ def test_stream_eval_with_an_always_recovery_router(seqs, models, tmp_path):
         m = row["miou"]
         assert m["auto"] == m["auto-hysteresis"] == m["always-recovery"]
         assert row["switches"] == {"auto": 0, "auto-hysteresis": 0}
+    for d in res["frames_detail"]:  # the oracle is still each frame's best route
+        assert (
+            d["route"] == "recovery" and d["miou"][d["oracle"]] >= max(d["miou"].values()) - 0.011
+        )
 
 
 def test_stream_eval_sequences_bad_input(seqs, models, tmp_path, capsys):
