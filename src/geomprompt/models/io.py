@@ -122,6 +122,17 @@ def segmenter_name(name: str | None, checkpoint: str | os.PathLike | None) -> st
     return str(read_config(checkpoint)["model"])
 
 
+def depth_encoding(checkpoint: str | os.PathLike | None) -> str:
+    """The depth encoding (:mod:`geomprompt.data.depth_encoding`) a segmenter checkpoint was
+    trained on: the ``"depth_encoding"`` one of our checkpoints records, else ``minmax8`` (the
+    official SUN RGB-D / NYUv2 files and our checkpoints that record none)."""
+    from geomprompt.data.depth_encoding import DEFAULT_ENCODING
+
+    if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):
+        return DEFAULT_ENCODING
+    return str(read_config(checkpoint).get("depth_encoding") or DEFAULT_ENCODING)
+
+
 def from_pretrained(
     path: str | os.PathLike, expected_model: str | None = None, **overrides: Any
 ) -> nn.Module:

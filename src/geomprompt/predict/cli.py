@@ -23,65 +23,143 @@ def run_predict(cfg: PredictConfig) -> list[dict[str, Any]]:
     """Segment every input of ``cfg`` and write the results under ``cfg.out``.
 
     With ``--route``, each result (each video frame) also records its depth health and route,
-    and the overlay shows the route in a banner; videos get the routing hysteresis.
+    and the overlay shows the route in a banner; videos and recordings get the routing
+    hysteresis.
 
     Per image: ``<stem>_labels.png``, ``_overlay.png``, ``_prompt.png`` and ``<stem>.json``
     (:func:`~geomprompt.predict.saving.save_result`); a folder's images go to ``OUT/<folder>/``;
-    a video's frames to ``OUT/<video>/frame_NNNNNN_*.png`` with one ``OUT/<video>.json``. Also
-    ``OUT/predictions.json`` (every output) and ``OUT/config.yaml`` (the resolved config).
+    a video's frames to ``OUT/<video>/frame_NNNNNN_*.png`` with one ``OUT/<video>.json``; a
+    recording's labels, overlay and routes to the ROS 2 bag ``OUT/<recording>/`` with one
+    ``OUT/<recording>.json`` (docs/recordings.md). Also ``OUT/predictions.json`` (every
+    output) and ``OUT/config.yaml`` (the resolved config). ``--out FILE.mcap`` (one recording):
+    that file only.
 
     Returns:
-        One entry per image or video written.
+        One entry per image, video or recording written.
     """
     from tqdm import tqdm
 
     from geomprompt.config import write_config
-    from geomprompt.predict.sources import frame_sources
+    from geomprompt.recordings.bag import RecordingError
     from geomprompt.utils import write_json
 
-    jobs = _check_inputs(cfg)
+    sources = _check_inputs(cfg)
     pipe = _pipeline(cfg)
     out = Path(cfg.out)
-    write_config(cfg, out / "config.yaml")
+    folder = not _mcap_out(cfg)
+    if folder:
+        write_config(cfg, out / "config.yaml")
     done: list[dict[str, Any]] = []
-    for source in frame_sources(jobs, out, cfg.every, cfg.max_frames):
+    damaged: list[str] = []
+    for source in sources:
         if source.sequence:
             pipe.reset_sequence()
-        frames = source.frames(raw=cfg.route is not None)  # routing decodes the depth itself
-        if source.bar is not None:
-            frames = tqdm(frames, **source.bar)
-        records = []
-        for frame in frames:
-            result = pipe(frame.rgb, frame.depth, sequence=source.sequence)
-            records.append(source.save(frame, result, pipe.info))
+        bar = tqdm(**source.bar) if source.bar is not None else None
+        try:
+            records = source.run(pipe, raw=cfg.route is not None, bar=bar)  # routing judges depth
+        finally:
+            if bar is not None:
+                bar.close()
         done += source.finish(records, pipe)
-    write_json(out / "predictions.json", {"outputs": done})
+        if getattr(source, "damage", None):
+            damaged.append(f"{source.damage}; {source.target} holds the {len(records)} frames "
+                           "read before it")  # fmt: skip
+    if folder:
+        write_json(out / "predictions.json", {"outputs": done})
+    if damaged:
+        raise RecordingError("; ".join(damaged))
     return done
 
 
-def _check_inputs(cfg: PredictConfig) -> list[tuple[str, Path, Path | None]]:
-    """The checks before any model loads; the ``(kind, path, depth)`` of every input."""
+def _mcap_out(cfg: PredictConfig) -> bool:
+    return str(cfg.out).lower().endswith(".mcap")
+
+
+def _check_inputs(cfg: PredictConfig) -> list[Any]:
+    """The checks before any model loads; the frame source of every input."""
     from geomprompt import checks
     from geomprompt.config import check_config
-    from geomprompt.predict.io import depth_for, images_in, input_jobs, read_depth
+    from geomprompt.predict.io import input_jobs
+    from geomprompt.predict.sources import frame_sources
 
     check_config(cfg)
-    checks.output_folder("--out", cfg.out)
+    if not _mcap_out(cfg):
+        checks.output_folder("--out", cfg.out)
     jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
-    # Each image's depth (a folder's first one) is decoded now, as the dataset decodes it, so
-    # a colour image (an error) or a 16-bit depth in millimetres (a warning, said by the
-    # decoder once per run) is reported before the models load.
+    recording = _recording_outputs(cfg, jobs)
+    _check_depth_files(cfg, jobs)
+    reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)
+    return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
+
+
+def _checkpoint_encoding(cfg: PredictConfig) -> str:
+    from geomprompt.models.io import depth_encoding
+
+    return depth_encoding(cfg.segmenter_checkpoint)
+
+
+def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]) -> None:
+    """Every depth file of the images and folders is found and decoded now (a folder's every
+    file, not its first), so a colour image, a missing file or a damaged one is reported before
+    the models load; ``--route auto`` judges undecodable depth instead of refusing it."""
+    from geomprompt.predict.io import depth_for, images_in, read_depth
+
     depths = [depth for kind, _, depth in jobs if kind == "image" and depth is not None]
-    depths += [
-        depth_for(depth, images_in(path)[0].stem)
-        for kind, path, depth in jobs
-        if kind == "folder" and depth is not None
-    ]
-    if cfg.route != "auto":  # auto judges undecodable depth instead of refusing it
+    for kind, path, depth in jobs:
+        if kind == "folder" and depth is not None:
+            depths += [depth_for(depth, img.stem) for img in images_in(path)]
+    if cfg.route != "auto":
         for depth in depths:
-            read_depth(depth)
-    return jobs
+            read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale)
+
+
+def _recording_outputs(
+    cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]
+) -> dict[str, Any] | None:
+    """The outputs and reading options of the recordings among ``jobs``; refuses existing
+    outputs without ``--force`` and flags that need a recording."""
+    from geomprompt.recordings import RecordingOptions
+
+    n = sum(kind == "recording" for kind, _, _ in jobs)
+    if _mcap_out(cfg) and (n != 1 or len(jobs) != 1):
+        raise ValueError(
+            f"--out {cfg.out} is an MCAP file, which holds one recording's results: give one "
+            "recording as INPUT, or an output folder"
+        )
+    if cfg.rerun is not None and n != 1:
+        raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
+    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun")
+    given = [t for t in topics if getattr(cfg, t) is not None]
+    if n and cfg.route is None and cfg.prompt_checkpoint is None:
+        raise ValueError(
+            "a recording has frames without paired depth (dropped messages): add "
+            "--prompt-checkpoint, which segments them from RGB, or --route auto"
+        )
+    if n == 0:
+        if given:
+            raise ValueError(f"--{given[0].replace('_', '-')} is read for recordings only "
+                             "(.bag, .mcap, ROS 2 bag folders)")  # fmt: skip
+        return None
+    targets = [Path(cfg.out)] if _mcap_out(cfg) else []
+    if not _mcap_out(cfg):
+        used: set[str] = set()
+        from geomprompt.predict.io import unique_stem
+
+        for kind, path, _ in jobs:
+            stem = unique_stem(path.stem if path.is_file() else path.name, used)
+            if kind == "recording":
+                targets.append(Path(cfg.out) / stem)
+    targets += [Path(cfg.rerun)] if cfg.rerun else []
+    for t in targets:
+        if t.exists() and not cfg.force:
+            raise FileExistsError(
+                f"{t} exists: pass --force to replace it, or choose another --out"
+            )
+    options = RecordingOptions(cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic,
+                               cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames)  # fmt: skip
+    return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
+            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force}  # fmt: skip
 
 
 def _pipeline(cfg: PredictConfig) -> Any:
@@ -100,6 +178,7 @@ def _pipeline(cfg: PredictConfig) -> Any:
         strict=cfg.strict,
         backend=cfg.backend,
         prompt_graph=cfg.prompt_graph,
+        depth_encoding=cfg.depth_encoding,
         **({"route": cfg.route, "router": cfg.router} if cfg.route is not None else {}),
     )
 
@@ -117,7 +196,7 @@ def _run(args: argparse.Namespace) -> int:
 
 COMMANDS = {
     "predict": (
-        "segment images, folders or videos with a frozen segmenter (and GeomPrompt)",
+        "segment images, folders, videos or robot recordings with a frozen segmenter (and GeomPrompt)",
         _add,
         _run,
     ),

@@ -25,7 +25,8 @@ class PredictConfig:
 
     inputs: list[str] = option(
         [],
-        "images, folders of images or video files (positional: predict A B ...)",
+        "images, folders of images, video files or robot recordings (.bag, .mcap, ROS 2 bag "
+        "folders) (positional: predict A B ...)",
         required=True,
         positional=True,
         metavar="INPUT",
@@ -55,6 +56,33 @@ class PredictConfig:
         "default rules)",
     )
     strict: bool = option(False, "error when a depth map's size differs from its image")
+    color_topic: str | None = option(
+        None, "recording: the colour image topic (none: the one colour topic it has)"
+    )
+    depth_topic: str | None = option(
+        None, "recording: the depth image topic (none: the one depth topic it has)"
+    )
+    camera_info_topic: str | None = option(
+        None, "recording: the CameraInfo topic (none: the one next to the colour topic)"
+    )
+    max_dt: float | None = option(
+        None,
+        "recording: seconds a depth stamp may differ from its colour frame's (none: half the "
+        "colour period); a frame without depth within it has missing depth",
+    )
+    depth_scale: float | None = option(
+        None,
+        "metres per stored depth unit, for recordings and 16-bit depth files (none: 16-bit "
+        "millimetres, float metres)",
+    )
+    depth_encoding: str | None = option(
+        None,
+        "how metric depth becomes the segmenter's depth (none: what the segmenter checkpoint "
+        "records, else minmax8: 8-bit per-image min-max, near = 0)",
+        choices=("minmax8",),
+    )
+    rerun: str | None = option(None, "recording: also write a Rerun recording FILE.rrd")
+    force: bool = option(False, "replace an existing output recording (--out .mcap, --rerun)")
     every: int = option(1, "video: process every N-th frame")
     max_frames: int | None = option(None, "video: stop after N frames (none: all)")
     device: str = device_field()
@@ -73,7 +101,10 @@ class PredictConfig:
         "DFormer's NMF bases: drawn per image after the torch seed eval uses for --seed, as in "
         "eval and export (0: the authors')"
     )
-    out: str | None = out_field("output folder (per-input files, predictions.json, config.yaml)")
+    out: str | None = out_field(
+        "output folder (per-input files, predictions.json, config.yaml); for one recording also "
+        "FILE.mcap: labels, overlay and route as a ROS 2 recording"
+    )
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
@@ -81,6 +112,14 @@ class PredictConfig:
 
         c.at_least(self, 1, "every", "max_frames")
         c.at_least(self, 0, "seed")
+        for name in ("max_dt", "depth_scale"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value < float("inf"):
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be a positive number, got {value}"
+                )
+        if self.rerun is not None and not str(self.rerun).endswith(".rrd"):
+            raise ValueError(f"--rerun {self.rerun}: give a file name ending in .rrd")
         if self.prompt_graph is not None and self.backend == "torch":
             raise ValueError("--prompt-graph needs --backend onnxruntime or openvino")
         if self.route is not None:

@@ -1,8 +1,11 @@
 """What ``geomprompt predict`` reads: images, depth maps, video frames, and which inputs to run.
 
-Depth files are read by the dataset's own reader (:func:`geomprompt.data.dataset.load_depth`,
-decoded by :func:`~geomprompt.data.dataset.decode_depth`), so predict feeds the segmenter the
-8-bit depth evaluation feeds it for the same file.
+Depth files: 8-bit (and grey stored as RGB) are read by the dataset's own reader
+(:func:`geomprompt.data.dataset.load_depth`), so predict feeds the segmenter the 8-bit depth
+evaluation feeds it for the same file; depth in sensor units (16-bit PNGs: millimetres; float
+TIFFs: metres; ``depth_scale`` for other units) is decoded to metres and encoded for the
+segmenter (:mod:`geomprompt.data.depth_encoding`), not divided by 256. Datasets stored in
+16-bit keep the dataset's rule (docs/recordings.md, "Depth units and encoding").
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ __all__ = [
     "images_in",
     "input_jobs",
     "iter_video",
+    "check_depth_video",
     "read_depth",
     "read_depth_array",
+    "read_depth_input",
     "read_image",
     "unique_stem",
 ]
@@ -40,16 +45,52 @@ def read_image(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(img[..., ::-1])
 
 
-def read_depth(path: str | Path) -> np.ndarray:
-    """A depth image -> ``(H,W)`` uint8, exactly as the dataset reads it for evaluation.
+def _metric_units(d: np.ndarray) -> bool:
+    """A one-channel map in sensor units (wide integers or floats), not 8-bit depth."""
+    wide = np.issubdtype(d.dtype, np.integer) and d.dtype.itemsize > 1
+    return d.ndim == 2 and (wide or np.issubdtype(d.dtype, np.floating))
 
-    8-bit grey as is; grey stored as RGB/RGBA (equal channels) gives channel 0; 16-bit depth
-    becomes ``clip(d/256, 0, 255)`` truncated. A colour image or an unreadable file is a
-    ``ValueError`` naming the file.
+
+def read_depth(
+    path: str | Path, encoding: str = "minmax8", depth_scale: float | None = None
+) -> np.ndarray:
+    """A depth image -> the ``(H,W)`` uint8 depth the segmenter is fed.
+
+    8-bit grey as is and grey stored as RGB/RGBA (equal channels) as channel 0, exactly as
+    the dataset reads it for evaluation; a 16-bit image is millimetres and a float image metres
+    (or ``depth_scale`` metres per unit), encoded by ``encoding``
+    (:func:`geomprompt.data.depth_encoding.encode_depth`: ``minmax8`` = per-image min-max,
+    near = 0, holes 0). A colour image or an unreadable file is a ``ValueError`` naming it.
     """
     from geomprompt.data.dataset import load_depth
 
+    stored = read_depth_array(path)
+    if _metric_units(stored):
+        return _encoded(stored, path, encoding, depth_scale)
     return load_depth(Path(path))
+
+
+def _encoded(
+    stored: np.ndarray, path: str | Path, encoding: str, scale: float | None
+) -> np.ndarray:
+    from geomprompt.data.depth_encoding import encode_depth, metric_depth
+
+    try:
+        return encode_depth(metric_depth(stored, scale), encoding)
+    except ValueError as err:
+        raise ValueError(f"depth {path}: {err}") from None
+
+
+def read_depth_input(
+    path: str | Path, raw: bool, encoding: str = "minmax8", depth_scale: float | None = None
+) -> np.ndarray:
+    """What predict passes the pipeline for a depth file: :func:`read_depth`, or with ``raw``
+    (``--route``, which judges the depth instead of refusing it) the stored array, where depth
+    in sensor units is still encoded (the router judges the encoded map)."""
+    if not raw:
+        return read_depth(path, encoding, depth_scale)
+    stored = read_depth_array(path)
+    return _encoded(stored, path, encoding, depth_scale) if _metric_units(stored) else stored
 
 
 def read_depth_array(path: str | Path) -> np.ndarray:
@@ -69,12 +110,13 @@ class DepthFrames:
 
     ``path`` is a folder of depth images, frame ``i`` being the ``i``-th in name order (``None``
     past the last one), or a depth video (channel 0 of its frames; lossless codecs only keep
-    the values). ``raw`` gives the stored arrays (:func:`read_depth_array`), else the decoded
-    8-bit depth (:func:`read_depth`).
+    the values). Images are read by :func:`read_depth_input` (``raw``: for ``--route``;
+    ``reading``: the encoding and depth scale of depth in sensor units).
     """
 
-    def __init__(self, path: str | Path, raw: bool = False) -> None:
-        self.path, self.raw = Path(path), raw
+    def __init__(self, path: str | Path, raw: bool = False,
+                 reading: tuple[str, float | None] = ("minmax8", None)) -> None:  # fmt: skip
+        self.path, self.raw, self.reading = Path(path), raw, reading
         self.files = images_in(self.path) if self.path.is_dir() else None
         self._video: Iterator[tuple[int, np.ndarray]] | None = None
         self._last: tuple[int, np.ndarray] | None = None
@@ -84,7 +126,7 @@ class DepthFrames:
             if index >= len(self.files):
                 return None
             file = self.files[index]
-            return read_depth_array(file) if self.raw else read_depth(file)
+            return read_depth_input(file, self.raw, *self.reading)
         if self._video is None:
             self._video = iter_video(self.path)
         while self._last is None or self._last[0] < index:
@@ -139,8 +181,9 @@ def depth_for(folder: Path, stem: str) -> Path:
 def input_jobs(
     inputs: list[str], depths: list[str] | None
 ) -> Iterator[tuple[str, Path, Path | None]]:
-    """``(kind, path, depth)`` per input, ``kind`` one of ``image``, ``folder``, ``video``;
-    every path is checked to exist."""
+    """``(kind, path, depth)`` per input, ``kind`` one of ``image``, ``folder``, ``video``,
+    ``recording`` (:func:`geomprompt.recordings.is_recording`); every path is checked to exist
+    and a depth video to be grey."""
     if depths is not None and len(depths) != len(inputs):
         raise ValueError(f"--depth got {len(depths)} paths for {len(inputs)} inputs: give one each")
     for i, name in enumerate(inputs):
@@ -150,7 +193,16 @@ def input_jobs(
         depth = Path(depths[i]) if depths else None
         if depth is not None and not depth.exists():
             raise FileNotFoundError(f"depth {depth} does not exist")
-        if path.is_dir():
+        from geomprompt.recordings.bag import is_recording
+
+        if is_recording(path):
+            kind = "recording"
+            if depth is not None:
+                raise ValueError(
+                    f"{path} is a recording, which holds its own depth: drop --depth for it (name "
+                    "the depth topic with --depth-topic)"
+                )
+        elif path.is_dir():
             kind = "folder"
         elif path.suffix.lower() in VIDEO_EXTS:
             kind = "video"
@@ -159,11 +211,26 @@ def input_jobs(
                     f"{path} is a video, so its --depth {depth} must be a folder of depth images "
                     "(one per frame, in name order) or a depth video"
                 )
+            if depth is not None and not depth.is_dir():
+                check_depth_video(depth)
         else:
             kind = "image"
         if kind == "folder" and depth is not None and not depth.is_dir():
             raise ValueError(f"{path} is a folder, so its --depth {depth} must be a folder too")
         yield kind, path, depth
+
+
+def check_depth_video(path: Path) -> None:
+    """A ``ValueError`` when the first frame of the depth video ``path`` is in colour (its
+    channels differ beyond what a lossy codec does to a grey frame) or cannot be read."""
+    _, first = next(iter_video(path, 1, 1))
+    c = first.astype(np.int16)
+    spread = np.abs(c - c.mean(axis=2, keepdims=True)).mean()
+    if spread > 2.0:
+        raise ValueError(
+            f"--depth {path} is a colour video (its channels differ, mean spread {spread:.1f} "
+            "of 255): give a grey depth video or a folder of depth images"
+        )
 
 
 def unique_stem(stem: str, used: set[str]) -> str:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import os
 import time
 import warnings
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,10 @@ class Pipeline:
             ``precision`` fp32 or bf16 (where the CPU has it).
         prompt_graph: a graph file to run as GeomPrompt instead of the exported module (e.g.
             the INT8 IR of ``geomprompt export --format openvino --quantize int8``).
+        depth_encoding: how metric depth becomes the segmenter's depth
+            (:mod:`geomprompt.data.depth_encoding`, used by :meth:`encode_depth` and
+            :meth:`run_recording`); ``None``: ``minmax8``, or what the segmenter checkpoint
+            records (:meth:`from_checkpoints`).
     """
 
     def __init__(
@@ -96,7 +101,9 @@ class Pipeline:
         router: Any = None,
         backend: str = "torch",
         prompt_graph: str | os.PathLike | None = None,
+        depth_encoding: str | None = None,
     ) -> None:
+        from geomprompt.data.depth_encoding import DEFAULT_ENCODING, check_encoding
         from geomprompt.predict.graphs import build_graphs
         from geomprompt.routing.inference import check_route
 
@@ -122,6 +129,7 @@ class Pipeline:
             backend, self.device, self.precision, modules, self.seed, prompt_graph
         )
         self.backend = backend
+        self.depth_encoding = check_encoding(depth_encoding or DEFAULT_ENCODING)
 
     @classmethod
     def from_checkpoints(
@@ -142,9 +150,10 @@ class Pipeline:
         official file needs it). ``prompt_checkpoint`` must hold a GeomPrompt module and
         ``recovery_checkpoint`` a GeomPrompt-Recovery one, both trained for ``segmenter``.
         ``kwargs`` go to the constructor (``trust_depth``, ``strict``, ``class_names``,
-        ``route``, ``backend``, ...).
+        ``route``, ``backend``, ``depth_encoding``, ...); ``depth_encoding`` defaults to the one
+        the segmenter checkpoint records (:func:`geomprompt.models.io.depth_encoding`).
         """
-        from geomprompt.models.io import segmenter_name
+        from geomprompt.models.io import depth_encoding, segmenter_name
         from geomprompt.predict.loading import describe, load_modules
 
         if segmenter_checkpoint is None:
@@ -158,6 +167,8 @@ class Pipeline:
             segmenter, segmenter_checkpoint, prompt_checkpoint, recovery_checkpoint
         )
         kwargs.setdefault("class_names", names)
+        if kwargs.get("depth_encoding") is None:
+            kwargs["depth_encoding"] = depth_encoding(segmenter_checkpoint)
         pipe = cls(seg, prompt, recovery, device=device, seed=seed, precision=precision, **kwargs)
         pipe.info = describe(
             pipe, segmenter, segmenter_checkpoint, prompt_checkpoint, recovery_checkpoint,
@@ -216,6 +227,32 @@ class Pipeline:
                 "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
                 "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
             )
+
+    def encode_depth(self, metres: np.ndarray) -> np.ndarray:
+        """Metric ``(H,W)`` depth (metres, NaN holes) -> the ``(H,W)`` uint8 depth this
+        pipeline's segmenter was trained on (:attr:`depth_encoding`)."""
+        from geomprompt.data.depth_encoding import encode_depth
+
+        return encode_depth(metres, self.depth_encoding)
+
+    def run_recording(self, path: str | os.PathLike, options: Any = None) -> Iterator[Any]:
+        """Segment every paired frame of a robot recording (``.bag``, ``.mcap``, ROS 2 bag).
+
+        Args:
+            path: the recording.
+            options: a :class:`~geomprompt.recordings.RecordingOptions` (topics, ``max_dt``,
+                ``depth_scale``, ``every``, ``max_frames``), or ``None``.
+
+        Yields:
+            ``(frame, result, record)``: the :class:`~geomprompt.recordings.RecordedFrame`,
+            its :class:`PipelineResult` and the JSON-ready route record
+            (:func:`geomprompt.predict.recording.route_record`). Frames without paired depth
+            get GeomPrompt (or, with ``route="auto"``, the router's answer to missing depth).
+        """
+        from geomprompt.predict.recording import run_recording
+        from geomprompt.recordings import RecordingReader
+
+        return run_recording(self, RecordingReader(path, options))
 
     # ---------------------------------------------------------------------------- forward
     def _run_prompt(self, x: Tensor) -> Tensor:

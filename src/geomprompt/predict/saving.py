@@ -12,7 +12,7 @@ import numpy as np
 from geomprompt.predict.overlay import colour_overlay
 from geomprompt.predict.result import PipelineResult
 
-__all__ = ["save_result"]
+__all__ = ["overlay_of", "save_result"]
 
 
 def save_result(
@@ -49,7 +49,7 @@ def save_result(
     if len(result.class_names) > 254:
         raise ValueError("label PNGs hold at most 254 classes")
     Image.fromarray((result.labels + 1).astype(np.uint8)).save(paths["labels"])
-    Image.fromarray(_overlay(result, rgb)).save(paths["overlay"])
+    Image.fromarray(overlay_of(result, rgb)).save(paths["overlay"])
     Image.fromarray(result.prompt).save(paths["prompt"])
     if write_json:
         from geomprompt.utils import write_json as dump
@@ -65,7 +65,7 @@ def save_result(
     return {k: str(v) for k, v in paths.items()}
 
 
-def _overlay(result: PipelineResult, rgb: np.ndarray) -> np.ndarray:
+def overlay_of(result: PipelineResult, rgb: np.ndarray) -> np.ndarray:
     """The colour overlay, with the route in a banner when the result was routed."""
     overlay = colour_overlay(rgb, result.labels, result.class_names)
     if result.route is not None:

@@ -1,5 +1,6 @@
 """The inputs of ``geomprompt predict`` as frame sources: an image, a folder of images and a
-video each yield :class:`Frame` s, so that one loop segments them all.
+video each yield :class:`Frame` s, so that one loop (:meth:`FrameSource.run`) segments them
+all; a robot recording is a :class:`~geomprompt.predict.recording_source.RecordingSource`.
 
 A still source (an image or a folder) writes each frame's files and ``<stem>.json``; a video
 writes its frames' images under ``OUT/<video>/`` and one ``OUT/<video>.json`` listing them.
@@ -64,9 +65,22 @@ class FrameSource(ABC):
 
     sequence = False
     bar: dict[str, Any] | None = None
+    #: how depth files in sensor units are read: ``(depth encoding, metres per unit or None)``
+    depth_reading: tuple[str, float | None] = ("minmax8", None)
 
     def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
         self.path, self.depth, self.folder = path, depth, folder
+
+    def run(self, pipe: Any, raw: bool, bar: Any = None) -> list[dict[str, Any]]:
+        """Segment every frame with ``pipe`` and :meth:`save` it (``bar.update`` per frame);
+        the frames' records."""
+        records = []
+        for frame in self.frames(raw):
+            result = pipe(frame.rgb, frame.depth, sequence=self.sequence)
+            records.append(self.save(frame, result, pipe.info))
+            if bar is not None:
+                bar.update(1)
+        return records
 
     @abstractmethod
     def frames(self, raw: bool) -> Iterator[Frame]:
@@ -85,11 +99,12 @@ class FrameSource(ABC):
         return records
 
 
-def _still(img: Path, depth: Path | None, stem: str, raw: bool) -> Frame:
-    from geomprompt.predict.io import read_depth, read_depth_array
+def _still(img: Path, depth: Path | None, stem: str, raw: bool,
+           reading: tuple[str, float | None]) -> Frame:  # fmt: skip
+    from geomprompt.predict.io import read_depth_input
 
     rgb = read_image(img)
-    d = (read_depth_array if raw else read_depth)(depth) if depth is not None else None
+    d = read_depth_input(depth, raw, *reading) if depth is not None else None
     return Frame(rgb, d, stem, {"input": str(img), "depth": None if depth is None else str(depth)})
 
 
@@ -101,7 +116,7 @@ class ImageSource(FrameSource):
         self.stem = stem
 
     def frames(self, raw: bool) -> Iterator[Frame]:
-        yield _still(self.path, self.depth, self.stem, raw)
+        yield _still(self.path, self.depth, self.stem, raw, self.depth_reading)
 
 
 class FolderSource(FrameSource):
@@ -116,7 +131,7 @@ class FolderSource(FrameSource):
     def frames(self, raw: bool) -> Iterator[Frame]:
         for img in self.images:
             dpath = depth_for(self.depth, img.stem) if self.depth is not None else None
-            yield _still(img, dpath, img.stem, raw)
+            yield _still(img, dpath, img.stem, raw, self.depth_reading)
 
 
 class VideoSource(FrameSource):
@@ -133,7 +148,9 @@ class VideoSource(FrameSource):
         self.bar = {"desc": path.name, "unit": "frame", "file": sys.stderr}
 
     def frames(self, raw: bool) -> Iterator[Frame]:
-        depth_of = DepthFrames(self.depth, raw=raw) if self.depth is not None else None
+        depth_of = None
+        if self.depth is not None:
+            depth_of = DepthFrames(self.depth, raw=raw, reading=self.depth_reading)
         for index, rgb in iter_video(self.path, self.every, self.max_frames):
             d = depth_of(index) if depth_of is not None else None
             yield Frame(rgb, d, f"frame_{index:06d}", {"frame": index})
@@ -156,18 +173,38 @@ class VideoSource(FrameSource):
 
 
 def frame_sources(
-    jobs: list[tuple[str, Path, Path | None]], out: Path, every: int, max_frames: int | None
+    jobs: list[tuple[str, Path, Path | None]],
+    out: Path,
+    every: int,
+    max_frames: int | None,
+    recording: dict[str, Any] | None = None,
+    depth_reading: tuple[str, float | None] = ("minmax8", None),
 ) -> list[FrameSource]:
     """One source per ``(kind, path, depth)`` job (:func:`geomprompt.predict.io.input_jobs`), with
-    output names made unique in job order."""
+    output names made unique in job order.
+
+    ``recording``: for recordings, ``{"options": RecordingOptions, "file": the --out .mcap or
+    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale)``
+    of depth files in sensor units."""
+    from geomprompt.predict.recording_source import RecordingSource
+
     used: set[str] = set()
     sources: list[FrameSource] = []
     for kind, path, depth in jobs:
-        if kind == "image":
+        if kind == "recording":
+            rec = recording or {}
+            stem = unique_stem(path.stem if path.is_file() else path.name, used)
+            file = rec.get("file")
+            target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
+            sources.append(RecordingSource(path, target, summary, rec.get("rerun"),
+                                           rec.get("options")))  # fmt: skip
+        elif kind == "image":
             sources.append(ImageSource(path, depth, out, unique_stem(path.stem, used)))
         elif kind == "folder":
             sources.append(FolderSource(path, depth, out / unique_stem(path.name, used)))
         else:
             stem = unique_stem(path.stem, used)
             sources.append(VideoSource(path, depth, out, stem, every, max_frames))
+    for source in sources:
+        source.depth_reading = depth_reading
     return sources

@@ -1,0 +1,100 @@
+"""A robot recording as an input of ``geomprompt predict``: :class:`RecordingSource`.
+
+The recording is opened, its topics found and its first messages decoded when the source is
+built (before any model loads), so a missing topic, an unsupported encoding or unregistered
+depth is one line before the work starts. While it runs, each frame's labels, overlay and route
+go to the output recording (:class:`~geomprompt.recordings.RecordingWriter`) and, with
+``--rerun``, to a Rerun file; a record per frame goes to ``OUT/<stem>.json`` when ``--out`` is
+a folder. The outputs are closed (finished, valid) also when the run stops early: Ctrl-C, or a
+damaged recording, which is reported after the frames read before the damage are written.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from geomprompt.predict.sources import Frame, FrameSource
+
+__all__ = ["RecordingSource"]
+
+
+class RecordingSource(FrameSource):
+    """One recording. ``target``: the output ``.mcap`` file or ROS 2 bag folder; ``summary``:
+    the ``<stem>.json`` of the frames' records (``None``: none); ``rerun``: a ``.rrd`` or
+    ``None``."""
+
+    sequence = True
+
+    def __init__(self, path: Path, target: Path, summary: Path | None, rerun: Path | None,
+                 options: Any) -> None:  # fmt: skip
+        from geomprompt.recordings import RecordingReader
+
+        super().__init__(path, None, target)
+        self.target, self.summary_file, self.rerun = target, summary, rerun
+        self.reader = RecordingReader(path, options)
+        self.bar = {"desc": path.name, "unit": "frame", "file": sys.stderr,
+                    "total": self.reader.total}  # fmt: skip
+        self.damage: str | None = None
+        self.frames_written = 0
+
+    def frames(self, raw: bool) -> Iterator[Frame]:
+        """Not used: :meth:`run` drives the pipeline itself (pairing, encoding, writing)."""
+        raise NotImplementedError("RecordingSource.run segments the recording")
+
+    def run(self, pipe: Any, raw: bool, bar: Any = None) -> list[dict[str, Any]]:
+        """Segment every frame, writing the outputs as it goes; the frames' records."""
+        from geomprompt.predict.recording import run_recording
+        from geomprompt.predict.saving import overlay_of
+        from geomprompt.recordings import RecordingWriter, RerunWriter
+
+        for note in self.reader.notes:
+            print(f"{self.path.name}: {note}", file=sys.stderr)
+        seen = len(self.reader.notes)
+        for old in (self.target, self.rerun):  # existing ones were allowed by --force
+            if old is not None and old.exists():
+                shutil.rmtree(old) if old.is_dir() else old.unlink()
+        writer = RecordingWriter(self.target, pipe.class_names)
+        rerun = (
+            RerunWriter(self.rerun, pipe.class_names, self.reader.camera) if self.rerun else None
+        )
+        records: list[dict[str, Any]] = []
+        try:
+            for frame, result, record in run_recording(pipe, self.reader):
+                writer.write(frame, result.labels, overlay_of(result, frame.rgb), record)
+                if rerun is not None:
+                    rerun.write(frame, result, record)
+                records.append({**frame.record(), **record, **result.summary()})
+                if bar is not None:
+                    bar.update(1)
+        finally:
+            writer.close()
+            if rerun is not None:
+                rerun.close()
+            self.frames_written = writer.frames
+        for note in self.reader.notes[seen:]:
+            if "damaged" in note or "ends inside" in note or "no readable index" in note:
+                self.damage = note
+            else:
+                print(f"{self.path.name}: {note}", file=sys.stderr)
+        return records
+
+    def finish(self, records: list[dict[str, Any]], pipe: Any) -> list[dict[str, Any]]:
+        """Write ``<stem>.json`` (when asked for); one entry naming the outputs."""
+        from geomprompt.utils import write_json
+
+        entry: dict[str, Any] = {"input": str(self.path), "recording": str(self.target),
+                                 "frames": len(records)}  # fmt: skip
+        if self.rerun is not None:
+            entry["rerun"] = str(self.rerun)
+        if self.summary_file is not None:
+            summary = {"input": str(self.path), **pipe.info, "class_names": pipe.class_names,
+                       "topics": {"color": self.reader.topics.color.topic,
+                                  "depth": getattr(self.reader.topics.depth, "topic", None)},
+                       "max_dt_s": self.reader.max_dt, "depth_encoding": pipe.depth_encoding,
+                       "notes": self.reader.notes, "frames": records}  # fmt: skip
+            entry["summary"] = str(write_json(self.summary_file, summary))
+        return [entry]

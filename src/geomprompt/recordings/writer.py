@@ -1,0 +1,149 @@
+"""Writing the segmentation back as a ROS 2 recording (MCAP storage, CDR messages).
+
+Per colour frame, with the colour frame's header (stamp, frame_id) and receive time:
+
+* ``/geomprompt/labels``: ``sensor_msgs/Image`` ``mono8``, the class index per pixel;
+* ``/geomprompt/overlay``: ``sensor_msgs/Image`` ``rgb8``, the colour overlay;
+* ``/geomprompt/route``: ``std_msgs/String``, JSON with the route, the health verdict, kind and
+  score, whether depth was paired (and its dt) and the latency per stage in ms;
+
+and once, with the first frame, ``/geomprompt/classes``: ``std_msgs/String``, the JSON list of class
+names. ``OUT.mcap`` is one file; an ``OUT`` folder is a ROS 2 bag (``OUT/OUT.mcap`` and
+``metadata.yaml``, written when the recording is closed). Every frame is flushed as its own
+MCAP chunk, so a killed run leaves a file whose frames up to the last flushed one are
+readable (by this package's reader, or after ``mcap recover``; a bag folder without
+``metadata.yaml`` by ``ros2 bag reindex``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["TOPICS", "RecordingWriter"]
+
+TOPICS = {
+    "labels": "/geomprompt/labels",
+    "overlay": "/geomprompt/overlay",
+    "route": "/geomprompt/route",
+    "classes": "/geomprompt/classes",
+}
+_IMAGE, _STRING = "sensor_msgs/msg/Image", "std_msgs/msg/String"
+
+
+class RecordingWriter:
+    """``RecordingWriter(path, class_names)``; :meth:`write` per frame, :meth:`close` at the
+    end (a context manager). ``path`` ends in ``.mcap`` (one file) or is a bag folder."""
+
+    def __init__(self, path: str | Path, class_names: list[str]) -> None:
+        from geomprompt.extras import require
+
+        require("mcap", "writing --out as a recording")
+        require("rosbags", "writing --out as a recording")
+        from mcap.writer import CompressionType, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = Path(path)
+        self.folder = None if self.path.suffix.lower() == ".mcap" else self.path
+        file = self.path if self.folder is None else self.path / f"{self.path.name}.mcap"
+        if self.folder is not None:
+            self.folder.mkdir(parents=True)
+        self.file = file
+        self.ts = get_typestore(Stores.ROS2_HUMBLE)
+        self._stream = open(file, "xb")
+        self._mcap = Writer(self._stream, compression=CompressionType.NONE)
+        self._mcap.start(profile="ros2", library="geomprompt")
+        self._channels: dict[str, int] = {}
+        schemas = {}
+        for msgtype in (_IMAGE, _STRING):
+            text = self.ts.generate_msgdef(msgtype, ros_version=2)[0]
+            schemas[msgtype] = self._mcap.register_schema(msgtype, "ros2msg", text.encode())
+        for key, topic in TOPICS.items():
+            msgtype = _STRING if key in ("route", "classes") else _IMAGE
+            self._channels[key] = self._mcap.register_channel(topic, "cdr", schemas[msgtype])
+        self.frames = 0
+        self.counts = dict.fromkeys(TOPICS, 0)
+        self._start = self._end = None
+        self._classes = self._string(json.dumps(list(class_names)))
+
+    def _string(self, text: str) -> bytes:
+        return self.ts.serialize_cdr(self.ts.types[_STRING](data=text), _STRING)
+
+    def _image(self, header: Any, arr: np.ndarray, encoding: str) -> bytes:
+        h, w = arr.shape[:2]
+        ch = 1 if arr.ndim == 2 else arr.shape[2]
+        msg = self.ts.types[_IMAGE](
+            header=self._header(header), height=h, width=w, encoding=encoding, is_bigendian=0,
+            step=w * ch, data=np.ascontiguousarray(arr, np.uint8).reshape(-1),
+        )  # fmt: skip
+        return self.ts.serialize_cdr(msg, _IMAGE)
+
+    def _header(self, header: Any) -> Any:
+        t = self.ts.types
+        stamp = t["builtin_interfaces/msg/Time"](sec=int(header.stamp.sec),
+                                                 nanosec=int(header.stamp.nanosec))  # fmt: skip
+        return t["std_msgs/msg/Header"](stamp=stamp, frame_id=str(header.frame_id))
+
+    def _put(self, key: str, log_ns: int, data: bytes) -> None:
+        self._mcap.add_message(self._channels[key], log_time=log_ns, data=data, publish_time=log_ns)
+        self.counts[key] += 1
+        self._start = log_ns if self._start is None else min(self._start, log_ns)
+        self._end = log_ns if self._end is None else max(self._end, log_ns)
+
+    def write(
+        self, frame: Any, labels: np.ndarray, overlay: np.ndarray, route: dict[str, Any]
+    ) -> None:
+        """One frame: ``frame`` a :class:`~geomprompt.recordings.reader.RecordedFrame`,
+        ``labels`` ``(H, W)`` class indices < 256, ``overlay`` ``(H, W, 3)`` uint8 RGB,
+        ``route`` the JSON-ready route record; flushed as one chunk."""
+        log = int(frame.log_ns)
+        if self.frames == 0:
+            self._put("classes", log, self._classes)
+        self._put("labels", log, self._image(frame.header, labels.astype(np.uint8), "mono8"))
+        self._put("overlay", log, self._image(frame.header, overlay, "rgb8"))
+        self._put("route", log, self._string(json.dumps(route)))
+        self._mcap.flush()
+        self.frames += 1
+
+    def close(self) -> None:
+        """Finish the MCAP file (its summary and index) and a bag folder's ``metadata.yaml``."""
+        if self._stream.closed:
+            return
+        self._mcap.finish()
+        self._stream.close()
+        if self.folder is not None:
+            self._metadata()
+
+    def _metadata(self) -> None:
+        import yaml
+
+        from geomprompt.utils import atomic_write
+
+        topics = [
+            {"topic_metadata": {"name": topic, "type": _STRING if key in ("route", "classes") else _IMAGE,
+                                "serialization_format": "cdr", "offered_qos_profiles": ""},
+             "message_count": self.counts[key]}
+            for key, topic in TOPICS.items()
+        ]  # fmt: skip
+        start = self._start or 0
+        info = {"rosbag2_bagfile_information": {
+            "version": 8, "storage_identifier": "mcap", "relative_file_paths": [self.file.name],
+            "duration": {"nanoseconds": (self._end or 0) - start},
+            "starting_time": {"nanoseconds_since_epoch": start},
+            "message_count": sum(self.counts.values()), "topics_with_message_count": topics,
+            "compression_format": "", "compression_mode": "",
+            "files": [{"path": self.file.name, "starting_time": {"nanoseconds_since_epoch": start},
+                       "duration": {"nanoseconds": (self._end or 0) - start},
+                       "message_count": sum(self.counts.values())}],
+        }}  # fmt: skip
+        text = yaml.safe_dump(info, sort_keys=False)
+        atomic_write(self.folder / "metadata.yaml", lambda p: p.write_text(text))
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
