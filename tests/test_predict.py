@@ -178,10 +178,13 @@ def test_pipeline_precision(ckpt):
     assert result.labels.shape == (64, 64)
 
 
-def test_predict_reads_16_bit_depth_as_the_dataset_does(ckpt, tmp_path, capsys):
-    """A 16-bit depth PNG: predict feeds the segmenter the 8-bit depth the dataset (and so
-    evaluation) reads from the same file, truncated, not a rounded float."""
+def test_predict_reads_16_bit_depth_as_millimetres_the_dataset_by_its_rule(ckpt, tmp_path, capsys):
+    """A 16-bit depth PNG: the dataset (and so evaluation) keeps its rule, ``d/256`` truncated;
+    predict reads the file as millimetres and feeds the segmenter its min-max 8-bit encoding
+    (near = 0, holes 0), exactly the map of :func:`encode_depth`; ``--depth-scale`` changes
+    only the unit, not the min-max map."""
     from geomprompt.data import RGBDDataset
+    from geomprompt.data.depth_encoding import encode_depth, metric_depth
     from geomprompt.predict.io import read_depth
 
     root = tmp_path / "data"
@@ -196,12 +199,22 @@ def test_predict_reads_16_bit_depth_as_the_dataset_does(ckpt, tmp_path, capsys):
     (root / "test.txt").write_text("RGB/x.png\n")
     eval_depth = RGBDDataset(root, "test", classes=NAMES)[0]["depth_u8"]
     assert eval_depth[0, :4].tolist() == [1, 1, 255, 0]
-    np.testing.assert_array_equal(read_depth(root / "Depth" / "x.png"), eval_depth)
+    want = encode_depth(metric_depth(d16))
+    lo, hi = d16[d16 > 0].min(), d16.max()
+    assert want[0, :4].tolist() == [round((461 - lo) / (hi - lo) * 255),
+                                   round((511 - lo) / (hi - lo) * 255), 255, 0]  # fmt: skip
+    np.testing.assert_array_equal(read_depth(root / "Depth" / "x.png"), want)
+    np.testing.assert_array_equal(read_depth(root / "Depth" / "x.png", depth_scale=0.01), want)
+    # a room at 0.5-5 m in millimetres spans the 8-bit range instead of 2-19 of it
+    room = np.linspace(500, 5000, 64 * 96).reshape(64, 96).astype(np.uint16)
+    assert cv2.imwrite(str(tmp_path / "room.png"), room)
+    u8 = read_depth(tmp_path / "room.png")
+    assert u8.min() == 0 and u8.max() == 255
     # end to end: with --trust-depth the prompt image is the depth the segmenter was fed
     args = _args(ckpt, str(root / "RGB" / "x.png"), "--depth", str(root / "Depth" / "x.png"))
     assert main([*args, "--trust-depth", "--out", str(tmp_path / "o")]) == 0
     fed = np.array(Image.open(tmp_path / "o" / "x_prompt.png"))
-    np.testing.assert_array_equal(fed, eval_depth)
+    np.testing.assert_array_equal(fed, want)
 
 
 def test_predict_folder_writes_all_files(ckpt, tmp_path, capsys):

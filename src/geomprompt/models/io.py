@@ -122,15 +122,14 @@ def segmenter_name(name: str | None, checkpoint: str | os.PathLike | None) -> st
     return str(read_config(checkpoint)["model"])
 
 
-def depth_encoding(checkpoint: str | os.PathLike | None) -> str:
-    """The depth encoding (:mod:`geomprompt.data.depth_encoding`) a segmenter checkpoint was
-    trained on: the ``"depth_encoding"`` one of our checkpoints records, else ``minmax8`` (the
-    official SUN RGB-D / NYUv2 files and our checkpoints that record none)."""
-    from geomprompt.data.depth_encoding import DEFAULT_ENCODING
-
+def depth_encoding(checkpoint: str | os.PathLike | None) -> str | None:
+    """The depth encoding (:mod:`geomprompt.data.depth_encoding`) one of our segmenter
+    checkpoints records under ``"depth_encoding"``; ``None`` when it records none or is an
+    official file (whose encoding is the default, ``minmax8``)."""
     if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):
-        return DEFAULT_ENCODING
-    return str(read_config(checkpoint).get("depth_encoding") or DEFAULT_ENCODING)
+        return None
+    found = read_config(checkpoint).get("depth_encoding")
+    return None if found is None else str(found)
 
 
 def from_pretrained(

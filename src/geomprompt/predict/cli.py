@@ -96,7 +96,7 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
 def _checkpoint_encoding(cfg: PredictConfig) -> str:
     from geomprompt.models.io import depth_encoding
 
-    return depth_encoding(cfg.segmenter_checkpoint)
+    return depth_encoding(cfg.segmenter_checkpoint) or "minmax8"
 
 
 def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]) -> None:
@@ -109,9 +109,31 @@ def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | No
     for kind, path, depth in jobs:
         if kind == "folder" and depth is not None:
             depths += [depth_for(depth, img.stem) for img in images_in(path)]
-    if cfg.route != "auto":
-        for depth in depths:
+    for depth in depths:
+        _say_units(depth, cfg)
+        if cfg.route != "auto":
             read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale)
+
+
+def _say_units(path: Path, cfg: PredictConfig) -> None:
+    """Once per run: which unit a depth file in sensor units is read in."""
+    from geomprompt import checks
+    from geomprompt.predict.io import read_depth_array
+
+    try:
+        d = read_depth_array(path)
+    except ValueError:
+        return  # reported by the decoding
+    if d.ndim != 2 or d.dtype.itemsize == 1 or d.size == 0:
+        return
+    unit = (f"{cfg.depth_scale} m per unit" if cfg.depth_scale else
+            "metres" if d.dtype.kind == "f" else "millimetres")  # fmt: skip
+    checks.warn_once(
+        "predict-depth-units",
+        f"depth {path} is {8 * d.dtype.itemsize}-bit with values {d.min()}..{d.max()}: read as "
+        f"{unit} (--depth-scale for other units) and encoded "
+        f"{cfg.depth_encoding or _checkpoint_encoding(cfg)} for the segmenter",
+    )
 
 
 def _recording_outputs(

@@ -151,7 +151,8 @@ class Pipeline:
         ``recovery_checkpoint`` a GeomPrompt-Recovery one, both trained for ``segmenter``.
         ``kwargs`` go to the constructor (``trust_depth``, ``strict``, ``class_names``,
         ``route``, ``backend``, ``depth_encoding``, ...); ``depth_encoding`` defaults to the one
-        the segmenter checkpoint records (:func:`geomprompt.models.io.depth_encoding`).
+        the segmenter checkpoint records (:func:`geomprompt.models.io.depth_encoding`), else
+        ``minmax8``.
         """
         from geomprompt.models.io import depth_encoding, segmenter_name
         from geomprompt.predict.loading import describe, load_modules
