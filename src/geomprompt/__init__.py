@@ -12,8 +12,11 @@ has no side effects (no CUDA, network or global state).
 * models: :func:`create_model`, :func:`list_models`, :func:`load_segmenter`, :func:`load_prompt`
   (and the types they return: :class:`FrozenSegmenter`, :class:`PromptCheckpoint`,
   :class:`PromptOutput`);
-* inference: :class:`Pipeline` (one call per frame, ``route="auto"``), :class:`PipelineResult`,
-  :func:`read_image`, :func:`read_depth`;
+* inference: :class:`Pipeline` (one call per frame, ``route="auto"``; ``run_recording`` for a
+  robot recording), :class:`PipelineResult`, :func:`read_image`, :func:`read_depth`;
+* robot recordings: :class:`RecordingReader` (paired colour + metric depth frames of a
+  ``.bag`` / ``.mcap`` / ROS 2 bag, :class:`RecordingOptions`), :func:`encode_depth` (metric
+  depth -> the segmenter's 8-bit depth);
 * depth corruptions: :func:`corrupt`, :func:`list_corruptions`;
 * data and training: :func:`synth`, :func:`train_segmenter`, :func:`train_prompt`;
 * evaluation: :func:`evaluate`.
@@ -29,8 +32,11 @@ __all__ = [
     "PipelineResult",
     "PromptCheckpoint",
     "PromptOutput",
+    "RecordingOptions",
+    "RecordingReader",
     "corrupt",
     "create_model",
+    "encode_depth",
     "evaluate",
     "list_corruptions",
     "list_models",
@@ -55,6 +61,9 @@ _WHERE = {
     "PipelineResult": "predict",
     "read_image": "predict.io",
     "read_depth": "predict.io",
+    "RecordingReader": "recordings.reader",
+    "RecordingOptions": "recordings.reader",
+    "encode_depth": "data.depth_encoding",
     "corrupt": "corruptions",
     "list_corruptions": "corruptions",
     "synth": "api",

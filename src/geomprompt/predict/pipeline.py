@@ -322,7 +322,8 @@ class Pipeline:
             depth: optional depth as stored (near = 0): ``(H,W)`` uint8, 16-bit (``/256``) or
                 float on the 8-bit scale, or grey stored as ``(H,W,C)``; decoded by
                 :func:`~geomprompt.data.dataset.decode_depth` and resized to the image with a
-                warning unless ``strict``. With ``route="auto"`` anything may come (NaN,
+                warning unless ``strict``. Metric depth (a sensor's metres) goes through
+                :meth:`encode_depth` first; files through :func:`geomprompt.read_depth`. With ``route="auto"`` anything may come (NaN,
                 all zero, another size, ...): it is judged, never refused.
             sequence: the frame continues a video (``route="auto"``: hysteresis; call
                 :meth:`reset_sequence` before a new video).

@@ -42,7 +42,8 @@ class Frame:
 
     Attributes:
         rgb: ``(H,W,3)`` uint8.
-        depth: its depth as read (decoded 8-bit, or the stored array with ``raw``), or ``None``.
+        depth: its depth as read (the 8-bit depth fed, or with ``raw`` the stored array; depth
+            in sensor units is encoded either way), or ``None``.
         stem: the start of its file names.
         record: ``{"input", "depth"}`` paths (an image) or ``{"frame": index}`` (a video).
     """

@@ -54,7 +54,7 @@ class RecordingWriter:
         self.file = file
         self.ts = get_typestore(Stores.ROS2_HUMBLE)
         self._stream = open(file, "xb")
-        self._mcap = Writer(self._stream, compression=CompressionType.NONE)
+        self._mcap = Writer(self._stream, compression=CompressionType.ZSTD)
         self._mcap.start(profile="ros2", library="geomprompt")
         self._channels: dict[str, int] = {}
         schemas = {}
