@@ -45,13 +45,18 @@ def write_input(path: Path, frames: int, hw: tuple[int, int]) -> None:
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     with writer:
         cc = writer.add_connection("/camera/color/image_raw", "sensor_msgs/msg/Image", typestore=ts)
-        dc = writer.add_connection("/camera/depth/image_rect_raw", "sensor_msgs/msg/Image", typestore=ts)
+        dc = writer.add_connection(
+            "/camera/depth/image_rect_raw", "sensor_msgs/msg/Image", typestore=ts
+        )
         for i in range(frames):
             bgr, metres = rooms[(i // 30) % len(rooms)]
             bgr = np.roll(bgr, i % 30, axis=1)
             mm = np.roll((metres * 1000).astype(np.uint16), i % 30, axis=1)
             stamp = 1_700_000_000_000_000_000 + i * 33_333_333
-            for conn, arr, enc, s in ((cc, bgr, "bgr8", stamp), (dc, mm, "16UC1", stamp + 2_000_000)):
+            for conn, arr, enc, s in (
+                (cc, bgr, "bgr8", stamp),
+                (dc, mm, "16UC1", stamp + 2_000_000),
+            ):
                 hdr = t["std_msgs/msg/Header"](
                     stamp=t["builtin_interfaces/msg/Time"](sec=s // 10**9, nanosec=s % 10**9),
                     frame_id="cam",
