@@ -148,6 +148,12 @@ def test_bag_and_mcap_of_a_sequence_read_back(seqs):
         np.testing.assert_allclose(fs[4].depth_m, mm.astype(np.float32) / 1000, rtol=1e-6)
     reader = RecordingReader(paths[1])
     assert reader.camera["fx"] == 60.0 and reader.max_dt == pytest.approx(0.05) and len(reader) == 6
+    from geomprompt.predict.recording_source import RecordingSource
+
+    source = RecordingSource(paths[1], root / "unused.mcap", None, None, None)
+    fed = list(source.frames(raw=False))
+    assert [f.depth is None for f in fed] == [False, False, True, True, False, False]
+    np.testing.assert_array_equal(fed[4].depth, encode_depth(frames[".mcap"][4].depth_m))
 
 
 def test_ros2_db3_folder_and_options(tmp_path):

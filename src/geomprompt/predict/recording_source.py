@@ -42,8 +42,13 @@ class RecordingSource(FrameSource):
         self.frames_written = 0
 
     def frames(self, raw: bool) -> Iterator[Frame]:
-        """Not used: :meth:`run` drives the pipeline itself (pairing, encoding, writing)."""
-        raise NotImplementedError("RecordingSource.run segments the recording")
+        """The paired frames as :class:`Frame` s, depth encoded for the segmenter (``None``
+        where none was paired); :meth:`run` uses the reader directly to time each stage."""
+        from geomprompt.data.depth_encoding import encode_depth
+
+        for f in self.reader:
+            depth = None if f.depth_m is None else encode_depth(f.depth_m, self.depth_reading[0])
+            yield Frame(f.rgb, depth, f"frame_{f.index:06d}", f.record())
 
     def run(self, pipe: Any, raw: bool, bar: Any = None) -> list[dict[str, Any]]:
         """Segment every frame, writing the outputs as it goes; the frames' records."""
