@@ -52,6 +52,7 @@ class RecordingSource(FrameSource):
 
     def run(self, pipe: Any, raw: bool, bar: Any = None) -> list[dict[str, Any]]:
         """Segment every frame, writing the outputs as it goes; the frames' records."""
+        from geomprompt.predict.overlay import palette
         from geomprompt.predict.recording import run_recording
         from geomprompt.predict.saving import overlay_of
         from geomprompt.recordings import RecordingWriter, RerunWriter
@@ -63,9 +64,10 @@ class RecordingSource(FrameSource):
             if old is not None and old.exists():
                 shutil.rmtree(old) if old.is_dir() else old.unlink()
         writer = RecordingWriter(self.target, pipe.class_names)
-        rerun = (
-            RerunWriter(self.rerun, pipe.class_names, self.reader.camera) if self.rerun else None
-        )
+        rerun = None
+        if self.rerun is not None:
+            colours = palette(len(pipe.class_names))
+            rerun = RerunWriter(self.rerun, pipe.class_names, colours, self.reader.camera)
         records: list[dict[str, Any]] = []
         try:
             for frame, result, record in run_recording(pipe, self.reader):

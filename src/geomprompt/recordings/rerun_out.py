@@ -24,20 +24,20 @@ __all__ = ["RerunWriter"]
 
 
 class RerunWriter:
-    """``RerunWriter(path, class_names, camera=None)``; :meth:`write` per frame, :meth:`close`."""
+    """``RerunWriter(path, class_names, colours, camera=None)``: ``colours`` ``(K, 3)`` uint8,
+    one per class; :meth:`write` per frame, :meth:`close`."""
 
     def __init__(
-        self, path: str | Path, class_names: list[str], camera: dict[str, Any] | None = None
-    ) -> None:
+        self, path: str | Path, class_names: list[str], colours: Any,
+        camera: dict[str, Any] | None = None,
+    ) -> None:  # fmt: skip
         from geomprompt.extras import require
-        from geomprompt.predict.overlay import palette
 
         rr = require("rerun", "writing --rerun recordings")
         self.rr = rr
         self.path = Path(path)
         self.rec = rr.RecordingStream("geomprompt", recording_id=self.path.stem)
         self.rec.save(str(self.path))
-        colours = palette(len(class_names))
         labels = [
             (i, name, tuple(int(c) for c in colours[i])) for i, name in enumerate(class_names)
         ]
