@@ -123,6 +123,35 @@ def geomprompt_ms(hw: tuple[int, int], runs: int) -> float:
     return float(np.median(out))
 
 
+def interleaved(path: Path, out: Path, hw: tuple[int, int], rounds: int) -> tuple[float, float]:
+    """Median ms of (read + encode + write) per frame and of GeomPrompt's forward, taken in
+    turns (one forward, then ten frames) so both see the same load on a shared machine."""
+    import torch
+
+    from geomprompt.data.depth_encoding import encode_depth
+    from geomprompt.models import create_model
+    from geomprompt.recordings import RecordingReader, RecordingWriter
+
+    model = create_model("geomprompt_vits16").eval()
+    x = torch.randn(1, 3, -(-hw[0] // 32) * 32, -(-hw[1] // 32) * 32)
+    labels = np.zeros(hw, np.int64)
+    io_ms, gp_ms = [], []
+    with torch.inference_mode(), RecordingWriter(out, ["a"]) as writer:
+        model(x)
+        frames = iter(RecordingReader(path))
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            model(x)
+            gp_ms.append((time.perf_counter() - t0) * 1e3)
+            for _ in range(10):
+                t0 = time.perf_counter()
+                f = next(frames)
+                encode_depth(f.depth_m)
+                writer.write(f, labels, f.rgb, {"route": "sensor"})
+                io_ms.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(io_ms)), float(np.median(gp_ms))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=3000, help="frames of the recording (3000)")
@@ -140,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({sum(f.stat().st_size for f in src.iterdir()) / 2**20:.0f} MiB)")  # fmt: skip
         r = stream(src, Path(tmp) / "out.mcap")
         out_mib = (Path(tmp) / "out.mcap").stat().st_size / 2**20
+        io_t, gp_t = interleaved(src, Path(tmp) / "turns.mcap", hw, args.runs)
     gp = geomprompt_ms(hw, args.runs)
     io = r["read"] + r["encode"] + r["write"]
     print(f"\nper {args.size} frame, median of {r['frames']} frames (CPU):")
@@ -152,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nRSS after 100 frames {r['rss_100']:.0f} MiB, at the end {r['rss_end']:.0f} MiB "
           f"(growth {r['rss_end'] - r['rss_100']:+.0f} MiB, peak {r['rss_max']:.0f} MiB); "
           f"output {out_mib:.0f} MiB")  # fmt: skip
+    print(f"in turns ({args.runs} forwards, {10 * args.runs} frames): read + encode + write "
+          f"{io_t:.2f} ms, GeomPrompt {gp_t:.2f} ms per frame ({100 * io_t / gp_t:.1f}%)")  # fmt: skip
     return 0
 
 
