@@ -200,6 +200,7 @@ def test_synth_sequences_flags(tmp_path, capsys):
     assert main(["synth", "--sequences", "1", "--frames", "2", "--size", "16x16",
                  "--out", str(out)]) == 0  # fmt: skip
     assert "1 sequences of 2 frames" in capsys.readouterr().out
+    assert sorted(p.name for p in (out / "recordings").iterdir()) == ["seq000.bag", "seq000.mcap"]
     assert main(["synth", "--sequences", "1", "--frames", "2", "--out", str(out)]) == 2
     (out / "DepthSensor" / "stale.png").write_bytes(b"x")
     assert main(["synth", "--sequences", "1", "--frames", "3", "--size", "16x16", "--force",

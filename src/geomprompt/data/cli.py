@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,6 +73,18 @@ def _add(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p, SynthConfig)
 
 
+def _write_recordings(root: Path) -> None:
+    """Each sequence also as a ROS 1 bag and a ROS 2 MCAP under ``root/recordings`` (needs the
+    [robot] extra; without it the folder is written and a line says how to get the bags)."""
+    from geomprompt.extras import MissingExtraError
+    from geomprompt.recordings.export import write_sequence_recordings
+
+    try:
+        write_sequence_recordings(root)
+    except MissingExtraError as err:
+        print(f"note: the sequences were not written as ROS bags: {err}", file=sys.stderr)
+
+
 def synth(cfg: SynthConfig) -> Path:
     """Write the scenes ``cfg`` describes (and its ``config.yaml``); returns the folder."""
     from geomprompt.data.synth import generate_dataset
@@ -83,6 +96,7 @@ def synth(cfg: SynthConfig) -> Path:
 
         prepare_sequences_dir(cfg.out, cfg.force)
         out = generate_sequences(cfg.out, cfg.sequence_options(), workers=cfg.jobs)
+        _write_recordings(out)
         write_config(cfg, out / "config.yaml")
         return out
     prepare_dataset_dir(cfg.out, cfg.force)

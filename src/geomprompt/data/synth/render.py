@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from geomprompt.data.depth_encoding import minmax8
 from geomprompt.data.synth.layout import sample_scene
 from geomprompt.data.synth.raycast import raycast
 from geomprompt.data.synth.scene import Scene
@@ -48,8 +49,7 @@ def render_random(rng: np.random.Generator, height: int, width: int) -> Frame:
 def depth_to_uint8(depth: np.ndarray) -> np.ndarray:
     """SUN RGB-D style 8-bit depth: per-image min-max to 0..255, near = 0 (black).
 
-    ``(H, W)`` float metres -> ``(H, W)`` uint8.
+    ``(H, W)`` float metres -> ``(H, W)`` uint8: the ``minmax8`` depth encoding
+    (:func:`geomprompt.data.depth_encoding.minmax8`), which sensor depth gets too.
     """
-    lo, hi = float(depth.min()), float(depth.max())
-    scaled = (depth - lo) / max(hi - lo, 1e-6) * 255.0
-    return np.clip(np.round(scaled), 0, 255).astype(np.uint8)
+    return minmax8(depth)
