@@ -63,7 +63,15 @@ def test_require_names_the_extra(monkeypatch):
         require("matplotlib.pyplot", "drawing")
     assert require("json", "anything").__name__ == "json"
     assert 'pip install -e ".[deploy]"' in install_hint("openvino.runtime")
-    assert set(EXTRAS.values()) == {"deploy", "baselines", "train", "reports", "robot", "rerun", "app"}
+    assert set(EXTRAS.values()) == {
+        "deploy",
+        "baselines",
+        "train",
+        "reports",
+        "robot",
+        "rerun",
+        "app",
+    }
 
 
 def test_missing_extra_reads_only_optional_packages():
