@@ -254,3 +254,18 @@ def test_colour_video_as_depth_and_every_depth_file_checked(world, tmp_path, cap
     _bad(capsys, ["predict", str(imgs), "--depth", str(depths), *flags, "--out", str(out)],
          "2.png is a colour image")  # fmt: skip
     assert not out.exists()  # refused before any frame
+
+
+def test_route_sensor_on_a_recording_feeds_zeros_where_depth_was_dropped(world, tmp_path):
+    # a recording carries its own depth: --route sensor needs no --depth, and a frame whose depth
+    # message was dropped is fed the missing-depth input (said in its record), not an error
+    out = tmp_path / "sensor.mcap"
+    argv = ["predict", str(world["mcap"]), *_flags(world["ckpt"]), "--route", "sensor",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    records = [json.loads(m.data) for m in _read_out(out)["/geomprompt/route"]]
+    assert [r["route"] for r in records] == ["sensor"] * 6
+    unpaired = [r for r in records if not r["depth_paired"]]
+    assert len(unpaired) == len(DROPPED)
+    assert all("all-zero depth" in r["health"]["reason"] for r in unpaired)
+    assert not any("all-zero depth" in r["health"]["reason"] for r in records if r["depth_paired"])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from geomprompt.config import (
     device_field,
@@ -106,6 +107,12 @@ class PredictConfig:
         "FILE.mcap: labels, overlay and route as a ROS 2 recording"
     )
 
+    def _all_recordings(self) -> bool:
+        """Every input is a robot recording (which carries its own depth)."""
+        from geomprompt.recordings.bag import is_recording
+
+        return bool(self.inputs) and all(is_recording(Path(p)) for p in self.inputs)
+
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
@@ -127,7 +134,7 @@ class PredictConfig:
 
             check_route(self.route, self.prompt_checkpoint is not None,
                         self.recovery_checkpoint is not None)  # fmt: skip
-            if self.route == "sensor" and not self.depth:
+            if self.route == "sensor" and not self.depth and not self._all_recordings():
                 raise ValueError("--route sensor feeds the depth as it is: add --depth")
         if self.router is not None and self.route != "auto":
             raise ValueError("--router is read by --route auto only: add --route auto")

@@ -22,7 +22,7 @@ __all__ = ["route_record", "run_recording"]
 
 
 def route_record(frame: Any, result: Any, latency_ms: dict[str, float]) -> dict[str, Any]:
-    """The JSON record of one frame: route, health (verdict, kind, score), pairing, latency.
+    """The JSON record of one frame: route, health (verdict, kind, score, reason), pairing, latency.
 
     Args:
         frame: the :class:`~geomprompt.recordings.RecordedFrame`.
@@ -38,6 +38,7 @@ def route_record(frame: Any, result: Any, latency_ms: dict[str, float]) -> dict[
             "verdict": health.get("health", {}).get("verdict"),
             "kind": health.get("health", {}).get("kind"),
             "score": health.get("health", {}).get("severity"),
+            "reason": health.get("health", {}).get("reason"),
         },  # fmt: skip
         "depth_paired": frame.depth_paired,
         "depth_dt_ms": None if frame.depth_dt_ms is None else round(frame.depth_dt_ms, 3),

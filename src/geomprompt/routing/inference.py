@@ -81,7 +81,9 @@ def route_frame(pipe: Any, depth: Any, hw: tuple[int, int], sequence: bool = Fal
     if pipe.route == "auto":
         decision = router.decide(depth, hw, available, sequence)
     else:
-        if pipe.route == "sensor" and depth is None:
+        # In a stream (a video, a recording) a frame without depth is the sensor failing: the
+        # sensor route then feeds what a missing depth is (zeros, said in the reason).
+        if pipe.route == "sensor" and depth is None and not sequence:
             raise ValueError(
                 "--route sensor feeds the depth as it is, but no depth was given: pass --depth "
                 "(or --route geomprompt)"
