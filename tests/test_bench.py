@@ -131,6 +131,8 @@ def test_fast_paths_agree_with_eager(name, tmp_path):
             out = fn(rgb) if depth is None else fn(rgb, depth)
             assert out.dtype == torch.float32 and out.shape == ref.shape
             assert (out - ref).abs().max() <= tol, path
+            if path.startswith("bf16"):  # really in bf16: not eager's prompt bit for bit
+                assert (out - ref).abs().max() > 0, path
         # the whole-frame table re-makes the engine per thread count (a session built for all
         # cores once timed its "1 thread" row on both)
         ort = build_fast_path("onnxruntime", model, rgb, workdir=tmp_path, threads=2)

@@ -288,3 +288,28 @@ def test_demo_routing_step_adds_the_stream_table_and_figure(ckpt, tmp_path, monk
     text = "\n".join(_stream_section(tmp_path, streams, {"dformer_tiny": commands[0]}))
     assert "| auto (router) |" in text and "geomprompt stream-eval" in text
     assert (tmp_path / "figures" / "stream.png").is_file()
+
+
+def test_eval_auto_on_the_stream_reproduces_stream_evals_auto_row(ckpt, tmp_path):
+    # sabotage: the auto source drawing its conditions with seed + 1 changed the routes and
+    # verdicts of eval's frames (stream-eval's stayed)
+    data = write_tiny_dataset(tmp_path / "data", n_train=2, n_test=8, size=(64, 64), seed=4)
+    common = ["--data", str(data), *_flags(ckpt), "--protocol", "single", "--seed", "3",
+              "--device", "cpu", "--no-progress"]  # fmt: skip
+    out = tmp_path / "eval.json"
+    args = ["eval", *common, "--depth-source", "auto", "--corruption", "stream", "--out", str(out)]
+    assert main(args) == 0
+    assert (
+        main(["stream-eval", *common, "--no-latency", "--no-figure", "--out", str(tmp_path)]) == 0
+    )
+    ev = json.loads(out.read_text())
+    stream = json.loads((tmp_path / "stream.json").read_text())
+    frames = stream["frames_detail"]
+    routes = {r: sum(f["route"] == r for f in frames) for r in ev["routes"]}
+    verdicts: dict[str, int] = {}
+    for f in frames:
+        verdicts[f["health"]["verdict"]] = verdicts.get(f["health"]["verdict"], 0) + 1
+    print("stream conditions:", [f["condition"] for f in frames], "routes:", routes)
+    assert ev["routes"] == routes and ev["health_verdicts"] == verdicts
+    assert len({f["condition"] for f in frames}) >= 3  # a mix, not one condition throughout
+    assert ev["miou"] == pytest.approx(stream["miou"]["auto"], abs=0.006)
