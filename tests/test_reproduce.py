@@ -21,7 +21,7 @@ from geomprompt.jobs import Execution, Job, run_jobs
 from geomprompt.reports.cli import ReportConfig
 from geomprompt.reproduce import Segmenter, build_plan, paper_segmenters, run_plan
 from geomprompt.reproduce.plan import commands_of
-from geomprompt.reproduce.runner import run_state
+from geomprompt.reproduce.runner import config_path, run_state
 from geomprompt.training.config import ABLATIONS, PromptTrainConfig
 from helpers import write_tiny_dataset
 
@@ -427,3 +427,55 @@ def test_one_executor_runs_reproduce_and_demo(capsys) -> None:
     assert re.search(r"--jobs JOBS\s+runs at a time", capsys.readouterr().out)
     assert main(["reproduce", "--print", "--jobs", "0"]) == 2
     assert "--jobs must be at least 1" in capsys.readouterr().err
+
+
+def test_finished_eval_and_sweep_made_with_other_settings_are_refused(sun, tmp_path) -> None:
+    # sabotage: _differences comparing only training runs (`run.kind != "train"`) reused the
+    # evaluation made with seed 5 silently
+    import dataclasses
+
+    from geomprompt.config import write_config
+
+    segs = paper_segmenters({"dformer": str(sun["dformer"])})
+    plan = build_plan(tmp_path, sun["data"], segs, ["main", "recovery"], report=False)
+    names = {}
+    for r in plan.runs:
+        if r.kind in ("eval", "sweep") and r.runnable:
+            names.setdefault(r.kind, r.name)
+    for kind, field, value in (("eval", "seed", 5), ("sweep", "severities", [0.5])):
+        run = plan.get(names[kind])
+        done = run.path / "sweep.json" if kind == "sweep" else run.path
+        done.parent.mkdir(parents=True, exist_ok=True)
+        done.write_text("{}")
+        write_config(dataclasses.replace(run.config, **{field: value}), config_path(run))
+        with pytest.raises(ValueError, match=re.escape(f"{field}: {value!r} there")):
+            run_plan(plan, log=lambda _: None, executors=_fake_executors([]))
+        write_config(run.config, config_path(run))  # the plan's own settings: reused
+    calls: list = []
+    status = run_plan(plan, log=lambda _: None, executors=_fake_executors(calls))
+    assert status[names["eval"]] == status[names["sweep"]] == "done"
+    assert names["eval"] not in {c[0] for c in calls}
+
+
+@pytest.mark.parametrize("kind", ["train", "train-segmenter"])
+def test_run_command_resumes_and_restarts_as_its_state_says(kind, monkeypatch) -> None:
+    # sabotage: `resume, force = state == "restart", state == "resume"` restarted the
+    # interrupted training (the executors of the other tests get the state, not the flags)
+    import geomprompt.reproduce.runner as runner
+    import geomprompt.training.cli as train_cli
+
+    seen = []
+    for name in ("train_prompt", "train_segmenter"):
+        monkeypatch.setattr(
+            train_cli, name, lambda cfg, resume, force: seen.append((resume, force))
+        )
+    for state in ("resume", "restart", "new"):
+        runner.run_command(kind, object(), state)
+    assert seen == [(True, False), (False, True), (False, False)]
+    if kind == "train":  # several processes: torchrun with the flag
+        cmds = []
+        monkeypatch.setattr(runner.subprocess, "run", lambda cmd, check: cmds.append(cmd))
+        monkeypatch.setattr("geomprompt.config.to_flags", lambda cfg: ["--data", "d"])
+        for state in ("resume", "restart", "new"):
+            runner.run_command(kind, object(), state, nproc_per_node=2)
+        assert [c[-1] for c in cmds] == ["--resume", "--force", "d"]
