@@ -10,11 +10,12 @@ It checks, on ``--device`` (default ``cuda``):
    (TF32 off; ``max|cuda - cpu| <= 1e-4 + 1e-4 * max|cpu|``), and under fp16 autocast the argmax
    agreement of the segmenters (>= 99.9%) and the prompt modules' error (<= 1% of their range).
    DFormer's random NMF bases are fixed (the export wrapper's seeded bases), since CPU and CUDA
-   draw different random numbers;
+   draw different random numbers. ``--tiny`` on the CPU compares two executions that differ as
+   well: float64 against float32, and fp16 autocast on the CPU;
 2. latency, fp16 autocast, CUDA events, batch 1 at 480x640: GeomPrompt, Recovery, DA2 ViT-S/B,
    DFormer-Base, GeminiFusion MiT-B3, eager, captured in a CUDA graph, and ``torch.compile``
    (``mode="reduce-overhead"``: inductor + CUDA graphs) for the prompt modules;
-3. training: 50 optimizer steps of the paper's recipe (``geomprompt.training.fit``: OHEM + TV +
+3. training: 50 optimizer steps (the steps reported are those the saved trainer state records) of the paper's recipe (``geomprompt.training.fit``: OHEM + TV +
    L1, AdamW, clipping, EMA) for GeomPrompt against a frozen DFormer-Base at 480x480, batch 8,
    fp16 with GradScaler: peak memory and images/s;
 4. a one-GPU ``torchrun`` training and evaluation smoke (``geomprompt train``, ``geomprompt eval``).
@@ -73,6 +74,26 @@ def _runnable(name: str, model: torch.nn.Module) -> torch.nn.Module:
     return SegmentOnnxModel(None, FrozenSegmenter(model), seed=0).eval()
 
 
+def _other_run(f: torch.nn.Module, inputs: list[torch.Tensor], device: torch.device):
+    """``(output, low-precision output)`` of ``f`` executed another way than the CPU fp32
+    reference: on ``device`` in fp32 and under fp16 autocast; on the CPU (``--tiny``) in float64
+    and under fp16 autocast (emulated), so that the comparison is never of one execution with
+    itself."""
+    if device.type == "cpu":
+        with torch.autocast("cpu", dtype=torch.float16):
+            half = f(*inputs).float()
+        out = f.double()(*[x.double() for x in inputs]).float()
+        f.float()
+        return out, half
+    f.to(device)
+    on = [x.to(device) for x in inputs]
+    out = f(*on).float().cpu()
+    with torch.autocast(device.type, dtype=torch.float16):
+        half = f(*on).float().cpu()
+    f.cpu()
+    return out, half
+
+
 def check_parity(device: torch.device, tiny: bool, hw: tuple[int, int]) -> list[dict[str, Any]]:
     from geomprompt.models import create_model, list_models
 
@@ -100,14 +121,7 @@ def check_parity(device: torch.device, tiny: bool, hw: tuple[int, int]) -> list[
             inputs = _model_inputs(name, model, hw, torch.Generator().manual_seed(1))
             with torch.inference_mode():
                 ref = f(*inputs).float()
-                f.to(device)
-                on = [x.to(device) for x in inputs]
-                out = f(*on).float().cpu()
-                with torch.autocast(
-                    device.type, dtype=torch.float16, enabled=device.type == "cuda"
-                ):
-                    half = f(*on).float().cpu()
-            f.cpu()
+                out, half = _other_run(f, inputs, device)
             diff = float((out - ref).abs().max())
             bound = 1e-4 + 1e-4 * float(ref.abs().max())
             row.update(max_abs_diff=diff, bound=bound, fp32_ok=diff <= bound)
@@ -274,8 +288,12 @@ def check_training(device: torch.device, tiny: bool, work: Path, steps: int) -> 
         if "stopped after" not in str(err):
             raise
     seconds = time.perf_counter() - t0
-    out = {"steps": steps, "batch": batch, "crop": crop, "seconds": seconds}
-    out["images_per_s"] = steps * batch / seconds
+    from geomprompt.training.checkpoint import load_last
+
+    done = int(load_last(Path(cfg.out))[3]["step"])  # what ran, as the trainer saved it
+    out = {"steps": done, "steps_requested": steps, "batch": batch, "crop": crop}
+    out["seconds"] = seconds
+    out["images_per_s"] = done * batch / seconds
     out["precision"] = cfg.precision
     if device.type == "cuda":
         out["peak_memory_gb"] = torch.cuda.max_memory_allocated(device) / 2**30
@@ -348,6 +366,19 @@ def markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def passed(report: dict[str, Any]) -> bool:
+    """Every parity row within its bounds, every latency row measured (a CUDA graph that could
+    not be captured fails it too), the training ran the steps asked for, the smoke runs ok."""
+    t = report["training"]
+    return (
+        all(r["fp32_ok"] and r["fp16_ok"] for r in report["parity"])
+        and all("error" not in r and "cuda_graph_error" not in r for r in report["latency"])
+        and "error" not in t
+        and t.get("steps") == t.get("steps_requested")
+        and all(v.get("ok") for v in report["torchrun"].values())
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="gpu_check", help="writes OUT.json and OUT.md")
@@ -387,12 +418,7 @@ def main(argv: list[str] | None = None) -> int:
             report["training"] = {"error": f"{type(err).__name__}: {str(err)[:300]}"}
         report["torchrun"] = check_torchrun(device, work)
     report["seconds"] = time.perf_counter() - t0
-    report["passed"] = (
-        all(r["fp32_ok"] and r["fp16_ok"] for r in report["parity"])
-        and all("error" not in r for r in report["latency"])
-        and "error" not in report["training"]
-        and all(v.get("ok") for v in report["torchrun"].values())
-    )
+    report["passed"] = passed(report)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(report, indent=2))

@@ -420,3 +420,76 @@ def test_cli_train_segmenter_then_eval(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["segmenter"] == "dformerv2_small" and result["num_images"] == 2
     assert result["protocol"] == "dformer"
+
+
+# ------------------------------------------------------------------ values at batch 2, odd sizes
+ODD = (65, 97)
+
+
+def _tiny_with_fixed_bases() -> tuple[v2.DFormerv2, list]:
+    """DFormerv2-Tiny (random weights) whose NMF bases are one fixed set for every image."""
+    torch.manual_seed(0)
+    model = v2.dformerv2_tiny(num_classes=5).eval()
+    nmf = model.decode_head.hamburger.ham
+    fixed = torch.rand((1, 1024, nmf.rank))  # cut to the head's width
+    drawn = []
+
+    def fixed_bases(batch, dim, device, dtype):
+        drawn.append(batch)
+        bases = torch.nn.functional.normalize(fixed[:, :dim], dim=1)
+        return bases.to(device=device, dtype=dtype).expand(batch * nmf.num_groups, -1, -1)
+
+    nmf.build_bases = fixed_bases
+    return model, drawn
+
+
+def test_batch2_at_an_odd_size_equals_the_two_images_alone() -> None:
+    # sabotage: a batch-mixing break (the geometry prior of image 0 used for the whole batch)
+    # changed image 1's features in the batch, not alone
+    model, drawn = _tiny_with_fixed_bases()
+    gen = torch.Generator().manual_seed(1)
+    rgb, depth = torch.randn((2, 3, *ODD), generator=gen), torch.randn((2, 1, *ODD), generator=gen)
+    with torch.no_grad():
+        batched = (model(rgb, depth), *model.forward_features(rgb, depth))
+        singles = [(model(rgb[i : i + 1], depth[i : i + 1]),
+                    *model.forward_features(rgb[i : i + 1], depth[i : i + 1])) for i in range(2)]  # fmt: skip
+    assert drawn == [2, 1, 1]
+    for k, out in enumerate(batched):
+        for i in range(2):
+            ref = singles[i][k]
+            assert ref.abs().max() > 0 and out[i : i + 1].shape == ref.shape
+            torch.testing.assert_close(out[i : i + 1], ref, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(batched[0][0], batched[0][1])  # two different images
+    # the model's own drawn bases: the batch draws image 0's bases, then image 1's
+    model = v2.dformerv2_tiny(num_classes=5).eval()
+    with torch.no_grad():
+        torch.manual_seed(3)
+        both = model(rgb, depth)
+        torch.manual_seed(3)
+        one_by_one = torch.cat([model(rgb[i : i + 1], depth[i : i + 1]) for i in range(2)])
+    torch.testing.assert_close(both, one_by_one, rtol=1e-4, atol=1e-5)
+
+
+def test_odd_size_uses_every_pixel_and_upsamples_the_head_output() -> None:
+    # sabotage: cropping odd sizes to even ones before the backbone left the last RGB row and
+    # column without influence
+    model, _ = _tiny_with_fixed_bases()
+    gen = torch.Generator().manual_seed(2)
+    rgb, depth = torch.randn((1, 3, *ODD), generator=gen), torch.randn((1, 1, *ODD), generator=gen)
+    with torch.no_grad():
+        logits = model(rgb, depth)
+        feats = model.forward_features(rgb, depth)
+        head = model.decode_head(feats[1:])
+        last_row, last_col, corner = rgb.clone(), rgb.clone(), depth.clone()
+        last_row[..., -1, :] += 3.0
+        last_col[..., :, -1] -= 3.0
+        corner[..., 48:, 72:] += 3.0  # the depth is read through a bilinear resize (no antialias)
+        moved = {"last row": model(last_row, depth), "last column": model(last_col, depth),
+                 "depth corner": model(rgb, corner)}  # fmt: skip
+    # ceil(size / 2) per stride-2 step: 65x97 -> 17x25 (1/4) ... 3x4 (1/32); the head at 1/8
+    assert [tuple(f.shape[-2:]) for f in feats] == [(17, 25), (9, 13), (5, 7), (3, 4)]
+    assert head.shape[-2:] == (9, 13)
+    expected = torch.nn.functional.interpolate(head, ODD, mode="bilinear", align_corners=False)
+    torch.testing.assert_close(logits, expected, rtol=1e-5, atol=1e-6)
+    for what, other in moved.items():
+        assert (other - logits).abs().max() > 1e-4, what
