@@ -217,11 +217,14 @@ def test_eval_auto_source_takes_the_chosen_route(ckpt, mods):
 
 # --------------------------------------------------------------------- fit and stream-eval
 def test_fit_router_then_stream_eval(ckpt, tmp_path):
-    # sabotage: counting only the first frame in the routing confusion broke its total
+    # sabotage: counting only the first frame in the routing confusion broke its total (with
+    # random weights every route segments alike here: tests/test_routing_known.py tells them
+    # apart with stand-ins whose answers are known)
     data = str(ckpt / "data")
     fit = ["fit-router", "--data", data, *_flags(ckpt), "--protocol", "single", "--val-split",
-           "test", "--passes", "2", "--head-maps", "6", "--head-per-map", "9", "--head-steps",
-           "40", "--no-progress", "--device", "cpu", "--out", str(tmp_path / "router")]  # fmt: skip
+           "test", "--passes", "2", "--burst", "3", "--head-maps", "6", "--head-per-map", "9",
+           "--head-steps", "40", "--no-progress", "--device", "cpu", "--out",
+           str(tmp_path / "router")]  # fmt: skip
     assert main(fit) == 0
     router = load_router(tmp_path / "router")
     assert set(router.estimators) == {"stats", "head"}
@@ -238,6 +241,13 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     assert sum(map(sum, res["health"]["head"]["confusion_kinds"])) == 6
     assert len(res["frames_detail"]) == 6 and (tmp_path / "stream" / "stream.png").is_file()
     assert "oracle" in (tmp_path / "stream" / "stream.md").read_text()
+    # the same stream (test split twice, burst 3, seed 0) as the fit's validation stream: the
+    # same fixed rows and oracle, and each fitted policy routes it as it did when it was fitted
+    for key in ("always-sensor", "always-recovery", "always-geomprompt", "auto-stats",
+                "auto-head"):  # fmt: skip
+        assert res["miou"][key] == fitted["validation_miou"][key], key
+    assert res["miou"]["oracle"] == fitted["oracle_miou"]
+    assert res["miou"]["auto"] == res["miou"][f"auto-{fitted['estimator']}"]
 
 
 def test_fit_router_needs_both_modules(ckpt, tmp_path, capsys):
