@@ -274,9 +274,11 @@ def test_base_and_large_run_at_an_odd_size(variant: str) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", ["base", "large"])
-@pytest.mark.parametrize("hw", [(480, 640), (427, 561)])
-def test_base_and_large_run_at_full_and_odd_sizes(variant: str, hw: tuple[int, int]) -> None:
-    _run_at(variant, hw)
+def test_base_and_large_run_at_a_full_scale_odd_size(variant: str) -> None:
+    """427x561: the dataset's scale with odd sizes at every stage (214x281 ... 14x18); 480x640
+    itself runs the same code on the small variant above (the variants differ in widths and
+    depths only)."""
+    _run_at(variant, (427, 561))
 
 
 def test_logits_at_input_size() -> None:

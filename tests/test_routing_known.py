@@ -261,3 +261,27 @@ def test_val_split_auto_fits_on_the_images_training_held_out(tmp_path):
     _, images, where = validation_images(cfg)
     assert images == list(held_out.indices) and len(images) == 3, (images, held_out.indices)
     assert not set(images) & set(train.indices) and "seed 7" in where
+
+
+def test_health_latency_of_stand_ins_with_known_times():
+    # sabotage: reporting the first estimator's time instead of the router's own (1 ms, not 5),
+    # or the ratio inverted, changed the known answer
+    import time
+
+    from geomprompt.evaluation.routed.latency import health_latency
+
+    class _Slow(nn.Module):
+        def forward(self, x):
+            time.sleep(0.040)
+            return x
+
+    waits = {"stats": 0.001, "head": 0.005}  # the health check of each estimator, seconds
+    router = Router.default()
+    router.estimators, router.estimator = dict.fromkeys(waits), "head"
+    router.using = lambda name: SimpleNamespace(decide=lambda d, hw: time.sleep(waits[name]))
+    lat = health_latency((32, 32), prompt=_Slow(), router=router, runs=3, warmup=1)
+    # sleep only overshoots (a loaded machine: by a few ms); medians of 3 runs
+    assert 1.0 <= lat["health_ms"]["stats"] < 5.0 <= lat["health_check_ms"] < 30.0, lat
+    assert 40.0 <= lat["geomprompt_ms"] < 120.0 and lat["estimator"] == "head", lat
+    assert lat["ratio"] == pytest.approx(lat["health_check_ms"] / lat["geomprompt_ms"], rel=1e-3)
+    assert 0.04 < lat["ratio"] < 0.75, lat
