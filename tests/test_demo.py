@@ -46,10 +46,12 @@ TINY_PLAN = DemoPlan(
 
 
 @pytest.mark.slow
-def test_demo_end_to_end_shows_the_papers_directions(tmp_path):
+def test_demo_end_to_end_shows_the_papers_directions(tmp_path, fake_health_latency):
+    # the routing step's latency is a stand-in (stream-eval measures it in test_routing_cli)
     out = tmp_path / "demo"
     results = run_demo(out, quick=True, seed=0, plan=TEST_PLAN, segmenters=("dformer_tiny",))
     seg = results["segmenters"]["dformer_tiny"]
+    assert seg["stream"]["health_cost"]["paper_geomprompt"] == fake_health_latency["ratio"]
     s = {k: v["miou"] for k, v in seg["depth_sources"].items()}
     assert set(s) == set(DEPTH_SOURCES)
     assert all(0.0 <= v <= 100.0 for v in s.values())
@@ -65,7 +67,8 @@ def test_demo_end_to_end_shows_the_papers_directions(tmp_path):
     assert len(gains) == 3 and sum(gains) / len(gains) > 0, gains
 
 
-def test_demo_of_both_families_writes_every_output(tmp_path):
+def test_demo_of_both_families_writes_every_output(tmp_path, fake_health_latency):
+    # the routing step's latency is a stand-in (stream-eval measures it in test_routing_cli)
     out = tmp_path / "demo"
     results = run_demo(out, seed=0, plan=TINY_PLAN, device="cpu")
     on_disk = json.loads((out / "results.json").read_text())
@@ -83,6 +86,7 @@ def test_demo_of_both_families_writes_every_output(tmp_path):
         }
         assert (out / "sweeps" / name / "robustness" / "robustness.png").is_file()
         assert (out / "stream" / name / "stream.json").is_file()
+        assert seg["stream"]["health_cost"]["paper_geomprompt"] == fake_health_latency["ratio"]
     assert on_disk["seconds"] > 0
     # synth, then per segmenter: train-segmenter, two trainings, the evaluations, the sweep
     assert len(on_disk["commands"]) == 1 + 2 * (3 + len(DEPTH_SOURCES) + 1)

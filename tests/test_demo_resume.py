@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import FAKE_LATENCY_CODE
 from geomprompt.demo import DemoPlan
 from geomprompt.demo.plan import build_demo_plan
 from geomprompt.demo.run import _jobs, with_routing_jobs
@@ -31,7 +32,7 @@ TINY = DemoPlan(
     batch_size=4, seg_batch_size=4, precision="fp32",
 )  # fmt: skip
 SEGMENTERS = ("dformer_tiny",)
-SCRIPT = (
+SCRIPT = FAKE_LATENCY_CODE + (  # the latency is what a clock measured: not compared below
     "import sys; from geomprompt.demo import DemoPlan, run_demo; "
     f"run_demo(sys.argv[1], plan={TINY!r}, segmenters={SEGMENTERS!r}, sequential=True, "
     "device='cpu')"
@@ -95,6 +96,7 @@ def test_demo_killed_inside_a_job_reuses_the_finished_ones(draw, tmp_path):
     jobs = _demo_jobs(tmp_path / "demo")
     k = rng.randint(1, len(jobs) - 1)  # jobs finished when it is killed inside the next one
     why = f"(killed inside job {k + 1} of {len(jobs)}, {jobs[k].key}; {seed})"
+    print("the draw:", why)  # shown with a failure: GP_TEST_SEED replays it
     out, ref_out = tmp_path / "demo", tmp_path / "ref"
     hooks = hooks_folder(tmp_path / "hooks")
     ref = Held(["-c", SCRIPT, str(ref_out)], tmp_path / "log.ref", hooks, "jobs")

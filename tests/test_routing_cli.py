@@ -146,7 +146,8 @@ def test_predict_route_errors_name_the_flag(ckpt, tmp_path, capsys):
 
 
 def test_predict_video_switches_at_a_dropout_burst(ckpt, tmp_path):
-    # sabotage: RouteSmoother(to_riskier=8) came back 7 frames after the burst and failed here
+    # sabotage: RouteSmoother(to_riskier=8) came back 7 frames after the burst and failed here;
+    # decisive = False switched a frame late; to_riskier = 5 came back 4 frames after
     frames, start, end = 16, 6, 10  # depth all zero on frames 6..9
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (64, 64))
@@ -165,7 +166,8 @@ def test_predict_video_switches_at_a_dropout_burst(ckpt, tmp_path):
     assert len(routes) == frames and all("health" in f["routing"] for f in record["frames"])
     first = next(i for i in range(start, frames) if routes[i] == "geomprompt")
     back = next(i for i in range(end, frames) if routes[i] != "geomprompt")
-    assert first - start <= 1 and back - end <= 4, routes
+    # no depth at all: at once; back on the third frame with depth (the default hysteresis)
+    assert first == start and back == end + 2, routes
     assert all(r == "geomprompt" for r in routes[first:end])
     overlay = np.asarray(Image.open(record["frames"][0]["overlay"]))
     assert overlay.shape[0] == 64 + 28  # the route banner
@@ -231,7 +233,7 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     fitted = json.loads((tmp_path / "router" / "fit.json").read_text())
     assert fitted["frames"] == 6 and "always-sensor" in fitted["validation_miou"]
     stream = ["stream-eval", "--data", data, *_flags(ckpt), "--router", str(tmp_path / "router"),
-              "--protocol", "single", "--passes", "2", "--burst", "3", "--no-latency",
+              "--protocol", "single", "--passes", "2", "--burst", "3", "--latency-size", "64x64",
               "--no-progress", "--device", "cpu", "--out", str(tmp_path / "stream")]  # fmt: skip
     assert main(stream) == 0
     res = json.loads((tmp_path / "stream" / "stream.json").read_text())
@@ -241,6 +243,14 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     assert sum(map(sum, res["health"]["head"]["confusion_kinds"])) == 6
     assert len(res["frames_detail"]) == 6 and (tmp_path / "stream" / "stream.png").is_file()
     assert "oracle" in (tmp_path / "stream" / "stream.md").read_text()
+    lat = res["latency"]  # the checkpoint's GeomPrompt and the paper's ViT-S/16, at 64x64
+    assert set(lat) == {"checkpoint_geomprompt", "paper_geomprompt"}
+    for key, row in lat.items():
+        assert row["size"] == [64, 64] and row["geomprompt_ms"] > 0, key
+        assert row["ratio"] == pytest.approx(
+            row["health_check_ms"] / row["geomprompt_ms"], rel=1e-3
+        )
+    assert "| paper ViT-S/16:" in (tmp_path / "stream" / "stream.md").read_text()
     # the same stream (test split twice, burst 3, seed 0) as the fit's validation stream: the
     # same fixed rows and oracle, and each fitted policy routes it as it did when it was fitted
     for key in ("always-sensor", "always-recovery", "always-geomprompt", "auto-stats",
