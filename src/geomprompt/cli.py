@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "geomprompt.predict.cli",
     "geomprompt.reproduce.cli",
     "geomprompt.demo.cli",
+    "geomprompt.app.cli",
 )
 
 

@@ -1,0 +1,143 @@
+"""The page: the explorer and the stream player as Gradio blocks, wired to
+:mod:`geomprompt.app.views`.
+
+Its API (what ``gradio_client`` calls): ``/explore`` (source, frame, colour file, depth file,
+corruption, severity -> the eight images, the verdict, the latency, the messages, the summary)
+and ``/stream_frame`` (frame index -> the frame, the timeline, the running mIoU, the summary).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from geomprompt.app.explorer import MISSING, Explorer
+from geomprompt.app.models import ROUTE_PANELS
+from geomprompt.app.player import StreamPlayer
+from geomprompt.app.render import ROUTE_NAMES
+from geomprompt.app.views import DEPTH_PANELS, SOURCES, View, explore_view, stream_view
+
+__all__ = ["TICK_SECONDS", "build_page", "theme"]
+
+#: The stream player's pace while playing (one frame per tick).
+TICK_SECONDS = 0.6
+
+
+def theme() -> Any:
+    """Gradio's default theme with the system's fonts (nothing fetched from the web)."""
+    gr = _gradio()
+    system = ["ui-sans-serif", "system-ui", "sans-serif"]
+    return gr.themes.Default(font=system, font_mono=["ui-monospace", "monospace"])
+
+
+def _gradio() -> Any:
+    from geomprompt.extras import require
+
+    return require("gradio", "geomprompt app")
+
+
+def _image(gr: Any, label: str) -> Any:
+    return gr.Image(label=label, type="numpy", format="png", interactive=False, height=260)
+
+
+def _outputs(view: View, images: tuple[str, ...], texts: tuple[str, ...]) -> list[Any]:
+    """The view as the listeners' outputs; its messages also as a warning toast."""
+    if view.status and "error" in view.summary:
+        _gradio().Warning(view.summary["error"])
+    return [
+        *(view.images.get(k) for k in images),
+        *(view.text.get(k, "") for k in texts),
+        view.status,
+        view.summary,
+    ]
+
+
+def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geomprompt") -> Any:
+    """The ``gr.Blocks`` of the app (not launched)."""
+    from geomprompt.corruptions import list_corruptions
+
+    gr = _gradio()
+    models = explorer.models
+    frames = models.frame_names()
+    with gr.Blocks(title=title, analytics_enabled=False) as page:
+        gr.Markdown(_header(models.info))
+        with gr.Tab("Frame explorer"):
+            with gr.Row():
+                source = gr.Radio(list(SOURCES), value=SOURCES[0], label="frame")
+                choice = gr.Dropdown(frames, value=frames[0], label="test frame")
+                colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath")
+                depth = gr.File(label="upload depth (grey PNG, optional)", type="filepath")
+            with gr.Row():
+                corruption = gr.Dropdown(
+                    [MISSING, *list_corruptions()], value="hole", label="corruption"
+                )
+                severity = gr.Slider(0.0, 1.0, value=0.0, step=0.05, label="severity")
+            status = gr.Markdown(elem_id="explorer-status")
+            with gr.Row():
+                depth_images = [_image(gr, name) for name in DEPTH_PANELS]
+            with gr.Row():
+                seg_images = [_image(gr, ROUTE_NAMES[r]) for r in ROUTE_PANELS]
+            with gr.Row():
+                verdict = gr.Markdown(elem_id="explorer-verdict")
+                latency = gr.Markdown(elem_id="explorer-latency")
+            summary = gr.JSON(label="summary", visible=False)
+
+        def explore(*args: Any) -> list[Any]:
+            view = explore_view(explorer, *args)
+            return _outputs(view, (*DEPTH_PANELS, *ROUTE_PANELS), ("verdict", "latency"))
+
+        gr.on(
+            [
+                page.load,
+                source.change,
+                choice.change,
+                colour.change,
+                depth.change,
+                corruption.change,
+                severity.change,
+            ],  # fmt: skip
+            explore,
+            [source, choice, colour, depth, corruption, severity],
+            [*depth_images, *seg_images, verdict, latency, status, summary],
+            api_name="explore",
+        )
+        _stream_tab(gr, page, player)
+    return page
+
+
+def _stream_tab(gr: Any, page: Any, player: StreamPlayer) -> None:
+    """The stream player: the frame, its timeline, the running mIoU; play / pause / slider."""
+    with gr.Tab("Stream player"):
+        with gr.Row():
+            play = gr.Button("Play", variant="primary", elem_id="stream-play")
+            pause = gr.Button("Pause", elem_id="stream-pause")
+            index = gr.Slider(0, len(player) - 1, value=0, step=1, label="stream frame")
+        video = gr.Image(label="colour | corrupted depth | auto", type="numpy", format="png",
+                         interactive=False)  # fmt: skip
+        timeline = gr.Image(label="route of every frame", type="numpy", format="png",
+                            interactive=False, height=90)  # fmt: skip
+        miou = gr.Markdown(elem_id="stream-miou")
+        status = gr.Markdown()
+        summary = gr.JSON(label="stream summary", visible=False)
+        timer = gr.Timer(TICK_SECONDS, active=False)
+        outputs = [video, timeline, miou, status, summary]
+
+        def show(i: Any) -> list[Any]:
+            return _outputs(stream_view(player, i), ("frame", "timeline"), ("miou",))
+
+        def tick(i: Any) -> list[Any]:
+            nxt = min(int(i or 0) + 1, len(player) - 1)
+            done = nxt >= len(player) - 1
+            return [nxt, *show(nxt), gr.Timer(active=not done)]
+
+        gr.on([page.load, index.input], show, [index], outputs, api_name="stream_frame")
+        play.click(lambda: gr.Timer(active=True), None, [timer], api_name="stream_play")
+        pause.click(lambda: gr.Timer(active=False), None, [timer], api_name="stream_pause")
+        timer.tick(tick, [index], [index, *outputs, timer], api_name="stream_tick")
+
+
+def _header(info: dict[str, Any]) -> str:
+    return (
+        "## GeomPrompt: break the depth, watch each route repair it\n"
+        f"Segmenter **{info.get('segmenter')}** ({info.get('segmenter_checkpoint')}), "
+        f"router {info.get('router')}, frames of {info.get('data')} ({info.get('split')})."
+    )
