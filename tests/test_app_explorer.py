@@ -82,6 +82,25 @@ def test_each_control_changes_its_outputs_and_a_setting_is_computed_once(explore
     assert len(explorer.outcomes) == explorer.outcomes.size == 8
 
 
+def test_auto_is_the_auto_pipeline_and_its_route_is_shown_first(explorer):
+    frame = _frame(explorer, 3)
+    first = explore_view(explorer, "test frame", "3", None, None, "dropout", 0.7, first=True)
+    assert first.summary["complete"] is False and "being computed" in first.status
+    route = first.summary["route"]
+    shown = {k for k, v in first.images.items() if v is not None}
+    assert {"auto", route, "sensor depth", "corrupted depth"} <= shown
+    assert len(shown & {"sensor", "recovery", "geomprompt"}) == 1
+    whole = explore_view(explorer, "test frame", "3", None, None, "dropout", 0.7)
+    assert whole.summary["complete"] and all(v is not None for v in whole.images.values())
+    assert whole.summary["timings_ms"][f"{route}: segmenter"] == 0.0  # reused, not run again
+    assert np.array_equal(first.images["auto"], whole.images["auto"])
+    out, cached = explorer.outcome(frame, Setting("dropout", 0.7))
+    depth = out.corrupted
+    direct = explorer.models.pipes["auto"](frame.rgb, depth)
+    assert cached and direct.route == out.route
+    assert np.array_equal(direct.labels, out.labels["auto"])
+
+
 def test_stream_player_records_routes_and_running_miou(explorer):
     player = StreamPlayer(explorer, 6, seed=0)
     step = player.step(3)
@@ -141,7 +160,7 @@ def test_uploads_are_repaired_and_say_so(explorer, tmp_path):
     )  # fmt: skip
     assert "error" not in view.summary
     assert "resized to it" in view.status and "millimetres" in view.status
-    assert view.images["sensor depth"].shape == (48, 64, 3) and view.summary["miou"]["auto"] is None
+    assert view.summary["size"] == [48, 64] and view.summary["miou"]["auto"] is None
     no_depth = explore_view(explorer, "upload", None, str(tmp_path / "c.png"), None, "noise", 0.5)
     assert (
         "treated as missing depth" in no_depth.status and no_depth.summary["route"] == "geomprompt"

@@ -7,6 +7,7 @@ Recovery with random weights, the default router, ``results.json``.
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import subprocess
@@ -18,6 +19,7 @@ from pathlib import Path
 from helpers import write_tiny_dataset
 
 _BUILT: dict[str, Path] = {}
+_SERVED: dict[str, str] = {}
 
 
 def tiny_demo(root: Path) -> Path:
@@ -91,6 +93,16 @@ def start_app(demo: Path, *args: str, timeout: float = 120.0) -> tuple[subproces
             return proc, line.split("serving on ", 1)[1].split()[0]
     proc.kill()
     raise RuntimeError("the app did not start:\n" + "".join(seen))
+
+
+def app_url(root: Path) -> str:
+    """The URL of the tiny demo's app (6 stream frames), started once per test session in a
+    subprocess and stopped when the session ends."""
+    if "url" not in _SERVED:
+        proc, url = start_app(tiny_demo(root), "--stream-frames", "6")
+        atexit.register(stop_app, proc)
+        _SERVED["url"] = url
+    return _SERVED["url"]
 
 
 def stop_app(proc: subprocess.Popen) -> None:

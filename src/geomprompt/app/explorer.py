@@ -22,10 +22,12 @@ import numpy as np
 from geomprompt.app.inputs import Frame
 from geomprompt.app.models import ROUTE_PANELS, AppModels
 
-__all__ = ["MISSING", "Explorer", "LRU", "Outcome", "Setting", "compute_outcome"]
+__all__ = ["FIXED_ROUTES", "MISSING", "Explorer", "LRU", "Outcome", "Setting", "compute_outcome"]
 
 #: The corruption choice that removes the depth entirely.
 MISSING = "missing"
+#: The routes whose pipelines run (auto shows the one it chose).
+FIXED_ROUTES = ROUTE_PANELS[:3]
 
 
 @dataclass(frozen=True)
@@ -57,7 +59,8 @@ class Outcome:
     Attributes:
         sensor_depth: ``(H,W)`` uint8 as the sensor gave it, or ``None`` (an upload without).
         corrupted: ``(H,W)`` uint8 fed to the routes (all zero when missing).
-        labels: route (:data:`~geomprompt.app.models.ROUTE_PANELS`) -> ``(H,W)`` class map.
+        labels: route (:data:`~geomprompt.app.models.ROUTE_PANELS`) -> ``(H,W)`` class map
+            (only ``auto`` and the route it chose in a first view: :attr:`complete`).
         prompts: route -> ``(H,W)`` uint8, the depth-like input its segmenter saw (Recovery's
             repaired depth, GeomPrompt's prompt, ...).
         route: the route ``auto`` chose; ``health``: its decision
@@ -79,6 +82,11 @@ class Outcome:
     timings_ms: dict[str, float]
     notes: list[str] = field(default_factory=list)
 
+    @property
+    def complete(self) -> bool:
+        """Every route's segmentation is here (else only the router's choice)."""
+        return all(r in self.labels for r in ROUTE_PANELS)
+
 
 def corrupted_depth(frame: Frame, condition: Any, seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """``(H,W)`` uint8: the frame's depth under ``condition`` (a
@@ -92,52 +100,66 @@ def corrupted_depth(frame: Frame, condition: Any, seed: int = 0) -> tuple[np.nda
 
 
 def compute_outcome(
-    models: AppModels, frame: Frame, condition: Any, geomprompt: Any = None
-) -> tuple[Outcome, Any]:
-    """Every route on ``frame`` under ``condition`` (a
+    models: AppModels,
+    frame: Frame,
+    condition: Any,
+    known: dict[str, Any] | None = None,
+    routes: tuple[str, ...] = FIXED_ROUTES,
+) -> tuple[Outcome, dict[str, Any]]:
+    """The router's choice and the fixed ``routes`` on ``frame`` under ``condition`` (a
     :class:`~geomprompt.routing.stream.Condition`; see the module docstring).
 
+    The router judges the depth as ``Pipeline(route="auto")`` does
+    (:func:`geomprompt.routing.inference.route_frame`); auto's segmentation is then the
+    segmentation of the route it chose, the same forward as that route's own pipeline.
+
     Args:
-        geomprompt: this frame's GeomPrompt :class:`~geomprompt.predict.PipelineResult` when
-            already known (it does not depend on the depth), else ``None``.
+        known: route -> :class:`~geomprompt.predict.PipelineResult` already computed for this
+            frame under this condition (GeomPrompt's under any: it reads no depth).
+        routes: the fixed routes computed beside the router's choice: all three for the whole
+            outcome, none for the router's choice alone (shown first).
 
     Returns:
-        ``(outcome, GeomPrompt's result without its logits)``, the second for the next
-        setting of this frame.
+        ``(outcome, route -> result without its logits)``; the outcome holds the routes
+        computed and ``auto``.
     """
+    from geomprompt.routing.inference import route_frame
+
     t0 = time.perf_counter()
     depth, notes = corrupted_depth(frame, condition, models.seed)
     timings = {"corrupt": (time.perf_counter() - t0) * 1e3}
+    results, computed = dict(known or {}), set()
     with models.lock:
-        auto = models.pipes["auto"](frame.rgb, depth)
-        results = {"auto": auto, auto.route: auto}
-        if geomprompt is not None and "geomprompt" not in results:
-            results["geomprompt"] = geomprompt
-        for route in ROUTE_PANELS[:3]:
+        decision = route_frame(models.pipes["auto"], depth, frame.rgb.shape[:2])
+        for route in (decision.route, *routes):
             if route not in results:
-                results[route] = models.pipes[route](frame.rgb, depth)
-    timings["health"] = auto.timings_ms.get("health", 0.0)
-    for route in ROUTE_PANELS[:3]:  # the route auto took ran once, as auto
-        r = results[route]
-        for stage in ("prompt", "segmenter"):
-            if route != "sensor" or stage == "segmenter":
-                cached = r is geomprompt  # computed for an earlier setting of this frame
-                timings[f"{route}: {stage}"] = 0.0 if cached else r.timings_ms[stage]
-    labels = {k: _small(results[k].labels) for k in ROUTE_PANELS}
-    cms = {k: _confusion(labels[k], frame.label, len(auto.class_names)) for k in ROUTE_PANELS}
+                results[route] = _without_logits(models.pipes[route](frame.rgb, depth))
+                computed.add(route)
+    timings["health"] = decision.health.ms
+    for route in (r for r in FIXED_ROUTES if r in results):
+        for stage in ("prompt", "segmenter") if route != "sensor" else ("segmenter",):
+            ms = results[route].timings_ms[stage] if route in computed else 0.0
+            timings[f"{route}: {stage}"] = ms  # 0: computed by an earlier update
+    shown = [r for r in FIXED_ROUTES if r in results]
+    labels = {r: _small(results[r].labels) for r in shown}
+    labels["auto"] = labels[decision.route]
+    k = len(models.class_names)
+    cms = {r: _confusion(labels[r], frame.label, k) for r in labels}
     timings["total"] = (time.perf_counter() - t0) * 1e3
-    return Outcome(
+    warned = [w for r in computed for w in results[r].warnings]
+    outcome = Outcome(
         sensor_depth=frame.depth,
         corrupted=depth,
         labels=labels,
-        prompts={k: results[k].prompt for k in ROUTE_PANELS},
-        route=auto.route,
-        health=auto.health,
-        miou={k: None if cm is None else _frame_miou(cm) for k, cm in cms.items()},
+        prompts={r: results[r].prompt for r in shown},
+        route=decision.route,
+        health=decision.to_dict(),
+        miou={r: None if cm is None else _frame_miou(cm) for r, cm in cms.items()},
         cms=cms,
         timings_ms={k: round(v, 1) for k, v in timings.items()},
-        notes=[*frame.notes, *notes, *auto.warnings],
-    ), _without_logits(results["geomprompt"])
+        notes=[*frame.notes, *notes, *dict.fromkeys(warned)],
+    )
+    return outcome, results
 
 
 def _without_logits(result: Any) -> Any:
@@ -209,13 +231,21 @@ class Explorer:
         self.models = models
         self.outcomes = LRU(cache)
         self.geomprompt = LRU(cache)
+        self._first = LRU(8)  # the results of first views, for the whole outcome after them
         self._computing: dict[Any, threading.Lock] = {}
         self._lock = threading.Lock()
 
-    def outcome(self, frame: Frame, setting: Setting | Any) -> tuple[Outcome, bool]:
+    def outcome(
+        self, frame: Frame, setting: Setting | Any, first: bool = False
+    ) -> tuple[Outcome, bool]:
         """``(outcome, cached)``: the outcome of ``frame`` under ``setting`` (or a stream's
         :class:`~geomprompt.routing.stream.Condition`), and whether it was computed before
-        (two requests for one setting compute it once)."""
+        (two requests for one setting compute it once).
+
+        Args:
+            first: the router's choice alone when the setting is new (the quickest view; the
+                whole outcome then reuses it).
+        """
         condition = setting.condition() if isinstance(setting, Setting) else setting
         key = (frame.key, condition)
         found = self.outcomes.get(key)
@@ -225,11 +255,18 @@ class Explorer:
             found = self.outcomes.get(key)
             if found is not None:
                 return found, True
-            out, geomprompt = compute_outcome(
-                self.models, frame, condition, self.geomprompt.get(frame.key)
-            )
-            self.geomprompt.put(frame.key, geomprompt)
-            self.outcomes.put(key, out)
+            known = dict(self._first.get(key) or {})
+            gp = self.geomprompt.get(frame.key)
+            if gp is not None:
+                known.setdefault("geomprompt", gp)
+            routes = () if first else FIXED_ROUTES
+            out, results = compute_outcome(self.models, frame, condition, known, routes)
+            if "geomprompt" in results:
+                self.geomprompt.put(frame.key, results["geomprompt"])
+            if out.complete:
+                self.outcomes.put(key, out)
+            else:
+                self._first.put(key, results)
             return out, False
 
     def _key_lock(self, key: Any) -> threading.Lock:

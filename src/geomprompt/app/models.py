@@ -114,13 +114,11 @@ def load_models(cfg: AppConfig) -> AppModels:
     from geomprompt.config import check_config
     from geomprompt.data import RGBDDataset
     from geomprompt.predict.pipeline import Pipeline
-    from geomprompt.routing.router import load_router
 
     check_config(cfg)
     sources = _sources(cfg)
     checks.checkpoints_in_use(SimpleNamespace(**sources), "app")
     dataset = RGBDDataset(sources["data"], cfg.split)
-    router = load_router(sources["router"])
     auto = Pipeline.from_checkpoints(
         segmenter=sources["segmenter"],
         segmenter_checkpoint=sources["segmenter_checkpoint"],
@@ -130,13 +128,13 @@ def load_models(cfg: AppConfig) -> AppModels:
         precision=cfg.precision,
         seed=cfg.seed,
         route="auto",
-        router=router,
+        router=sources["router"],
     )
     pipes = {"auto": auto}
     for route in ROUTE_PANELS[:3]:  # the same modules and router, one fixed route each
         pipes[route] = Pipeline(
             auto.segmenter, auto.prompt, auto.recovery, auto.class_names, auto.device,
-            seed=auto.seed, precision=auto.precision, route=route, router=router,
+            seed=auto.seed, precision=auto.precision, route=route, router=auto.router,
         )  # fmt: skip
     info = {**auto.info, "data": str(sources["data"]), "split": cfg.split}
     return AppModels(pipes, dataset, cfg.seed, info)

@@ -8,6 +8,7 @@ and ``/stream_frame`` (frame index -> the frame, the timeline, the running mIoU,
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import Any
 
 from geomprompt.app.explorer import MISSING, Explorer
@@ -35,16 +36,25 @@ def _gradio() -> Any:
     return require("gradio", "geomprompt app")
 
 
-def _image(gr: Any, label: str) -> Any:
-    return gr.Image(label=label, type="numpy", format="png", interactive=False, height=260)
+def _image(gr: Any, label: str, key: str) -> Any:
+    """A read-only image panel (PNG: exact pixels), ``#panel-<key>`` on the page."""
+    return gr.Image(
+        label=label, type="numpy", format="png", interactive=False, height=260,
+        elem_id=f"panel-{key}",
+    )  # fmt: skip
 
 
-def _outputs(view: View, images: tuple[str, ...], texts: tuple[str, ...]) -> list[Any]:
-    """The view as the listeners' outputs; its messages also as a warning toast."""
+def _outputs(
+    view: View, images: tuple[str, ...], texts: tuple[str, ...], keep: bool = False
+) -> list[Any]:
+    """The view as the listeners' outputs; an error also as a warning toast. ``keep``: the
+    images the view has not computed yet stay as they are (until the next output)."""
+    gr = _gradio()
     if view.status and "error" in view.summary:
-        _gradio().Warning(view.summary["error"])
+        gr.Warning(view.summary["error"])
+    shown = [view.images.get(k) for k in images]
     return [
-        *(view.images.get(k) for k in images),
+        *(gr.skip() if keep and image is None else image for image in shown),
         *(view.text.get(k, "") for k in texts),
         view.status,
         view.summary,
@@ -63,27 +73,43 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
         with gr.Tab("Frame explorer"):
             with gr.Row():
                 source = gr.Radio(list(SOURCES), value=SOURCES[0], label="frame")
-                choice = gr.Dropdown(frames, value=frames[0], label="test frame")
-                colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath")
-                depth = gr.File(label="upload depth (grey PNG, optional)", type="filepath")
+                choice = gr.Dropdown(
+                    frames, value=frames[0], label="test frame", allow_custom_value=True,
+                    elem_id="frame-choice",
+                )  # fmt: skip
+                colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath", height=110)
+                depth = gr.File(
+                    label="upload depth (grey PNG, 8 or 16-bit, optional)", type="filepath",
+                    height=110,
+                )  # fmt: skip
             with gr.Row():
                 corruption = gr.Dropdown(
-                    [MISSING, *list_corruptions()], value="hole", label="corruption"
+                    [MISSING, *list_corruptions()], value="hole", label="corruption",
+                    elem_id="corruption",
+                )  # fmt: skip
+                severity = gr.Slider(
+                    0.0, 1.0, value=0.0, step=0.05, label="severity", elem_id="severity"
                 )
-                severity = gr.Slider(0.0, 1.0, value=0.0, step=0.05, label="severity")
             status = gr.Markdown(elem_id="explorer-status")
             with gr.Row():
-                depth_images = [_image(gr, name) for name in DEPTH_PANELS]
+                depth_images = [_image(gr, n, f"depth{i}") for i, n in enumerate(DEPTH_PANELS)]
             with gr.Row():
-                seg_images = [_image(gr, ROUTE_NAMES[r]) for r in ROUTE_PANELS]
+                seg_images = [
+                    _image(gr, f"segmentation: {ROUTE_NAMES[r]}", r) for r in ROUTE_PANELS
+                ]
             with gr.Row():
                 verdict = gr.Markdown(elem_id="explorer-verdict")
                 latency = gr.Markdown(elem_id="explorer-latency")
             summary = gr.JSON(label="summary", visible=False)
 
-        def explore(*args: Any) -> list[Any]:
-            view = explore_view(explorer, *args)
-            return _outputs(view, (*DEPTH_PANELS, *ROUTE_PANELS), ("verdict", "latency"))
+        def explore(*args: Any) -> Iterator[list[Any]]:
+            """The router's choice first when the setting is new, then every route."""
+            panels = ((*DEPTH_PANELS, *ROUTE_PANELS), ("verdict", "latency"))
+            view = explore_view(explorer, *args, first=True)
+            complete = "error" in view.summary or view.summary["complete"]
+            yield _outputs(view, *panels, keep=not complete)
+            if not complete:
+                yield _outputs(explore_view(explorer, *args), *panels)
 
         gr.on(
             [
@@ -99,6 +125,7 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
             [source, choice, colour, depth, corruption, severity],
             [*depth_images, *seg_images, verdict, latency, status, summary],
             api_name="explore",
+            trigger_mode="always_last",  # a change while one computes: run the latest after it
         )
         _stream_tab(gr, page, player)
     return page
@@ -110,11 +137,13 @@ def _stream_tab(gr: Any, page: Any, player: StreamPlayer) -> None:
         with gr.Row():
             play = gr.Button("Play", variant="primary", elem_id="stream-play")
             pause = gr.Button("Pause", elem_id="stream-pause")
-            index = gr.Slider(0, len(player) - 1, value=0, step=1, label="stream frame")
+            index = gr.Slider(
+                0, len(player) - 1, value=0, step=1, label="stream frame", elem_id="stream-index"
+            )
         video = gr.Image(label="colour | corrupted depth | auto", type="numpy", format="png",
-                         interactive=False)  # fmt: skip
+                         interactive=False, elem_id="stream-frame")  # fmt: skip
         timeline = gr.Image(label="route of every frame", type="numpy", format="png",
-                            interactive=False, height=90)  # fmt: skip
+                            interactive=False, height=90, elem_id="stream-timeline")  # fmt: skip
         miou = gr.Markdown(elem_id="stream-miou")
         status = gr.Markdown()
         summary = gr.JSON(label="stream summary", visible=False)
@@ -129,7 +158,10 @@ def _stream_tab(gr: Any, page: Any, player: StreamPlayer) -> None:
             done = nxt >= len(player) - 1
             return [nxt, *show(nxt), gr.Timer(active=not done)]
 
-        gr.on([page.load, index.input], show, [index], outputs, api_name="stream_frame")
+        gr.on(
+            [page.load, index.input], show, [index], outputs, api_name="stream_frame",
+            trigger_mode="always_last",
+        )  # fmt: skip
         play.click(lambda: gr.Timer(active=True), None, [timer], api_name="stream_play")
         pause.click(lambda: gr.Timer(active=False), None, [timer], api_name="stream_pause")
         timer.tick(tick, [index], [index, *outputs, timer], api_name="stream_tick")

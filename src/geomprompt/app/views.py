@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from geomprompt.app import render
-from geomprompt.app.explorer import Explorer, Outcome, Setting
+from geomprompt.app.explorer import MISSING, Explorer, Outcome, Setting
 from geomprompt.app.inputs import Frame, InputError, dataset_frame, upload_frame
 from geomprompt.app.models import ROUTE_PANELS
 from geomprompt.app.player import StreamPlayer
@@ -65,6 +65,7 @@ def explore_view(
     depth: Any,
     corruption: str,
     severity: float,
+    first: bool = False,
 ) -> View:
     """The explorer's panels for one setting: the depth panels (:data:`DEPTH_PANELS`), the
     four segmentations (:data:`~geomprompt.app.models.ROUTE_PANELS`), the verdict and the
@@ -74,23 +75,29 @@ def explore_view(
         source: ``"test frame"`` (``choice`` names it) or ``"upload"`` (``colour`` and
             optional ``depth`` are the uploaded files' paths).
         corruption, severity: the :class:`~geomprompt.app.explorer.Setting`.
+        first: a new setting shows the router's choice alone (its panels; the others
+            ``None``), the quickest view; ``summary["complete"]`` says which it is.
     """
     t0 = time.perf_counter()
     panels = (*DEPTH_PANELS, *ROUTE_PANELS)
     try:
+        setting = Setting(str(corruption), float(severity or 0))
         frame = _frame(explorer, source, choice, colour, depth)
-        outcome, cached = explorer.outcome(frame, Setting(str(corruption), float(severity or 0)))
+        outcome, cached = explorer.outcome(frame, setting, first=first)
     except ValueError as err:  # InputError, a bad setting, a frame the dataset cannot read
         return _failed(str(err), panels)
     t1 = time.perf_counter()
     images = _explorer_images(frame, outcome, explorer.models.class_names)
     render_ms = (time.perf_counter() - t1) * 1e3
     update_ms = (time.perf_counter() - t0) * 1e3
-    status = "\n".join(f"- {n}" for n in outcome.notes)
+    notes = outcome.notes
+    if not outcome.complete:
+        notes = [*notes, "the router's choice is shown; the other routes are being computed"]
+    status = "\n".join(f"- {n}" for n in notes)
     return View(
         images,
         {
-            "verdict": render.verdict_markdown(outcome),
+            "verdict": render.verdict_markdown(outcome, _caption(frame, setting)),
             "latency": render.latency_markdown(outcome.timings_ms, cached, render_ms, update_ms),
         },
         status,
@@ -98,13 +105,30 @@ def explore_view(
     )
 
 
+def _caption(frame: Frame, setting: Setting) -> str:
+    """``Frame NAME, hole at severity 0.90`` (or ``missing depth``)."""
+    what = (
+        "missing depth"
+        if setting.corruption == MISSING
+        else f"{setting.corruption} at severity {setting.severity:.2f}"
+    )
+    return f"Frame {frame.name}, {what}"
+
+
 def _explorer_images(frame: Frame, outcome: Outcome, names: list[str]) -> dict[str, Any]:
     hw = frame.rgb.shape[:2]
-    depths = (outcome.sensor_depth, outcome.corrupted, outcome.prompts["recovery"],
-              outcome.prompts["geomprompt"])  # fmt: skip
-    images = {k: render.depth_image(d, hw) for k, d in zip(DEPTH_PANELS, depths)}
+    images = {
+        DEPTH_PANELS[0]: render.depth_image(outcome.sensor_depth, hw),
+        DEPTH_PANELS[1]: render.depth_image(outcome.corrupted, hw),
+    }
+    for panel, route in zip(DEPTH_PANELS[2:], ("recovery", "geomprompt")):
+        prompt = outcome.prompts.get(route)  # None: not computed yet
+        images[panel] = None if prompt is None else render.depth_image(prompt, hw)
     for route in ROUTE_PANELS:
-        images[route] = render.segmentation_image(frame.rgb, outcome.labels[route], names)
+        labels = outcome.labels.get(route)
+        images[route] = (
+            None if labels is None else render.segmentation_image(frame.rgb, labels, names)
+        )
     return images
 
 
@@ -119,9 +143,10 @@ def _summary(frame: Frame, outcome: Outcome, cached: bool, update_ms: float) -> 
         "severity": h.get("severity"),
         "expected_miou": (outcome.health or {}).get("expected_miou"),
         "miou": outcome.miou,
-        "same_as_sensor": {
-            r: bool(np.array_equal(outcome.labels[r], outcome.labels["sensor"]))
-            for r in ROUTE_PANELS
+        "complete": outcome.complete,
+        "same_as_auto": {
+            r: bool(np.array_equal(labels, outcome.labels["auto"]))
+            for r, labels in outcome.labels.items()
         },
         "timings_ms": outcome.timings_ms,
         "update_ms": round(update_ms, 1),
@@ -145,9 +170,11 @@ def stream_view(player: StreamPlayer, index: Any) -> View:
     o = step.outcome
     rgb = step.frame.rgb
     seg = render.segmentation_image(rgb, o.labels["auto"], names)
-    video = np.concatenate([rgb, render.depth_image(o.corrupted, rgb.shape[:2]), seg], axis=1)
+    shown = render.enlarged(rgb, render.display_scale(rgb.shape[:2]))
+    video = np.concatenate([shown, render.depth_image(o.corrupted, rgb.shape[:2]), seg], axis=1)
     width = max(640, video.shape[1])
-    images = {"frame": video, "timeline": render.timeline_image(step.routes, step.index, width)}
+    timeline = render.timeline_image(step.routes, step.index, width, player.conditions)
+    images = {"frame": video, "timeline": timeline}
     rows = [f"| {render.ROUTE_NAMES[k.removeprefix('always-')]}"
             f"{'' if k == 'auto' else ' (always)'} | {v:.1f} |"
             for k, v in step.running_miou.items()]  # fmt: skip
