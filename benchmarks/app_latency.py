@@ -10,7 +10,8 @@ Serves a finished ``geomprompt demo`` folder's segmenter, GeomPrompt, Recovery a
 * ``same setting``: a setting computed before (the cache of settings).
 
 A new setting is shown as the page shows it: the router's choice first (its verdict, its
-route's segmentation and auto's), then the other routes; both times are reported.
+route's segmentation and auto's), then the other routes; both times are reported, as wall time
+and as CPU time of all threads (what the update costs whatever else the machine runs).
 
     python benchmarks/app_latency.py --demo demo_out --size 480x640 --out app_latency.json
 """
@@ -22,7 +23,9 @@ import json
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 
 def enlarged_split(data: Path, out: Path, size: tuple[int, int], count: int) -> Path:
@@ -67,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="480x640", help="frame size HxW (default: 480x640)")
     p.add_argument("--frames", type=int, default=4, help="frames timed (default: 4)")
     p.add_argument("--threads", type=int, help="torch threads (default: torch's)")
+    p.add_argument("--precision", default="auto", help="auto (fp32 on a CPU), fp32 or bf16")
     p.add_argument("--out", help="also write the result as JSON here")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     import torch
@@ -91,29 +95,44 @@ def main(argv: list[str] | None = None) -> int:
             router=str(found.router),
             data=str(data),
             device="cpu",
+            precision=args.precision,
         )
         explorer = Explorer(load_models(cfg))
         cases: dict[str, list[float]] = {}
         stages: list[dict[str, float]] = []
 
+        cpu: dict[str, list[float]] = {}
+
+        def timed(case: str, fn: Any, start: tuple[float, float]) -> Any:
+            """``fn()``; the wall and CPU (all threads) milliseconds since ``start``."""
+            view = fn()
+            cases.setdefault(case, []).append((time.perf_counter() - start[0]) * 1e3)
+            cpu.setdefault(case, []).append((time.process_time() - start[1]) * 1e3)
+            return view
+
         def update(case: str, i: int, corruption: str, severity: float) -> None:
             """One change as the page makes it: the router's choice, then every route."""
             args = ("test frame", i, None, None, corruption, severity)
+            start = (time.perf_counter(), time.process_time())
             first = explore_view(explorer, *args, first=True)
-            if not first.summary["complete"]:
-                cases.setdefault(f"{case}: router's choice shown", []).append(
-                    first.summary["update_ms"]
-                )
-                whole = explore_view(explorer, *args)
-                total = first.summary["update_ms"] + whole.summary["update_ms"]
-                cases.setdefault(f"{case}: all four routes shown", []).append(total)
-                if case == "setting change":
-                    stages.append({**first.summary["timings_ms"], **whole.summary["timings_ms"]})
-            else:
-                cases.setdefault(case, []).append(first.summary["update_ms"])
+            if first.summary["complete"]:  # computed before
+                cases.setdefault(case, []).append((time.perf_counter() - start[0]) * 1e3)
+                cpu.setdefault(case, []).append((time.process_time() - start[1]) * 1e3)
+                return
+            cases.setdefault(f"{case}: router's choice shown", []).append(
+                (time.perf_counter() - start[0]) * 1e3
+            )
+            cpu.setdefault(f"{case}: router's choice shown", []).append(
+                (time.process_time() - start[1]) * 1e3
+            )
+            whole = timed(f"{case}: all four routes shown", lambda: explore_view(explorer, *args),
+                          start)  # fmt: skip
+            if case == "setting change":
+                stages.append({**first.summary["timings_ms"], **whole.summary["timings_ms"]})
 
         update("warm-up", args.frames, "noise", 0.5)  # a frame not timed
         cases.clear()
+        cpu.clear()
         for i in range(args.frames):
             update("new frame", i, "hole", 0.9)
             for corruption, severity in (("hole", 0.5), ("noise", 0.9), ("missing", 1.0)):
@@ -123,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         "segmenter": found.segmenter,
         "size": list(size),
         "threads": torch.get_num_threads(),
+        "precision": explorer.models.pipes["auto"].precision,
         "median_ms": {k: _median(v) for k, v in cases.items()},
+        "median_cpu_ms (all threads)": {k: _median(v) for k, v in cpu.items()},
         "max_ms": {k: round(max(v), 1) for k, v in cases.items()},
         "updates": {k: len(v) for k, v in cases.items()},
         "stage_median_ms (setting change)": {

@@ -75,6 +75,9 @@ def test_explorer_in_a_browser(url, browser):
     page.locator("#severity input[type=range]").fill("0.9")
     name = re.escape(chosen.split(": ", 1)[1])
     verdict.get_by_text(re.compile(f"Frame {name}, hole at severity 0.90")).wait_for(timeout=60_000)
+    sync = pytest.importorskip("playwright.sync_api")
+    status = page.locator("#explorer-status")
+    sync.expect(status).not_to_contain_text("being computed", timeout=60_000)  # every route
     page.wait_for_timeout(500)  # the images of that update are drawn
     panels = {r: _decode(page.locator(f"#panel-{r} img").screenshot()) for r in
               ("sensor", "recovery", "geomprompt", "auto")}  # fmt: skip

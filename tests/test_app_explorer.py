@@ -75,7 +75,7 @@ def test_each_control_changes_its_outputs_and_a_setting_is_computed_once(explore
     for view in (other_kind, milder):  # the depth: the sensor's own depth and GeomPrompt stay
         assert differ(view, "corrupted depth") and differ(view, "sensor")
         assert not differ(view, "sensor depth") and not differ(view, "geomprompt")
-    assert "Route chosen" in a.text["verdict"] and "this update" in a.text["latency"]
+    assert "Route chosen" in a.text["verdict"] and "**total**" in a.text["latency"]
     for i in range(3):  # the cache keeps at most its size
         for s in (0.1, 0.2, 0.4):
             explorer.outcome(_frame(explorer, i), Setting("dropout", s))
@@ -92,7 +92,9 @@ def test_auto_is_the_auto_pipeline_and_its_route_is_shown_first(explorer):
     assert len(shown & {"sensor", "recovery", "geomprompt"}) == 1
     whole = explore_view(explorer, "test frame", "3", None, None, "dropout", 0.7)
     assert whole.summary["complete"] and all(v is not None for v in whole.images.values())
-    assert whole.summary["timings_ms"][f"{route}: segmenter"] == 0.0  # reused, not run again
+    ran = first.summary["timings_ms"][f"{route}: segmenter"]
+    assert ran > 0 and whole.summary["timings_ms"][f"{route}: segmenter"] == ran  # run once
+    assert whole.summary["timings_ms"]["total"] > first.summary["timings_ms"]["total"]
     assert np.array_equal(first.images["auto"], whole.images["auto"])
     out, cached = explorer.outcome(frame, Setting("dropout", 0.7))
     depth = out.corrupted

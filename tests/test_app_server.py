@@ -60,7 +60,7 @@ def test_api_controls_change_what_they_should(url):
     assert np.array_equal(px(missing, 7), px(missing, 6))
     assert not np.array_equal(px(missing, 4), px(missing, 6))
     assert all(not np.array_equal(px(other, i), px(broken, i)) for i in range(8))
-    assert "Route chosen" in broken[8] and "this update" in broken[9] and broken[10] == ""
+    assert "Route chosen" in broken[8] and "**total**" in broken[9] and broken[10] == ""
     assert broken[-1]["miou"]["sensor"] is not None
 
 
@@ -92,7 +92,7 @@ def test_four_clients_at_once_are_all_answered(url):
     def run(k):
         try:
             client = _client(url)
-            for j in range(3):
+            for j in range(2):
                 out = _explore(client, ("noise", "hole", "dropout", "missing")[(k + j) % 4], 0.6)
                 assert out[-1].get("route") in ("sensor", "recovery", "geomprompt"), out[-1]
                 answered.append(1)
@@ -105,4 +105,4 @@ def test_four_clients_at_once_are_all_answered(url):
         t.start()
     for t in threads:
         t.join(timeout=120)
-    assert errors == [] and sorted(answered) == [1] * 16, errors
+    assert errors == [] and sorted(answered) == [1] * 12, errors

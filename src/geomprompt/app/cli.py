@@ -65,7 +65,7 @@ def serve(cfg: AppConfig, block: bool = True) -> tuple[Any, str]:
     explorer = Explorer(models, cfg.cache)
     player = StreamPlayer(explorer, cfg.stream_frames, cfg.seed, cfg.burst)
     page = build_page(explorer, player)
-    page.queue()
+    page.queue(default_concurrency_limit=4)  # the models run one frame at a time (a lock)
     port = cfg.port or free_port(cfg.host)
     page.launch(
         server_name=cfg.host,

@@ -193,6 +193,15 @@ def _frame_miou(cm: np.ndarray) -> float:
     return round(frame_miou(cm), 2)
 
 
+def _with_earlier(timings: dict[str, float], earlier: dict[str, float]) -> dict[str, float]:
+    """The stages of a whole outcome, those its first view ran (``earlier``) included."""
+    if not earlier:
+        return timings
+    out = {k: timings.get(k) or earlier.get(k, 0.0) for k in {**earlier, **timings}}
+    out["total"] = round(timings.get("total", 0.0) + earlier.get("total", 0.0), 1)
+    return {k: out[k] for k in [*(k for k in out if k != "total"), "total"]}
+
+
 class LRU:
     """A thread-safe least-recently-used cache of at most ``size`` values."""
 
@@ -255,7 +264,8 @@ class Explorer:
             found = self.outcomes.get(key)
             if found is not None:
                 return found, True
-            known = dict(self._first.get(key) or {})
+            earlier, before = self._first.get(key) or ({}, {})
+            known = dict(earlier)
             gp = self.geomprompt.get(frame.key)
             if gp is not None:
                 known.setdefault("geomprompt", gp)
@@ -264,9 +274,10 @@ class Explorer:
             if "geomprompt" in results:
                 self.geomprompt.put(frame.key, results["geomprompt"])
             if out.complete:
+                out.timings_ms = _with_earlier(out.timings_ms, before)
                 self.outcomes.put(key, out)
             else:
-                self._first.put(key, results)
+                self._first.put(key, (results, out.timings_ms))
             return out, False
 
     def _key_lock(self, key: Any) -> threading.Lock:

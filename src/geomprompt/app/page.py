@@ -77,11 +77,9 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
                     frames, value=frames[0], label="test frame", allow_custom_value=True,
                     elem_id="frame-choice",
                 )  # fmt: skip
-                colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath", height=110)
-                depth = gr.File(
-                    label="upload depth (grey PNG, 8 or 16-bit, optional)", type="filepath",
-                    height=110,
-                )  # fmt: skip
+                colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath")
+                depth = gr.File(label="upload depth (grey PNG, 8 or 16-bit, optional)",
+                                type="filepath")  # fmt: skip
             with gr.Row():
                 corruption = gr.Dropdown(
                     [MISSING, *list_corruptions()], value="hole", label="corruption",

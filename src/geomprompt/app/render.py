@@ -145,13 +145,12 @@ def verdict_markdown(outcome: Any, caption: str = "") -> str:
     return "\n".join(lines)
 
 
-def latency_markdown(
-    timings: dict[str, float], cached: bool, render_ms: float, update_ms: float
-) -> str:
-    """The milliseconds of each stage (``cached``: computed by an earlier update of the same
-    setting, whose times are shown) and of this update."""
-    rows = [f"| {stage} | {ms:.0f} |" for stage, ms in timings.items()]
+def latency_markdown(timings: dict[str, float], cached: bool, render_ms: float) -> str:
+    """The milliseconds of each stage of a setting (``cached``: computed by an earlier update,
+    whose times are shown; 0: a result of an earlier setting reused) and of drawing it."""
+    rows = [f"| {stage} | {ms:.0f} |" for stage, ms in timings.items() if stage != "total"]
     head = "from the cache: this setting was computed before" if cached else "computed now"
+    total = timings.get("total", 0.0) + render_ms
     return "\n".join(
         [
             f"Latency ({head})",
@@ -160,6 +159,6 @@ def latency_markdown(
             "|---|---|",
             *rows,
             f"| drawing | {render_ms:.0f} |",
-            f"| **this update** | **{update_ms:.0f}** |",
+            f"| **total** | **{total:.0f}** |",
         ]
     )

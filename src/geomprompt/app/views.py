@@ -98,7 +98,7 @@ def explore_view(
         images,
         {
             "verdict": render.verdict_markdown(outcome, _caption(frame, setting)),
-            "latency": render.latency_markdown(outcome.timings_ms, cached, render_ms, update_ms),
+            "latency": render.latency_markdown(outcome.timings_ms, cached, render_ms),
         },
         status,
         _summary(frame, outcome, cached, update_ms),
