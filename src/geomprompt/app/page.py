@@ -2,8 +2,10 @@
 :mod:`geomprompt.app.views`.
 
 Its API (what ``gradio_client`` calls): ``/explore`` (source, frame, colour file, depth file,
-corruption, severity -> the eight images, the verdict, the latency, the messages, the summary)
-and ``/stream_frame`` (frame index -> the frame, the timeline, the running mIoU, the summary).
+corruption, severity -> the eight images, the verdict, the latency, the messages, the summary),
+``/stream_frame`` (frame index -> the frame, the timeline, the running mIoU, the messages, the
+summary), ``/stream_tick`` (what the play timer calls: frame index -> the next index and the same
+outputs), ``/stream_play`` and ``/stream_pause``.
 """
 
 from __future__ import annotations
