@@ -162,6 +162,9 @@ def test_uploads_are_repaired_and_say_so(explorer, tmp_path):
     )  # fmt: skip
     assert "error" not in view.summary
     assert "resized to it" in view.status and "millimetres" in view.status
+    # millimetres are encoded per image as the segmenter was trained (near 0, far 255), not /256
+    fed = upload_frame(str(tmp_path / "c.png"), str(tmp_path / "d.png")).depth
+    assert fed.shape == (48, 64) and (fed[:, :32] == 0).all() and (fed[:, 32:] == 255).all()
     assert view.summary["size"] == [48, 64] and view.summary["miou"]["auto"] is None
     no_depth = explore_view(explorer, "upload", None, str(tmp_path / "c.png"), None, "noise", 0.5)
     assert (

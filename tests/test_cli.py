@@ -34,6 +34,7 @@ def test_every_subcommand_is_registered():
         "predict",
         "export",
         "demo",
+        "app",
     }
     assert expected <= set(sub.choices)
 

@@ -11,7 +11,6 @@ and said in ``Frame.notes``.
 from __future__ import annotations
 
 import hashlib
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -121,30 +120,30 @@ def _read_colour(path: Path) -> tuple[np.ndarray, list[str]]:
 def _read_depth(path: Path, hw: tuple[int, int], notes: list[str]) -> np.ndarray:
     """The depth upload as ``(H,W)`` uint8 sized like the colour image (nearest-neighbour).
 
-    16-bit depth goes through the package's one decoding (``/256``), as ``predict`` and
-    evaluation read it; depth in millimetres then reads very near, which ``notes`` says.
+    Read as ``predict --depth`` reads it (:func:`geomprompt.predict.io.read_depth`): 8-bit as
+    stored, 16-bit as millimetres and float as metres, encoded per image (``minmax8``), which
+    ``notes`` says.
     """
     import cv2
 
-    from geomprompt.data.dataset import DatasetError, decode_depth, depth_scale_note
-    from geomprompt.predict.io import read_depth_array
+    from geomprompt.predict.io import read_depth, read_depth_array
 
     try:
         raw = read_depth_array(path)
-    except ValueError:
+        d = read_depth(path)
+    except ValueError as err:
+        if "colour" in str(err):
+            raise InputError(f"the depth upload {path.name}: {err}") from None
         raise InputError(
-            f"the depth upload {path.name} is not an image: give a grey PNG (8-bit, or 16-bit)"
+            f"the depth upload {path.name} is not an image: give a grey PNG (8-bit, or 16-bit "
+            "millimetres)"
         ) from None
-    try:
-        with warnings.catch_warnings():  # the scale note goes to the page instead
-            warnings.simplefilter("ignore")
-            d = decode_depth(raw, f"the depth upload {path.name}")
-    except DatasetError as err:
-        raise InputError(str(err)) from None
     if raw.ndim == 2 and raw.dtype != np.uint8:
-        note = depth_scale_note(raw, f"the depth upload {path.name}")
-        if note:
-            notes.append(note)
+        unit = "millimetres" if np.issubdtype(raw.dtype, np.integer) else "metres"
+        notes.append(
+            f"the depth upload {path.name} is {raw.dtype} depth: read as {unit} and encoded "
+            "per image (near = 0, far = 255), as the segmenter was trained"
+        )
     if d.shape != tuple(hw):
         notes.append(
             f"the depth is {d.shape[0]}x{d.shape[1]} but the colour image {hw[0]}x{hw[1]} "
