@@ -146,7 +146,8 @@ def test_predict_route_errors_name_the_flag(ckpt, tmp_path, capsys):
 
 
 def test_predict_video_switches_at_a_dropout_burst(ckpt, tmp_path):
-    # sabotage: RouteSmoother(to_riskier=8) came back 7 frames after the burst and failed here
+    # sabotage: RouteSmoother(to_riskier=8) came back 7 frames after the burst and failed here;
+    # decisive = False switched a frame late; to_riskier = 5 came back 4 frames after
     frames, start, end = 16, 6, 10  # depth all zero on frames 6..9
     video = tmp_path / "clip.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 5, (64, 64))
@@ -165,7 +166,8 @@ def test_predict_video_switches_at_a_dropout_burst(ckpt, tmp_path):
     assert len(routes) == frames and all("health" in f["routing"] for f in record["frames"])
     first = next(i for i in range(start, frames) if routes[i] == "geomprompt")
     back = next(i for i in range(end, frames) if routes[i] != "geomprompt")
-    assert first - start <= 1 and back - end <= 4, routes
+    # no depth at all: at once; back on the third frame with depth (the default hysteresis)
+    assert first == start and back == end + 2, routes
     assert all(r == "geomprompt" for r in routes[first:end])
     overlay = np.asarray(Image.open(record["frames"][0]["overlay"]))
     assert overlay.shape[0] == 64 + 28  # the route banner
@@ -217,18 +219,21 @@ def test_eval_auto_source_takes_the_chosen_route(ckpt, mods):
 
 # --------------------------------------------------------------------- fit and stream-eval
 def test_fit_router_then_stream_eval(ckpt, tmp_path):
-    # sabotage: counting only the first frame in the routing confusion broke its total
+    # sabotage: counting only the first frame in the routing confusion broke its total (with
+    # random weights every route segments alike here: tests/test_routing_known.py tells them
+    # apart with stand-ins whose answers are known)
     data = str(ckpt / "data")
     fit = ["fit-router", "--data", data, *_flags(ckpt), "--protocol", "single", "--val-split",
-           "test", "--passes", "2", "--head-maps", "6", "--head-per-map", "9", "--head-steps",
-           "40", "--no-progress", "--device", "cpu", "--out", str(tmp_path / "router")]  # fmt: skip
+           "test", "--passes", "2", "--burst", "3", "--head-maps", "6", "--head-per-map", "9",
+           "--head-steps", "40", "--no-progress", "--device", "cpu", "--out",
+           str(tmp_path / "router")]  # fmt: skip
     assert main(fit) == 0
     router = load_router(tmp_path / "router")
     assert set(router.estimators) == {"stats", "head"}
     fitted = json.loads((tmp_path / "router" / "fit.json").read_text())
     assert fitted["frames"] == 6 and "always-sensor" in fitted["validation_miou"]
     stream = ["stream-eval", "--data", data, *_flags(ckpt), "--router", str(tmp_path / "router"),
-              "--protocol", "single", "--passes", "2", "--burst", "3", "--no-latency",
+              "--protocol", "single", "--passes", "2", "--burst", "3", "--latency-size", "64x64",
               "--no-progress", "--device", "cpu", "--out", str(tmp_path / "stream")]  # fmt: skip
     assert main(stream) == 0
     res = json.loads((tmp_path / "stream" / "stream.json").read_text())
@@ -238,6 +243,21 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     assert sum(map(sum, res["health"]["head"]["confusion_kinds"])) == 6
     assert len(res["frames_detail"]) == 6 and (tmp_path / "stream" / "stream.png").is_file()
     assert "oracle" in (tmp_path / "stream" / "stream.md").read_text()
+    lat = res["latency"]  # the checkpoint's GeomPrompt and the paper's ViT-S/16, at 64x64
+    assert set(lat) == {"checkpoint_geomprompt", "paper_geomprompt"}
+    for key, row in lat.items():
+        assert row["size"] == [64, 64] and row["geomprompt_ms"] > 0, key
+        assert row["ratio"] == pytest.approx(
+            row["health_check_ms"] / row["geomprompt_ms"], rel=1e-3
+        )
+    assert "| paper ViT-S/16:" in (tmp_path / "stream" / "stream.md").read_text()
+    # the same stream (test split twice, burst 3, seed 0) as the fit's validation stream: the
+    # same fixed rows and oracle, and each fitted policy routes it as it did when it was fitted
+    for key in ("always-sensor", "always-recovery", "always-geomprompt", "auto-stats",
+                "auto-head"):  # fmt: skip
+        assert res["miou"][key] == fitted["validation_miou"][key], key
+    assert res["miou"]["oracle"] == fitted["oracle_miou"]
+    assert res["miou"]["auto"] == res["miou"][f"auto-{fitted['estimator']}"]
 
 
 def test_fit_router_needs_both_modules(ckpt, tmp_path, capsys):
@@ -288,3 +308,28 @@ def test_demo_routing_step_adds_the_stream_table_and_figure(ckpt, tmp_path, monk
     text = "\n".join(_stream_section(tmp_path, streams, {"dformer_tiny": commands[0]}))
     assert "| auto (router) |" in text and "geomprompt stream-eval" in text
     assert (tmp_path / "figures" / "stream.png").is_file()
+
+
+def test_eval_auto_on_the_stream_reproduces_stream_evals_auto_row(ckpt, tmp_path):
+    # sabotage: the auto source drawing its conditions with seed + 1 changed the routes and
+    # verdicts of eval's frames (stream-eval's stayed)
+    data = write_tiny_dataset(tmp_path / "data", n_train=2, n_test=8, size=(64, 64), seed=4)
+    common = ["--data", str(data), *_flags(ckpt), "--protocol", "single", "--seed", "3",
+              "--device", "cpu", "--no-progress"]  # fmt: skip
+    out = tmp_path / "eval.json"
+    args = ["eval", *common, "--depth-source", "auto", "--corruption", "stream", "--out", str(out)]
+    assert main(args) == 0
+    assert (
+        main(["stream-eval", *common, "--no-latency", "--no-figure", "--out", str(tmp_path)]) == 0
+    )
+    ev = json.loads(out.read_text())
+    stream = json.loads((tmp_path / "stream.json").read_text())
+    frames = stream["frames_detail"]
+    routes = {r: sum(f["route"] == r for f in frames) for r in ev["routes"]}
+    verdicts: dict[str, int] = {}
+    for f in frames:
+        verdicts[f["health"]["verdict"]] = verdicts.get(f["health"]["verdict"], 0) + 1
+    print("stream conditions:", [f["condition"] for f in frames], "routes:", routes)
+    assert ev["routes"] == routes and ev["health_verdicts"] == verdicts
+    assert len({f["condition"] for f in frames}) >= 3  # a mix, not one condition throughout
+    assert ev["miou"] == pytest.approx(stream["miou"]["auto"], abs=0.006)

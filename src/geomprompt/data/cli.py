@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +33,14 @@ class SynthConfig:
     force: bool = option(
         False, "replace a dataset already in --out (its RGB/, Depth/, labels/, split files)"
     )
+    sequences: int | None = option(
+        None,
+        "render N camera paths through rooms instead of single images, with depth failures on "
+        "the stream (--train/--test unused; adds DepthMetric/, DepthSensor/, sequences.json)",
+        metavar="N",
+    )
+    frames: int = option(60, "frames per sequence (with --sequences)")
+    fps: float = option(10.0, "frame rate of the sequences' time stamps (with --sequences)")
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
@@ -40,7 +49,7 @@ class SynthConfig:
         for name, low in (("train", 0), ("test", 0), ("seed", 0), ("jobs", 1)):
             if getattr(self, name) < low:
                 raise ValueError(f"--{name} {getattr(self, name)}: expected a value >= {low}")
-        if self.train + self.test == 0:
+        if self.sequences is None and self.train + self.test == 0:
             raise ValueError("--train 0 --test 0: expected at least one image")
         try:
             h, w = parse_hw(self.size)
@@ -48,6 +57,17 @@ class SynthConfig:
             raise ValueError(f"--size: {err}") from None
         if min(h, w) < 16:
             raise ValueError(f"--size {self.size}: expected at least 16x16 (HxW)")
+        if self.sequences is not None:
+            self.sequence_options().check()
+
+    def sequence_options(self):
+        """The :class:`~geomprompt.data.synth.sequences.SequenceOptions` of ``--sequences``."""
+        from geomprompt.data.synth.sequences import SequenceOptions
+        from geomprompt.utils import parse_hw
+
+        return SequenceOptions(
+            int(self.sequences or 0), self.frames, parse_hw(self.size), self.seed, self.fps
+        )
 
 
 def _add(p: argparse.ArgumentParser) -> None:
@@ -87,6 +107,18 @@ def _check_memory(cfg: SynthConfig) -> None:
         )
 
 
+def _write_recordings(root: Path) -> None:
+    """Each sequence also as a ROS 1 bag and a ROS 2 MCAP under ``root/recordings`` (needs the
+    [robot] extra; without it the folder is written and a line says how to get the bags)."""
+    from geomprompt.extras import MissingExtraError
+    from geomprompt.recordings.export import write_sequence_recordings
+
+    try:
+        write_sequence_recordings(root)
+    except MissingExtraError as err:
+        print(f"note: the sequences were not written as ROS bags: {err}", file=sys.stderr)
+
+
 def synth(cfg: SynthConfig) -> Path:
     """Write the scenes ``cfg`` describes (and its ``config.yaml``); returns the folder."""
     from geomprompt.data.synth import generate_dataset
@@ -95,6 +127,14 @@ def synth(cfg: SynthConfig) -> Path:
 
     own_output(cfg)  # what the command line checked, for library calls too
     _check_memory(cfg)
+    if cfg.sequences is not None:
+        from geomprompt.data.synth.sequences import generate_sequences, prepare_sequences_dir
+
+        prepare_sequences_dir(cfg.out, cfg.force)
+        out = generate_sequences(cfg.out, cfg.sequence_options(), workers=cfg.jobs)
+        _write_recordings(out)
+        write_config(cfg, out / "config.yaml")
+        return out
     prepare_dataset_dir(cfg.out, cfg.force)
     out = generate_dataset(
         cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs
@@ -106,6 +146,15 @@ def synth(cfg: SynthConfig) -> Path:
 def _run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args, SynthConfig)
     out = synth(cfg)
+    if cfg.sequences is not None:
+        from geomprompt.data.synth.sequences import n_test_sequences
+
+        n_test = n_test_sequences(cfg.sequences)
+        print(
+            f"wrote {cfg.sequences} sequences of {cfg.frames} frames ({cfg.sequences - n_test} "
+            f"train, {n_test} test) to {out}"
+        )
+        return 0
     print(f"wrote {cfg.train} train + {cfg.test} test scenes to {out}")
     return 0
 
