@@ -4,7 +4,7 @@ and whether memory stays flat over a long recording.
 Writes a ROS 2 MCAP of ``--frames`` colour (``bgr8``) + depth (``16UC1`` millimetres) frames at
 ``--size`` into a temporary folder (zstd chunks: the content is a few rendered rooms shifted
 frame to frame), then streams it through :class:`~geomprompt.recordings.RecordingReader`
-(decode + pair), :func:`~geomprompt.data.depth_encoding.encode_depth` and
+(decode + pair), :func:`~geomprompt.depth_encoding.encode_depth` and
 :class:`~geomprompt.recordings.RecordingWriter` (labels + overlay + route per frame), timing
 each stage per frame and sampling the process's resident memory. GeomPrompt is the paper's
 ``geomprompt_vits16`` with random weights (latency does not depend on them), batch 1, fp32.
@@ -72,7 +72,7 @@ def write_input(path: Path, frames: int, hw: tuple[int, int]) -> None:
 def stream(path: Path, out: Path) -> dict[str, float]:
     """Median ms per frame of read (decode + pair), encode, write; RSS after 100 frames and at
     the end."""
-    from geomprompt.data.depth_encoding import encode_depth
+    from geomprompt.depth_encoding import encode_depth
     from geomprompt.predict.overlay import colour_overlay
     from geomprompt.recordings import RecordingReader, RecordingWriter
 
@@ -128,7 +128,7 @@ def interleaved(path: Path, out: Path, hw: tuple[int, int], rounds: int) -> tupl
     turns (one forward, then ten frames) so both see the same load on a shared machine."""
     import torch
 
-    from geomprompt.data.depth_encoding import encode_depth
+    from geomprompt.depth_encoding import encode_depth
     from geomprompt.models import create_model
     from geomprompt.recordings import RecordingReader, RecordingWriter
 

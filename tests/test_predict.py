@@ -184,7 +184,7 @@ def test_predict_reads_16_bit_depth_as_millimetres_the_dataset_by_its_rule(ckpt,
     (near = 0, holes 0), exactly the map of :func:`encode_depth`; ``--depth-scale`` changes
     only the unit, not the min-max map."""
     from geomprompt.data import RGBDDataset
-    from geomprompt.data.depth_encoding import encode_depth, metric_depth
+    from geomprompt.depth_encoding import encode_depth, metric_depth
     from geomprompt.predict.io import read_depth
 
     root = tmp_path / "data"

@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 import pytest
 
-from geomprompt.data.depth_encoding import encode_depth, metric_depth, minmax8
 from geomprompt.data.synth.render import depth_to_uint8
 from geomprompt.data.synth.writer import render_item
+from geomprompt.depth_encoding import encode_depth, metric_depth, minmax8
 from geomprompt.recordings import RecordingError, RecordingOptions, RecordingReader
 from geomprompt.recordings.decode import decode_colour, decode_depth_message
 from geomprompt.recordings.export import DEPTH_OFFSET_NS, write_sequence_recordings

@@ -63,7 +63,7 @@ _WHERE = {
     "read_depth": "predict.io",
     "RecordingReader": "recordings.reader",
     "RecordingOptions": "recordings.reader",
-    "encode_depth": "data.depth_encoding",
+    "encode_depth": "depth_encoding",
     "corrupt": "corruptions",
     "list_corruptions": "corruptions",
     "synth": "api",

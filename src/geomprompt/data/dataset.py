@@ -208,9 +208,11 @@ def depth_scale_note(depth: np.ndarray, what: str = "depth map") -> str | None:
 def decode_depth(depth: np.ndarray, what: str = "depth map") -> np.ndarray:
     """The one depth decoding of the package: a stored depth array -> ``(H, W)`` uint8.
 
-    Every path that reads depth goes through here (the dataset, so evaluation and training, and
-    ``predict`` / :class:`~geomprompt.predict.Pipeline`), so they all feed the segmenter the same
-    8-bit depth (near = 0, as stored):
+    Every path that reads a dataset's depth goes through here (evaluation and training, and
+    8-bit depth files given to ``predict``), so they all feed the segmenter the same 8-bit depth
+    (near = 0, as stored). Depth in sensor units (a 16-bit millimetre file given to ``predict``,
+    a robot recording) is encoded by :mod:`geomprompt.depth_encoding` instead; docs/recordings.md,
+    "Depth units and encoding", says which rule applies where:
 
     * ``(H, W)`` uint8: as is;
     * ``(H, W, C)``: channel 0; with 3 or 4 channels (RGB/RGBA) the colour channels must be

@@ -129,7 +129,7 @@ def segmenter_name(name: str | None, checkpoint: str | os.PathLike | None) -> st
 
 
 def depth_encoding(checkpoint: str | os.PathLike | None) -> str | None:
-    """The depth encoding (:mod:`geomprompt.data.depth_encoding`) one of our segmenter
+    """The depth encoding (:mod:`geomprompt.depth_encoding`) one of our segmenter
     checkpoints records under ``"depth_encoding"``; ``None`` when it records none or is an
     official file (whose encoding is the default, ``minmax8``)."""
     if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):

@@ -4,7 +4,7 @@ Depth files: 8-bit (and grey stored as RGB) are read by the dataset's own reader
 (:func:`geomprompt.data.dataset.load_depth`), so predict feeds the segmenter the 8-bit depth
 evaluation feeds it for the same file; depth in sensor units (16-bit PNGs: millimetres; float
 TIFFs: metres; ``depth_scale`` for other units) is decoded to metres and encoded for the
-segmenter (:mod:`geomprompt.data.depth_encoding`), not divided by 256. Datasets stored in
+segmenter (:mod:`geomprompt.depth_encoding`), not divided by 256. Datasets stored in
 16-bit keep the dataset's rule (docs/recordings.md, "Depth units and encoding").
 """
 
@@ -59,7 +59,7 @@ def read_depth(
     8-bit grey as is and grey stored as RGB/RGBA (equal channels) as channel 0, exactly as
     the dataset reads it for evaluation; a 16-bit image is millimetres and a float image metres
     (or ``depth_scale`` metres per unit), encoded by ``encoding``
-    (:func:`geomprompt.data.depth_encoding.encode_depth`: ``minmax8`` = per-image min-max,
+    (:func:`geomprompt.depth_encoding.encode_depth`: ``minmax8`` = per-image min-max,
     near = 0, holes 0). A colour image or an unreadable file is a ``ValueError`` naming it.
     """
     from geomprompt.data.dataset import load_depth
@@ -73,7 +73,7 @@ def read_depth(
 def _encoded(
     stored: np.ndarray, path: str | Path, encoding: str, scale: float | None
 ) -> np.ndarray:
-    from geomprompt.data.depth_encoding import encode_depth, metric_depth
+    from geomprompt.depth_encoding import encode_depth, metric_depth
 
     try:
         return encode_depth(metric_depth(stored, scale), encoding)

@@ -81,7 +81,7 @@ class Pipeline:
         prompt_graph: a graph file to run as GeomPrompt instead of the exported module (e.g.
             the INT8 IR of ``geomprompt export --format openvino --quantize int8``).
         depth_encoding: how metric depth becomes the segmenter's depth
-            (:mod:`geomprompt.data.depth_encoding`, used by :meth:`encode_depth` and
+            (:mod:`geomprompt.depth_encoding`, used by :meth:`encode_depth` and
             :meth:`run_recording`); ``None``: ``minmax8``, or what the segmenter checkpoint
             records (:meth:`from_checkpoints`).
     """
@@ -103,7 +103,7 @@ class Pipeline:
         prompt_graph: str | os.PathLike | None = None,
         depth_encoding: str | None = None,
     ) -> None:
-        from geomprompt.data.depth_encoding import DEFAULT_ENCODING, check_encoding
+        from geomprompt.depth_encoding import DEFAULT_ENCODING, check_encoding
         from geomprompt.predict.graphs import build_graphs
         from geomprompt.routing.inference import check_route
 
@@ -232,7 +232,7 @@ class Pipeline:
     def encode_depth(self, metres: np.ndarray) -> np.ndarray:
         """Metric ``(H,W)`` depth (metres, NaN holes) -> the ``(H,W)`` uint8 depth this
         pipeline's segmenter was trained on (:attr:`depth_encoding`)."""
-        from geomprompt.data.depth_encoding import encode_depth
+        from geomprompt.depth_encoding import encode_depth
 
         return encode_depth(metres, self.depth_encoding)
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from geomprompt.data.depth_encoding import hole_fraction
+from geomprompt.depth_encoding import hole_fraction
 
 __all__ = ["route_record", "run_recording"]
 

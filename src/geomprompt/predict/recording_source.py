@@ -44,7 +44,7 @@ class RecordingSource(FrameSource):
     def frames(self, raw: bool) -> Iterator[Frame]:
         """The paired frames as :class:`Frame` s, depth encoded for the segmenter (``None``
         where none was paired); :meth:`run` uses the reader directly to time each stage."""
-        from geomprompt.data.depth_encoding import encode_depth
+        from geomprompt.depth_encoding import encode_depth
 
         for f in self.reader:
             depth = None if f.depth_m is None else encode_depth(f.depth_m, self.depth_reading[0])

@@ -106,7 +106,7 @@ def decode_colour(msg: Any, msgtype: str) -> np.ndarray:
 
 def decode_depth_message(msg: Any, msgtype: str) -> np.ndarray:
     """A depth ``Image`` / ``CompressedImage`` -> ``(H, W)`` stored values (uint16 or
-    float32), not yet in metres (:func:`geomprompt.data.depth_encoding.metric_depth`)."""
+    float32), not yet in metres (:func:`geomprompt.depth_encoding.metric_depth`)."""
     import cv2
 
     if msgtype.endswith("CompressedImage"):

@@ -8,7 +8,7 @@
 
 Topics are found by :func:`~geomprompt.recordings.topics.find_topics`, colour and depth paired
 by :class:`~geomprompt.recordings.pairing.Pairer`, depth decoded to metres by
-:func:`geomprompt.data.depth_encoding.metric_depth`. Depth of another size than the colour but
+:func:`geomprompt.depth_encoding.metric_depth`. Depth of another size than the colour but
 of the same aspect ratio is resized to it (nearest neighbour, said once in :attr:`notes`);
 another aspect ratio is refused (the depth is not registered to the colour camera).
 """
@@ -140,7 +140,7 @@ class RecordingReader:
         return topics, max_dt, min(total, o.max_frames) if o.max_frames else total
 
     def _metric(self, m: RawMessage) -> np.ndarray:
-        from geomprompt.data.depth_encoding import metric_depth
+        from geomprompt.depth_encoding import metric_depth
 
         try:
             return metric_depth(

@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geomprompt.data.depth_encoding import minmax8
 from geomprompt.data.synth.layout import sample_scene
 from geomprompt.data.synth.raycast import raycast
 from geomprompt.data.synth.scene import Scene
 from geomprompt.data.synth.shading import shade
+from geomprompt.depth_encoding import minmax8
 
 
 @dataclass
@@ -50,6 +50,6 @@ def depth_to_uint8(depth: np.ndarray) -> np.ndarray:
     """SUN RGB-D style 8-bit depth: per-image min-max to 0..255, near = 0 (black).
 
     ``(H, W)`` float metres -> ``(H, W)`` uint8: the ``minmax8`` depth encoding
-    (:func:`geomprompt.data.depth_encoding.minmax8`), which sensor depth gets too.
+    (:func:`geomprompt.depth_encoding.minmax8`), which sensor depth gets too.
     """
     return minmax8(depth)
