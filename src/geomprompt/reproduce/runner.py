@@ -34,8 +34,11 @@ from geomprompt.reproduce.plan import Plan, Run
 
 __all__ = ["IGNORED_FIELDS", "RunCall", "config_path", "run_command", "run_plan", "run_state"]
 
-#: Fields that may differ between a finished run and the plan: where and how fast it runs.
-IGNORED_FIELDS = frozenset({"device", "workers", "progress", "log_every", "checkpoint_every"})
+#: Fields that may differ between a finished run and the plan: where and how fast it runs, and
+#: whether it was allowed to replace an earlier result.
+IGNORED_FIELDS = frozenset(
+    {"device", "workers", "progress", "log_every", "checkpoint_every", "force"}
+)
 
 
 def config_path(run: Run) -> Path | None:
