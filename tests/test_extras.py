@@ -105,7 +105,7 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
         "predict": ["predict", str(image), *seg, "--segmenter-checkpoint", str(ckpt / "seg"),
                     "--prompt-checkpoint", str(ckpt / "prompt"), "--out", str(tmp_path / "pred")],
         "export": ["export", "--prompt-checkpoint", str(ckpt / "prompt"), "--example-size",
-                   "64x64", "--out", str(tmp_path / "gp.onnx")],
+                   "64x64", "--out", str(tmp_path / "graph.onnx")],
         "bench": ["bench", "--models", "geomprompt", "--fast-paths", "openvino_int8", "--runs",
                   "1", "--warmup", "0", "--size", "64x64", "--out", str(tmp_path / "b.json")],
         "eval da2": [*evaluate, "--depth-source", "da2", "--out", str(tmp_path / "da2.json")],

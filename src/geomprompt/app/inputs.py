@@ -1,9 +1,8 @@
 """The frames the app works on: a dataset test frame, or an upload checked and made usable.
 
 An upload is read here and only here: colour with :func:`geomprompt.predict.io.read_image`,
-depth as stored (:func:`geomprompt.predict.io.read_depth_array`) then decoded by the package's
-one depth decoding (:func:`geomprompt.data.dataset.decode_depth`: 8-bit as is, 16-bit
-``/256``). What cannot be used is an :class:`InputError` whose message the page shows; what
+depth as ``predict --depth`` reads it (:func:`geomprompt.predict.io.read_depth`: 8-bit as
+stored, 16-bit millimetres encoded per image). What cannot be used is an :class:`InputError` whose message the page shows; what
 can be repaired (an image over :data:`MAX_SIDE` pixels, a depth of another size) is repaired
 and said in ``Frame.notes``.
 """

@@ -80,7 +80,7 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
                     elem_id="frame-choice",
                 )  # fmt: skip
                 colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath")
-                depth = gr.File(label="upload depth (grey PNG, 8 or 16-bit, optional)",
+                depth = gr.File(label="upload depth (grey PNG, 8-bit or 16-bit mm, optional)",
                                 type="filepath")  # fmt: skip
             with gr.Row():
                 corruption = gr.Dropdown(
