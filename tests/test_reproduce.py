@@ -296,7 +296,7 @@ def test_tiny_plan_runs_end_to_end_and_resumes(tmp_path) -> None:
     # A finished run is never reused with other settings.
     overrides["train"]["epochs"] = 2
     other = build_plan(out, data, segs, ["controls"], overrides=overrides)
-    with pytest.raises(ValueError, match="epochs: 1 there, 2 in the plan"):
+    with pytest.raises(ValueError, match="--epochs 1 there, 2 in the plan"):
         run_plan(other, log=lambda _: None, executors=_fake_executors(calls))
 
 
@@ -442,13 +442,14 @@ def test_finished_eval_and_sweep_made_with_other_settings_are_refused(sun, tmp_p
     for r in plan.runs:
         if r.kind in ("eval", "sweep") and r.runnable:
             names.setdefault(r.kind, r.name)
-    for kind, field, value in (("eval", "seed", 5), ("sweep", "severities", [0.5])):
+    for kind, field, value, shown in (("eval", "seed", 5, "5"),
+                                      ("sweep", "severities", [0.5], "0.5")):  # fmt: skip
         run = plan.get(names[kind])
         done = run.path / "sweep.json" if kind == "sweep" else run.path
         done.parent.mkdir(parents=True, exist_ok=True)
         done.write_text("{}")
         write_config(dataclasses.replace(run.config, **{field: value}), config_path(run))
-        with pytest.raises(ValueError, match=re.escape(f"{field}: {value!r} there")):
+        with pytest.raises(ValueError, match=re.escape(f"--{field} {shown} there")):
             run_plan(plan, log=lambda _: None, executors=_fake_executors([]))
         write_config(run.config, config_path(run))  # the plan's own settings: reused
     calls: list = []

@@ -540,10 +540,12 @@ def _same(a: Any, b: Any) -> bool:
     return False
 
 
-def config_differences(path: str | Path, cfg: Any, ignore: Sequence[str] = ()) -> list[str]:
+def config_differences(
+    path: str | Path, cfg: Any, ignore: Sequence[str] = (), now: str = "now"
+) -> list[str]:
     """The fields (but ``ignore``) whose value in the config file ``path`` (as
-    :func:`write_config` wrote it) differs from ``cfg``'s, as ``"--flag OLD there, NEW now"``;
-    empty when ``path`` does not exist."""
+    :func:`write_config` wrote it) differs from ``cfg``'s, as ``"--flag OLD there, NEW now"``
+    (``now``: how the message names ``cfg``); empty when ``path`` does not exist."""
     path = Path(path)
     if not path.is_file():
         return []
@@ -554,7 +556,7 @@ def config_differences(path: str | Path, cfg: Any, ignore: Sequence[str] = ()) -
             continue
         old, new = getattr(written, f.name), getattr(cfg, f.name)
         if not _same(old, new):
-            out.append(f"{flag(f.name)} {_show(old)} there, {_show(new)} now")
+            out.append(f"{flag(f.name)} {_show(old)} there, {_show(new)} {now}")
     return out
 
 

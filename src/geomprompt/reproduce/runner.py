@@ -50,32 +50,14 @@ def config_path(run: Run) -> Path | None:
     return None
 
 
-def _same(a: Any, b: Any) -> bool:
-    if a == b:
-        return True
-    if isinstance(a, str) and isinstance(b, str):
-        return Path(a).expanduser().resolve() == Path(b).expanduser().resolve()
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
-        return all(_same(x, y) for x, y in zip(a, b))
-    return False
-
-
 def _differences(run: Run) -> list[str]:
     """Fields whose value in the run's written config differs from the plan's."""
-    from geomprompt.config import config_from_yaml_text
+    from geomprompt.config import config_differences
 
     path = config_path(run)
-    if path is None or not path.is_file():
+    if path is None:
         return []
-    written = config_from_yaml_text(path.read_text(), type(run.config))
-    out = []
-    for f in dataclasses.fields(run.config):
-        if f.name in IGNORED_FIELDS:
-            continue
-        old, new = getattr(written, f.name), getattr(run.config, f.name)
-        if not _same(old, new):
-            out.append(f"{f.name}: {old!r} there, {new!r} in the plan")
-    return out
+    return config_differences(path, run.config, sorted(IGNORED_FIELDS), now="in the plan")
 
 
 def run_state(run: Run) -> str:
