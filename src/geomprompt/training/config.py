@@ -158,6 +158,11 @@ class SegmenterTrainConfig(TrainConfig):
         "the same architecture, a reference for what RGB alone teaches)",
         choices=("gt", "zeros"),
     )
+    modality_dropout: float = _f(
+        0.0,
+        "share of the training images whose depth is replaced by the missing-depth input "
+        "(zeros), drawn anew each epoch from --seed; 0 trains the plain RGB-D model",
+    )
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -167,6 +172,12 @@ class SegmenterTrainConfig(TrainConfig):
         c.in_range(self, 0, 1, "lr", open_low=True)
         c.at_least(self, 0, "decoder_channels")
         c.positive(self, "depth_prior_weight")
+        c.in_range(self, 0, 1, "modality_dropout")
+        if self.modality_dropout > 0 and self.depth_input == "zeros":
+            raise ValueError(
+                f"--modality-dropout {self.modality_dropout}: --depth-input zeros already "
+                "replaces the depth of every image; drop one of the two flags"
+            )
         if self.depth_prior_weight != 1.0 and not self.segmenter.startswith("dformerv2"):
             raise ValueError(
                 f"--depth-prior-weight {self.depth_prior_weight}: only DFormerv2 has a geometry "

@@ -25,15 +25,48 @@ from geomprompt.training.losses import ohem_cross_entropy, prompt_loss
 from geomprompt.training.schedule import residual_scale
 from geomprompt.utils import parse_hw
 
+#: Extra entry of the seed of the modality-dropout draws: their own stream, apart from the
+#: augmentation's ``(seed, epoch, index)``.
+_DROPOUT_STREAM = 1
+
 
 # ----------------------------------------------------------------------------- data
+def depth_dropped(seed: int, epoch: int, index: int, share: float) -> bool:
+    """Whether image ``index`` trains without its depth in ``epoch`` (``--modality-dropout``).
+
+    The draw depends only on ``(seed, epoch, index)`` through a generator of its own, so a
+    resumed run repeats it exactly; ``share == 0`` draws nothing.
+
+    Args:
+        seed: the run's seed.
+        epoch: 0-based training epoch.
+        index: the image's index in the dataset's train list (``sample["index"]``).
+        share: probability in ``[0, 1]`` that the depth is dropped.
+    """
+    if share <= 0:
+        return False
+    rng = np.random.default_rng([seed, epoch, index, _DROPOUT_STREAM])
+    return bool(rng.random() < share)
+
+
 class TrainView(Dataset):
     """Training samples of one epoch: augmentation (and, for Recovery, corruption) seeded by
-    ``(seed, epoch, index)``, so the same index in the same epoch always gives the same sample."""
+    ``(seed, epoch, index)``, so the same index in the same epoch always gives the same sample.
 
-    def __init__(self, base: Dataset, transform, seed: int, epoch: int, corrupter=None) -> None:
+    With ``depth_dropout > 0`` the depth of the images :func:`depth_dropped` picks is replaced
+    by the missing-depth input (all zeros, ``depth`` and ``depth_u8``)."""
+
+    def __init__(
+        self,
+        base: Dataset,
+        transform,
+        seed: int,
+        epoch: int,
+        corrupter=None,
+        depth_dropout: float = 0.0,
+    ) -> None:
         self.base, self.transform, self.seed, self.epoch = base, transform, seed, epoch
-        self.corrupter = corrupter
+        self.corrupter, self.depth_dropout = corrupter, depth_dropout
 
     def __len__(self) -> int:
         return len(self.base)
@@ -41,6 +74,9 @@ class TrainView(Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         rng = np.random.default_rng([self.seed, self.epoch, i])
         item = self.transform(self.base[i], rng)
+        if depth_dropped(self.seed, self.epoch, int(item["index"]), self.depth_dropout):
+            item["depth"] = torch.zeros_like(item["depth"])
+            item["depth_u8"] = torch.zeros_like(item["depth_u8"])
         if self.corrupter is not None:
             d = item["depth_u8"]
             d = d.numpy() if isinstance(d, Tensor) else np.asarray(d)
@@ -222,7 +258,9 @@ def _set_depth_prior_weight(model: nn.Module, value: float) -> None:
 
 
 class SegmenterTask(Task):
-    """Train a DFormer, DFormerv2 or GeminiFusion on RGB + GT depth (``train-segmenter``)."""
+    """Train a DFormer, DFormerv2 or GeminiFusion on RGB + GT depth (``train-segmenter``);
+    with ``--modality-dropout P`` a share ``P`` of the training images per epoch comes without
+    its depth (:class:`TrainView`), validation always with it."""
 
     def build(self, cfg: SegmenterTrainConfig, device, info):
         from geomprompt.models import create_model
@@ -243,10 +281,13 @@ class SegmenterTask(Task):
         self.transform = _train_transform(cfg)
         self.seed = cfg.seed
         self.depth_input = cfg.depth_input
+        self.modality_dropout = cfg.modality_dropout
         return train, val
 
     def train_view(self, train, epoch):
-        return TrainView(train, self.transform, self.seed, epoch)
+        return TrainView(
+            train, self.transform, self.seed, epoch, depth_dropout=self.modality_dropout
+        )
 
     def _depth(self, depth: Tensor) -> Tensor:
         """The depth the segmenter sees: GT, or all zeros for an RGB-only model."""
@@ -263,6 +304,7 @@ class SegmenterTask(Task):
             "task": "segmenter",
             "class_names": list(self.class_names),
             "depth_input": cfg.depth_input,
+            "modality_dropout": cfg.modality_dropout,
             # the depth it was trained on: the datasets' 8-bit per-image min-max, near = 0
             "depth_encoding": "minmax8",
         }
