@@ -64,8 +64,11 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(str(run / "last" / "model.safetensors"))
 
 
-def _same(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+def _differing(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> list[str]:
+    """The tensors of ``a`` and ``b`` that are not bit-equal (a missing key counts)."""
+    return sorted(
+        k for k in a.keys() | b.keys() if k not in a or k not in b or not torch.equal(a[k], b[k])
+    )
 
 
 class SpyTask(SegmenterTask):
@@ -159,7 +162,7 @@ def test_the_draws_survive_a_kill_and_resume(data, spied, hooks, tmp_path):
         train_segmenter(other, resume=True)
     summary = train_segmenter(cfg, resume=True)  # from last/ of step 1, mid-epoch 0
     assert (summary["start_step"], summary["steps"]) == (1, 4)
-    assert _same(_weights(run), _weights(ref))
+    assert not _differing(_weights(run), _weights(ref))
     meta = json.loads((ref / "best" / "config.json").read_text())
     assert meta["modality_dropout"] == 0.5
 
@@ -177,8 +180,8 @@ def test_zero_trains_the_plain_segmenter_bit_for_bit(data, spied, tmp_path, monk
     assert main(["train-segmenter", "--data", str(data), *ARGS,
                  "--out", str(tmp_path / "plain")]) == 0  # fmt: skip
     plain = _weights(tmp_path / "plain")
-    assert _same(_weights(tmp_path / "zero"), plain)
-    assert not _same(_weights(spied[1]), plain)  # while P = 0.5 trains another model
+    assert not _differing(_weights(tmp_path / "zero"), plain)
+    assert _differing(_weights(spied[1]), plain)  # while P = 0.5 trains another model
 
 
 @pytest.mark.parametrize("value", ["-0.1", "1.5", "nan"])
