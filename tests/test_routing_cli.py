@@ -257,7 +257,10 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
                 "auto-head"):  # fmt: skip
         assert res["miou"][key] == fitted["validation_miou"][key], key
     assert res["miou"]["oracle"] == fitted["oracle_miou"]
-    assert res["miou"]["auto"] == res["miou"][f"auto-{fitted['estimator']}"]
+    # auto follows the policy the fit chose (a fitted one or a fixed one), as on validation
+    assert res["chosen"] == fitted["chosen"] == router.chosen
+    chosen_row = fitted["chosen"].replace("fitted:", "auto-")
+    assert res["miou"]["auto"] == res["miou"][chosen_row] == fitted["validation_miou"]["auto"]
 
 
 def test_fit_router_needs_both_modules(ckpt, tmp_path, capsys):

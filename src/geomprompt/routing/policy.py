@@ -6,7 +6,9 @@ Three routes feed the frozen segmenter ("GeomPrompt", authors' code kja7/geompro
 first the sensor depth is used, from the first to the second Recovery, above the second
 GeomPrompt (clean depth counts as severity 0, missing as 1). :func:`fit_policy` picks them on a
 validation stream to maximise the mIoU of one confusion matrix over the whole stream, and keeps
-each route's validation mIoU per kind and severity bin, shown with every choice.
+each route's validation mIoU per kind and severity bin, shown with every choice. A
+:class:`FixedPolicy` sends every frame to one route (``always-<route>``): ``fit-router`` keeps
+one where it scores at least as well on the validation stream as the fitted thresholds.
 
 :class:`RouteSmoother` is the hysteresis for video: a route toward less use of the sensor
 (sensor -> Recovery -> GeomPrompt) is taken after ``to_safer`` consecutive frames asking for it
@@ -26,8 +28,10 @@ from geomprompt.constants import PROMPT_FLAGS
 from geomprompt.routing.health import KINDS
 
 __all__ = [
+    "FIXED_POLICIES",
     "ROUTES",
     "ROUTE_FLAGS",
+    "FixedPolicy",
     "RoutePolicy",
     "RouteSmoother",
     "default_policy",
@@ -43,6 +47,8 @@ ROUTE_FLAGS: dict[str, str] = {
     "recovery": PROMPT_FLAGS["recovery"],
     "geomprompt": PROMPT_FLAGS["geomprompt"],
 }
+#: The fixed policies, named as in the stream table and ``router.json``'s ``chosen``.
+FIXED_POLICIES: tuple[str, ...] = tuple(f"always-{r}" for r in ROUTES)
 #: Severity bins of the expected-mIoU table.
 BINS: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
 #: Threshold candidates (above 1: never).
@@ -104,6 +110,28 @@ class RoutePolicy:
     def from_dict(cls, data: dict[str, Any]) -> RoutePolicy:
         thresholds = {k: (float(v[0]), float(v[1])) for k, v in data["thresholds"].items()}
         return cls(thresholds, data.get("expected", {}))
+
+
+@dataclass
+class FixedPolicy:
+    """Every frame on one route, whatever its health.
+
+    Attributes:
+        fixed: the route (one of :data:`ROUTES`).
+        fitted: the estimator's fitted policy: its expected mIoU is shown with every choice,
+            and it picks the route of a frame where ``fixed`` is not among the available ones.
+    """
+
+    fixed: str
+    fitted: RoutePolicy
+
+    def route(
+        self, kind: str, severity: float, available: Sequence[str] = ROUTES
+    ) -> tuple[str, dict[str, float | None]]:
+        """``fixed`` (else the fitted policy's route among ``available``) and each route's
+        expected mIoU."""
+        choice, expected = self.fitted.route(kind, severity, available)
+        return (self.fixed if self.fixed in available else choice), expected
 
 
 def default_policy() -> RoutePolicy:

@@ -4,6 +4,11 @@
 ``eval --depth-source auto --router OUT``, ``stream-eval --router OUT`` and
 ``Pipeline(..., route="auto", router=...)`` read it with :func:`load_router`. Without a router
 file the :meth:`Router.default` rules are used (statistics only, unfitted thresholds).
+
+``router.json``'s ``chosen`` says which policy routes: ``fitted:<estimator>`` (the thresholds
+fitted for that health estimator) or a fixed one, ``always-sensor`` / ``always-recovery`` /
+``always-geomprompt``. A file without it (written before it existed) uses the fitted policy of
+its ``estimator``.
 """
 
 from __future__ import annotations
@@ -17,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from geomprompt.routing.health import DepthHealth, StatsHealth, estimate_health
-from geomprompt.routing.policy import ROUTES, RoutePolicy, RouteSmoother, default_policy
+from geomprompt.routing.policy import (
+    FIXED_POLICIES,
+    ROUTES,
+    FixedPolicy,
+    RoutePolicy,
+    RouteSmoother,
+    default_policy,
+)
 
 __all__ = ["ROUTER_FILE", "RouteDecision", "Router", "load_router"]
 
@@ -54,14 +66,17 @@ class RouteDecision:
 
 @dataclass
 class Router:
-    """A health estimator, its fitted policy and the video hysteresis.
+    """A health estimator, its fitted policy (or a fixed route) and the video hysteresis.
 
     Attributes:
         estimators: ``{"stats": StatsHealth, "head": HeadHealth}`` (at least one).
         policies: the fitted :class:`RoutePolicy` of each estimator.
-        estimator: the one used.
+        estimator: the one used (its health estimate and expected mIoU come with every
+            decision).
         smoother: hysteresis for sequences (:meth:`decide` with ``sequence=True``).
         info: what it was fitted on (segmenter, data, validation mIoU).
+        fixed: ``None`` (the fitted policy of ``estimator`` routes) or the route every frame
+            takes (``fit-router`` chose ``always-<fixed>``).
     """
 
     estimators: dict[str, Any]
@@ -69,6 +84,22 @@ class Router:
     estimator: str = "stats"
     smoother: RouteSmoother = field(default_factory=RouteSmoother)
     info: dict[str, Any] = field(default_factory=dict)
+    fixed: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.fixed is not None and self.fixed not in ROUTES:
+            raise ValueError(f"a fixed route is one of {', '.join(ROUTES)}, not {self.fixed!r}")
+
+    @property
+    def chosen(self) -> str:
+        """The policy that routes: ``fitted:<estimator>`` or ``always-<route>``."""
+        return f"fitted:{self.estimator}" if self.fixed is None else f"always-{self.fixed}"
+
+    @property
+    def policy(self) -> RoutePolicy | FixedPolicy:
+        """The policy :meth:`decide` follows (the fitted one, or the fixed route)."""
+        fitted = self.policies[self.estimator]
+        return fitted if self.fixed is None else FixedPolicy(self.fixed, fitted)
 
     @classmethod
     def default(cls) -> Router:
@@ -76,7 +107,8 @@ class Router:
         return cls({"stats": StatsHealth()}, {"stats": default_policy()}, "stats")
 
     def using(self, estimator: str) -> Router:
-        """The same router with another of its estimators (``stats`` or ``head``)."""
+        """The same router with another of its estimators (``stats`` or ``head``); a fixed
+        route stays chosen."""
         if estimator not in self.estimators:
             raise ValueError(
                 f"the router has no {estimator!r} health estimator (it has "
@@ -88,6 +120,7 @@ class Router:
             estimator,
             RouteSmoother(self.smoother.to_safer, self.smoother.to_riskier),
             self.info,
+            self.fixed,
         )
 
     def health(self, depth: Any, hw: tuple[int, int] | None = None):
@@ -109,12 +142,16 @@ class Router:
             hw: the image's ``(H, W)``.
             available: the routes whose modules are loaded.
             sequence: the frame continues a video: apply the hysteresis.
+
+        A fixed route is taken whenever it is ``available``, even without usable depth (the
+        sensor / Recovery routes then get what missing depth is, as on the validation stream).
         """
         health, u8 = self.health(depth, hw)
         usable = tuple(r for r in available if r == "geomprompt" or u8 is not None)
         if not usable:
             usable = available
-        wanted, expected = self.policies[self.estimator].route(health.kind, health.severity, usable)
+        options = available if self.fixed in available else usable
+        wanted, expected = self.policy.route(health.kind, health.severity, options)
         route = wanted
         if sequence:
             decisive = health.estimator == "input" and health.verdict == "missing"
@@ -133,6 +170,7 @@ class Router:
             "format": _FORMAT,
             "version": 1,
             "estimator": self.estimator,
+            "chosen": self.chosen,
             "estimators": {k: v.to_dict() for k, v in self.estimators.items()},
             "policies": {k: v.to_dict() for k, v in self.policies.items()},
             "smoothing": {
@@ -172,7 +210,20 @@ class Router:
                     f"has {', '.join(where_from) or 'none'}); fit it again with "
                     "`geomprompt fit-router`"
                 )
-        return cls(estimators, policies, estimator, smoother, data.get("info", {}))
+        fixed = _fixed_of(data.get("chosen", f"fitted:{estimator}"), estimator, where)
+        return cls(estimators, policies, estimator, smoother, data.get("info", {}), fixed)
+
+
+def _fixed_of(chosen: Any, estimator: str, where: str) -> str | None:
+    """The fixed route ``router.json``'s ``chosen`` names (``None``: the fitted policy)."""
+    if chosen == f"fitted:{estimator}":
+        return None
+    if chosen in FIXED_POLICIES:
+        return str(chosen)[len("always-") :]
+    raise ValueError(
+        f"{where}: 'chosen' is {chosen!r}, expected 'fitted:{estimator}' (its estimator) or one "
+        f"of {', '.join(FIXED_POLICIES)}; fit it again with `geomprompt fit-router`"
+    )
 
 
 def load_router(path: str | os.PathLike | Router | None) -> Router:

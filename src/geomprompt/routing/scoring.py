@@ -9,10 +9,18 @@ from typing import Any
 import numpy as np
 
 from geomprompt.routing.health import KINDS, VERDICTS, DepthHealth, estimate_health
-from geomprompt.routing.policy import ROUTES, RoutePolicy, RouteSmoother, miou_of
+from geomprompt.routing.policy import (
+    FIXED_POLICIES,
+    ROUTES,
+    FixedPolicy,
+    RoutePolicy,
+    RouteSmoother,
+    miou_of,
+)
 from geomprompt.routing.stream import StreamFrames
 
 __all__ = [
+    "choose_policy",
     "fixed_mious",
     "frame_miou",
     "health_of_frames",
@@ -38,6 +46,25 @@ def fixed_mious(cms: np.ndarray) -> dict[str, float]:
     """``{"always-<route>": mIoU}``: every frame of ``cms`` ``(N,3,K,K)`` on one route."""
     n = len(cms)
     return {f"always-{r}": stream_miou(cms, [i] * n) for i, r in enumerate(ROUTES)}
+
+
+def choose_policy(fitted: dict[str, float], fixed: dict[str, float]) -> str:
+    """The candidate with the highest validation mIoU: ``fitted:<estimator>`` or a fixed
+    policy (``always-<route>``).
+
+    Args:
+        fitted: ``{estimator: mIoU}`` of each estimator's fitted policy on the stream.
+        fixed: ``{"always-<route>": mIoU}`` (:func:`fixed_mious`) of the routes available.
+
+    A fixed policy wins a tie with a fitted one (the same score without relying on the health
+    estimate); among fitted policies the learned head wins a tie, among fixed ones the route
+    using more of the sensor.
+    """
+    best_fitted = max(fitted, key=lambda n: (fitted[n], n == "head"))
+    best_fixed = max(fixed, key=lambda n: (fixed[n], -FIXED_POLICIES.index(n))) if fixed else None
+    if best_fixed is not None and fixed[best_fixed] >= fitted[best_fitted] - 1e-9:
+        return best_fixed
+    return f"fitted:{best_fitted}"
 
 
 def frame_miou(cm: np.ndarray) -> float:
@@ -68,7 +95,7 @@ def health_of_frames(frames: StreamFrames, estimator: Any) -> list[DepthHealth]:
 
 def policy_routes(
     health: Sequence[DepthHealth],
-    policy: RoutePolicy,
+    policy: RoutePolicy | FixedPolicy,
     smoother: RouteSmoother | None = None,
 ) -> np.ndarray:
     """Route index per frame under ``policy`` (through ``smoother``'s hysteresis when given,

@@ -8,8 +8,13 @@ authors' code kja7/geomprompt, MIT).
 2. A validation stream (the mixed-failure stream of :mod:`geomprompt.routing.stream` over
    validation images) runs every route on every frame; for each health estimator the policy's
    thresholds are fitted to maximise the stream's mIoU (:func:`~.policy.fit_policy`).
-3. ``OUT/router.json`` keeps both estimators and their policies (the one with the higher
-   validation mIoU is the default), ``OUT/fit.json`` the validation scores.
+3. The candidates are the fitted policies and the fixed ones (every frame on the sensor depth,
+   on Recovery, on GeomPrompt); the one with the highest validation mIoU routes, a fixed one
+   where it is at least as good as the best fitted one
+   (:func:`~geomprompt.routing.scoring.choose_policy`). On the validation stream, auto is
+   therefore never below the best fixed policy.
+4. ``OUT/router.json`` keeps both estimators, their policies and the choice (``chosen``:
+   ``fitted:<estimator>`` or ``always-<route>``), ``OUT/fit.json`` the validation scores.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import numpy as np
 from geomprompt.evaluation.routed.config import FitRouterConfig
 from geomprompt.evaluation.routed.routes import load_routing, start_command, stream_of
 
-__all__ = ["fit_router", "validation_images"]
+__all__ = ["choose_router", "fit_router", "validation_images"]
 
 
 def _run_settings(checkpoint: str | os.PathLike) -> dict[str, Any]:
@@ -97,9 +102,9 @@ def _estimators(cfg: FitRouterConfig) -> tuple[dict[str, Any], dict[str, int]]:
     return {"stats": stats, "head": head}, {"maps": len(maps), "samples": int(len(kinds))}
 
 
-def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict]:
-    """Per estimator, the policy fitted to the stream's mIoU and its scores:
-    ``(policies, scores)``."""
+def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict, dict]:
+    """Per estimator, the policy fitted to the stream's mIoU, its scores and its unrounded
+    stream mIoU: ``(policies, scores, mious)``."""
     from geomprompt.routing.health import KINDS
     from geomprompt.routing.policy import fit_policy
     from geomprompt.routing.scoring import (
@@ -109,26 +114,56 @@ def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict]:
         stream_miou,
     )
 
-    policies, scores = {}, {}
+    policies, scores, mious = {}, {}, {}
     for name, estimator in estimators.items():
         health = health_of_frames(frames, estimator)
         k = np.array([KINDS.index(h.kind) for h in health])
         s = np.array([h.severity for h in health])
         policies[name] = fit_policy(k, s, frames.cms)
-        scores[name] = {
-            "auto_miou": round(stream_miou(frames.cms, policy_routes(health, policies[name])), 2),
-            **health_scores(frames, health),
-        }
-    return policies, scores
+        mious[name] = stream_miou(frames.cms, policy_routes(health, policies[name]))
+        scores[name] = {"auto_miou": round(mious[name], 2), **health_scores(frames, health)}
+    return policies, scores, mious
+
+
+def choose_router(frames: Any, estimators: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The router of a validation stream: each estimator's fitted policy, then the best of
+    them and the fixed policies.
+
+    Args:
+        frames: the :class:`~geomprompt.routing.stream.StreamFrames` of the validation stream
+            (``cms`` ``(N,3,K,K)``: every route on every frame).
+        estimators: ``{name: health estimator}``.
+
+    Returns:
+        ``(Router, scores)``: ``scores`` holds ``estimator`` (the best fitted one, whose health
+        estimate comes with every decision), ``chosen``, ``validation_miou`` (every candidate
+        and ``auto``, the chosen one), ``oracle_miou`` and ``health``.
+    """
+    from geomprompt.routing.policy import RouteSmoother
+    from geomprompt.routing.router import Router
+    from geomprompt.routing.scoring import choose_policy, fixed_mious, oracle_routes, stream_miou
+
+    policies, scores, mious = _fit_policies(frames, estimators)
+    fixed = fixed_mious(frames.cms)
+    chosen = choose_policy(mious, fixed)
+    best = choose_policy(mious, {}).split(":", 1)[1]
+    candidates = {**fixed, **{f"auto-{n}": v for n, v in mious.items()}}
+    auto = fixed[chosen] if chosen in fixed else mious[best]
+    route = chosen[len("always-") :] if chosen in fixed else None
+    router = Router(estimators, policies, best, RouteSmoother(), fixed=route)
+    return router, {
+        "estimator": best,
+        "chosen": chosen,
+        "validation_miou": {k: round(v, 2) for k, v in {**candidates, "auto": auto}.items()},
+        "oracle_miou": round(stream_miou(frames.cms, oracle_routes(frames.cms)), 2),
+        "health": scores,
+    }
 
 
 def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     """Fit a router as ``cfg`` says; writes ``OUT/router.json``, ``OUT/fit.json`` and
     ``OUT/config.yaml``; returns what ``fit.json`` holds."""
     from geomprompt.config import write_config
-    from geomprompt.routing.policy import RouteSmoother
-    from geomprompt.routing.router import Router
-    from geomprompt.routing.scoring import fixed_mious, oracle_routes, stream_miou
     from geomprompt.routing.stream import draw_conditions
     from geomprompt.utils import write_json
 
@@ -141,23 +176,18 @@ def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     images = images * cfg.passes
     conditions = draw_conditions(len(images), cfg.seed, cfg.burst)
     frames = stream_of(cfg, mods, dataset, images, conditions)
-    policies, scores = _fit_policies(frames, estimators)
-    best = max(scores, key=lambda n: (scores[n]["auto_miou"], n == "head"))
-    fixed = {k: round(v, 2) for k, v in fixed_mious(frames.cms).items()}
+    router, scores = choose_router(frames, estimators)
     fit = {
         "segmenter": cfg.segmenter,
         "validation": where,
         "frames": len(images),
         "protocol": mods.protocol.name,
-        "estimator": best,
-        "validation_miou": {**fixed, **{f"auto-{n}": v["auto_miou"] for n, v in scores.items()}},
-        "oracle_miou": round(stream_miou(frames.cms, oracle_routes(frames.cms)), 2),
-        "health": scores,
+        **scores,
         "head_training": head_training,
         "seconds": round(time.time() - start, 1),
     }
-    keep = ("segmenter", "validation", "frames", "protocol", "validation_miou")
-    router = Router(estimators, policies, best, RouteSmoother(), {k: fit[k] for k in keep})
+    keep = ("segmenter", "validation", "frames", "protocol", "chosen", "validation_miou")
+    router.info = {k: fit[k] for k in keep}
     out = Path(cfg.out)
     router.save(out)
     write_json(out / "fit.json", fit)

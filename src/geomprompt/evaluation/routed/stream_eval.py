@@ -84,11 +84,15 @@ def _policy_rows(cfg: StreamEvalConfig, frames: Any, router: Any) -> tuple[dict,
             "_routes": routes,
         }
     used = per_estimator[router.estimator]
-    rows["auto"] = rows[f"auto-{router.estimator}"]
+    if router.fixed is not None:  # the router chose a fixed policy: auto is that policy
+        fixed = policy_routes(used["_health"], router.policy)
+        used = {**used, "_routes": fixed, "routing_confusion": routing_confusion(oracle, fixed)}
+        per_estimator[router.estimator] = used
+    rows["auto"] = stream_miou(frames.cms, used["_routes"])
     switches = None
     if cfg.burst > 1:
         smoother = RouteSmoother(router.smoother.to_safer, router.smoother.to_riskier)
-        smooth = policy_routes(used["_health"], router.policies[router.estimator], smoother)
+        smooth = policy_routes(used["_health"], router.policy, smoother)
         rows["auto-hysteresis"] = stream_miou(frames.cms, smooth)
         switches = {
             "auto": int((np.diff(used["_routes"]) != 0).sum()),
@@ -121,6 +125,7 @@ def _summary(
         "conditions": _condition_counts(frames.conditions),
         "miou": {k: round(v, 2) for k, v in rows.items()},
         "estimator": router.estimator,
+        "chosen": router.chosen,
         "auto_minus_best_fixed": round(rows["auto"] - fixed_best, 2),
         "gap_closed": round((rows["auto"] - fixed_best) / gap, 3) if gap > 1e-9 else None,
         "route_share": {
@@ -194,6 +199,15 @@ def _condition_counts(conditions) -> dict[str, int]:
     return counts
 
 
+def _chosen_words(chosen: str | None) -> str:
+    """What ``chosen`` (``fitted:<estimator>`` / ``always-<route>``) means, in words."""
+    if chosen is None:
+        return "the router's fitted policy"
+    if chosen.startswith("fitted:"):
+        return f"the thresholds fitted for the {chosen.split(':', 1)[1]} health estimate ({chosen})"
+    return f"a fixed policy: {ROW_LABELS.get(chosen, chosen)} ({chosen})"
+
+
 def stream_markdown(result: dict[str, Any]) -> str:
     """The stream table, the routing confusion, the health scores and the latency (Markdown)."""
     if result.get("mode") == "sequences":
@@ -215,6 +229,8 @@ def stream_markdown(result: dict[str, Any]) -> str:
             lines.append(f"| {label} | {result['miou'][key]:.2f} |")
     closed = result["gap_closed"]
     lines += [
+        "",
+        f"auto follows {_chosen_words(result.get('chosen'))}.",
         "",
         f"auto - best fixed policy: {result['auto_minus_best_fixed']:+.2f} mIoU; share of the "
         f"gap to the oracle closed: {'–' if closed is None else f'{100 * closed:.0f}%'}.",
