@@ -35,7 +35,7 @@ def _run_fit(args: argparse.Namespace) -> int:
     scores = ", ".join(f"{k} {v:.2f}" for k, v in fit["validation_miou"].items())
     print(
         f"{cfg.segmenter}: router fitted on {fit['frames']} validation frames ({scores}; oracle "
-        f"{fit['oracle_miou']:.2f} mIoU), health estimator {fit['estimator']} -> "
+        f"{fit['oracle_miou']:.2f} mIoU), chosen {fit['chosen']} (health estimator {fit['estimator']}) -> "
         f"{cfg.out}/router.json"
     )
     return 0

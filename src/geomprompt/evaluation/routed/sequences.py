@@ -146,7 +146,7 @@ def _routes(stream: Any, router: Any, sequence: np.ndarray) -> dict[str, np.ndar
     from geomprompt.routing.scoring import health_of_frames, oracle_routes, policy_routes
 
     health = health_of_frames(stream, router.estimators[router.estimator])
-    policy = router.policies[router.estimator]
+    policy = router.policy
     smoother = RouteSmoother(router.smoother.to_safer, router.smoother.to_riskier)
     smooth = np.zeros(len(health), np.int64)
     for k in np.unique(sequence):
