@@ -200,3 +200,34 @@ def test_dropout_with_an_rgb_only_model_is_refused(data, tmp_path, capsys):
     assert main([*argv, "--modality-dropout", "0.3", "--depth-input", "zeros"]) == 2
     assert "--depth-input zeros already replaces" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_init_checkpoint_fine_tunes_from_the_given_weights(data, spied, tmp_path, capsys):
+    _, start = spied
+    run = tmp_path / "tuned"
+    # a learning rate too small to move the weights: the run ends where it started
+    cfg = dataclasses.replace(
+        _cfg(data, run), init_checkpoint=str(start), decoder_channels=0, lr=1e-12,
+        modality_dropout=0.0, epochs=1,
+    )  # fmt: skip
+    train_segmenter(cfg)
+    tuned, begun = _weights(run), _weights(start)
+    assert tuned.keys() == begun.keys()
+    learned = [k for k in tuned if "running_" not in k and "num_batches" not in k]  # not BN stats
+    far = [k for k in learned if not torch.allclose(tuned[k], begun[k], atol=1e-5)]
+    assert not far, far[:5]
+    meta = json.loads((run / "best" / "config.json").read_text())
+    assert meta["init_checkpoint"] == str(start)
+    # from scratch, the same run ends elsewhere
+    scratch = tmp_path / "scratch"
+    train_segmenter(
+        dataclasses.replace(cfg, init_checkpoint=None, decoder_channels=32, out=str(scratch))
+    )
+    assert set(_differing(_weights(scratch), begun)) & set(learned)
+    # the architecture comes from the checkpoint; a missing file is one line
+    argv = ["train-segmenter", "--data", str(data), *ARGS, "--out", str(tmp_path / "bad")]
+    assert main([*argv, "--init-checkpoint", str(start)]) == 2
+    assert "gives the architecture; drop --decoder-channels" in capsys.readouterr().err
+    argv = [a for a in argv if a not in ("--decoder-channels", "32")]
+    assert main([*argv, "--init-checkpoint", str(tmp_path / "nothing")]) == 2
+    assert f"--init-checkpoint {tmp_path / 'nothing'} does not exist" in capsys.readouterr().err

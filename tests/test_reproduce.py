@@ -480,3 +480,54 @@ def test_run_command_resumes_and_restarts_as_its_state_says(kind, monkeypatch) -
         for state in ("resume", "restart", "new"):
             runner.run_command(kind, object(), state, nproc_per_node=2)
         assert [c[-1] for c in cmds] == ["--resume", "--force", "d"]
+
+
+def test_alternatives_plans_the_fine_tunings_and_the_table(sun, tmp_path, capsys) -> None:
+    from geomprompt.evaluation.alternatives import AlternativesConfig
+
+    from geomprompt.training.config import SegmenterTrainConfig
+
+    out = tmp_path / "alt"
+    script = _script(capsys, _argv(sun, out, "--print", "--experiments", "alternatives"))
+    assert "alternatives" in _header(script)[1]
+    parsed = []
+    for command in commands_of(script):
+        words = shlex.split(command)
+        args = build_parser().parse_args(words[1:])
+        classes = {
+            "train": PromptTrainConfig,
+            "train-segmenter": SegmenterTrainConfig,
+            "alternatives": AlternativesConfig,
+        }
+        parsed.append(
+            (args.command, config_from_args(args, classes.get(args.command, ReportConfig)))
+        )
+    tunings = {cfg.out: cfg for kind, cfg in parsed if kind == "train-segmenter"}
+    trainings = {cfg.out: cfg for kind, cfg in parsed if kind == "train"}
+    tables = [cfg for kind, cfg in parsed if kind == "alternatives"]
+    assert len(tunings) == 4 and len(tables) == 2  # per segmenter: two fine-tunings, one table
+    official = {DFORMER: str(sun["dformer"]), GEMINI: str(sun["gf"])}
+    for cfg in tunings.values():
+        assert cfg.init_checkpoint == official[cfg.segmenter]  # from the frozen model's weights
+    for table in tables:
+        assert table.segmenter_checkpoint == official[table.segmenter]
+        dropout, rgb_only = tunings[table.dropout_checkpoint], tunings[table.rgb_only_checkpoint]
+        assert (dropout.modality_dropout, dropout.depth_input) == (0.5, "gt")
+        assert (rgb_only.modality_dropout, rgb_only.depth_input) == (0.0, "zeros")
+        assert {dropout.segmenter, rgb_only.segmenter} == {table.segmenter}
+        assert trainings[table.prompt_checkpoint].method == "geomprompt"
+        assert trainings[table.recovery_checkpoint].method == "recovery"
+        assert Path(table.out) == out / "alternatives" / table.segmenter / "alternatives"
+    # the table runs after what it reads, and counts as done once it has written its result
+    plan = build_plan(out, sun["data"], paper_segmenters(official_keys(sun)), ["alternatives"])
+    table = next(r for r in plan if r.kind == "alternatives")
+    assert {f"runs/{table.config.segmenter}/{n}" for n in
+            ("geomprompt", "recovery", "segmenter-modality_dropout", "segmenter-rgb_only")} == set(table.needs)  # fmt: skip
+    assert run_state(table) == "new" and config_path(table) == table.path / "config.yaml"
+    table.path.mkdir(parents=True)
+    (table.path / "alternatives.json").write_text("{}")
+    assert run_state(table) == "done"
+
+
+def official_keys(sun) -> dict[str, str]:
+    return {"dformer": str(sun["dformer"]), "geminifusion": str(sun["gf"])}

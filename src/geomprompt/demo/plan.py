@@ -1,7 +1,7 @@
 """The demo's plan: the paper's experiment plan (:mod:`geomprompt.reproduce`) at demo scale.
 
-The runs are those of ``geomprompt reproduce`` (the experiment files ``main``, ``controls`` and
-``recovery``), built by :func:`geomprompt.reproduce.build_plan` for two small segmenters the demo
+The runs are those of ``geomprompt reproduce`` (the experiment files ``main``, ``controls``,
+``recovery`` and ``alternatives``), built by :func:`geomprompt.reproduce.build_plan` for two small segmenters the demo
 trains first, with the sizes and schedules of a :class:`DemoPlan` as ``overrides``. The runs that
 need downloaded weights (the depth estimators) stay out. Every run is the config of the command
 that does it, so the commands in ``report.md`` are the configs' flags
@@ -25,7 +25,9 @@ __all__ = [
     "FULL",
     "QUICK",
     "SEGMENTERS",
+    "SEQUENCES_FOLDER",
     "SEGMENTER_OPTIONS",
+    "ALTERNATIVES_SEVERITY",
     "SWEEP_CORRUPTIONS",
     "SWEEP_SEVERITIES",
     "DemoPlan",
@@ -37,8 +39,8 @@ __all__ = [
     "segmenter_config",
 ]
 
-#: The paper's experiments the demo runs (the ablations are left to ``geomprompt reproduce``).
-EXPERIMENTS = ("main", "controls", "recovery")
+#: The experiments the demo runs (the ablations are left to ``geomprompt reproduce``).
+EXPERIMENTS = ("main", "controls", "recovery", "alternatives")
 #: What the demo evaluates: every depth source that needs no downloaded weights (the references,
 #: GeomPrompt and the handcrafted controls).
 DEPTH_SOURCES: tuple[str, ...] = (
@@ -48,6 +50,10 @@ DEPTH_SOURCES: tuple[str, ...] = (
 )
 SWEEP_CORRUPTIONS = ("quantize", "dropout", "noise")
 SWEEP_SEVERITIES = (0.1, 0.5, 0.9)
+#: The severity of the degraded-depth conditions in the alternatives table.
+ALTERNATIVES_SEVERITY = 0.5
+#: Where the demo writes the sequences of the last-good-depth hold (``synth --sequences``).
+SEQUENCES_FOLDER = "sequences"
 ENCODER = "vit_tiny_patch16_224"
 
 
@@ -82,6 +88,12 @@ class DemoPlan:
     ema_rate: float = 0.05
     protocol: str = "single"
     precision: str = "bf16"
+    #: Epochs of the alternatives' fine-tunings of each frozen segmenter from its weights
+    #: (modality dropout, RGB-only).
+    alternative_epochs: int = 1
+    #: Sequences for the last-good-depth hold (``synth --sequences``; a quarter are test).
+    sequences: int = 8
+    sequence_frames: int = 30
 
 
 # Generating scenes is cheap, so the plans favour many images and few epochs (less
@@ -213,6 +225,20 @@ def overrides(
             "severities": list(SWEEP_SEVERITIES),
             "references": [],
         },
+        "train-segmenter": {
+            **_common(plan, seed, device),
+            "batch_size": plan.seg_batch_size,
+            "effective_batch": plan.seg_batch_size,
+            "epochs": plan.alternative_epochs,
+            "lr": plan.seg_lr / 2,  # a fine-tuning from the frozen segmenter's weights
+            "warmup_epochs": min(plan.warmup_epochs, plan.alternative_epochs),
+        },
+        "alternatives": {
+            **evaluation,
+            "corruptions": list(SWEEP_CORRUPTIONS),
+            "severity": ALTERNATIVES_SEVERITY,
+            "progress": False,
+        },
         "segmenters": per_segmenter,
     }
 
@@ -247,7 +273,7 @@ class DemoRuns:
     def commands(self, segmenter: str) -> list[str]:
         """The commands of one segmenter's pipeline: its training, then its runs (trainings,
         evaluations, the sweep)."""
-        order = {"train": 0, "eval": 1, "sweep": 2}
+        order = {"train": 0, "train-segmenter": 0, "eval": 1, "sweep": 2, "alternatives": 3}
         runs = sorted(self.of(segmenter), key=lambda r: order[r.kind])
         seg = command("train-segmenter", self.segmenters[segmenter])
         return [seg, *(command(r.kind, r.config) for r in runs)]
@@ -290,8 +316,12 @@ def build_demo_plan(
     seed: int = 0,
     device: str = "auto",
     segmenters: tuple[str, ...] = SEGMENTERS,
+    sequences: bool = True,
 ) -> DemoRuns:
     """The demo's runs: the segmenters' trainings and the paper's plan at demo scale on them.
+
+    ``sequences``: the alternatives table has the sequences of ``OUT/sequences`` (generated
+    scenes only) for its last-good-depth hold.
 
     Raises:
         ValueError: the experiment files no longer evaluate exactly :data:`DEPTH_SOURCES` (the
@@ -303,12 +333,17 @@ def build_demo_plan(
     out = Path(out)
     seg_cfgs = {n: segmenter_config(n, plan, str(data), out, seed, device) for n in segmenters}
     frozen = [Segmenter(_family_key(n), n, seg_cfgs[n].out) for n in segmenters]
+    layered = overrides(plan, seed, device, segmenters)
+    layered["alternatives"]["sequences"] = str(out / SEQUENCES_FOLDER) if sequences else None
+    for name in segmenters:  # the router the demo's routing step fits
+        own = layered["segmenters"].setdefault(name, {})
+        own["alternatives"] = {"router": str(out / "runs" / name / "router")}
     full = build_plan(
         out,
         data,
         frozen,
         EXPERIMENTS,
-        overrides=overrides(plan, seed, device, segmenters),
+        overrides=layered,
         every_segmenter=True,
         train_split_size=None if (Path(data) / "train.txt").is_file() else plan.n_train,
         report=False,

@@ -50,6 +50,7 @@ def write_demo_report(
     all_results: Sequence[dict[str, Any]],
     device: str = "cpu",
     streams: Sequence[dict[str, Any]] | None = None,
+    alternatives: Sequence[dict[str, Any]] | None = None,
 ) -> Path:
     """Write ``out/report.md`` and the figures (with ``tables.md`` / ``tables.tex``) under
     ``out/figures``.
@@ -61,6 +62,8 @@ def write_demo_report(
         device: where the jobs ran, for the header.
         streams: ``stream-eval`` results (one per segmenter): their tables and
             ``figures/stream.png`` (per-frame route and mIoU) join the report.
+        alternatives: ``geomprompt alternatives`` results (one per segmenter): their tables
+            and summaries join the report.
     """
     from geomprompt.reports import write_report
     from geomprompt.utils import atomic_write
@@ -75,9 +78,8 @@ def write_demo_report(
         "The prompt modules use a randomly initialised ViT-Tiny/16 (no pretrained weights can "
         "be downloaded here); the segmenters are trained from scratch on GT depth, then frozen. "
         "mIoU averages over all classes (DFormer's convention). GeomPrompt has to learn from RGB "
-        "alone what the segmenters took from depth: for how far RGB alone goes with the same "
-        "images and schedule, train an RGB-only segmenter (`geomprompt train-segmenter ... "
-        "--depth-input zeros`, not part of this timed run).",
+        "alone what the segmenters took from depth; the alternatives section sets it beside "
+        "the other ways to handle failing depth (an RGB-only model, modality dropout, ...).",
         "",
     ]
     for heading, table in demo_tables(all_results):
@@ -88,6 +90,8 @@ def write_demo_report(
             for name, seg in results["segmenters"].items()
         }
         parts += _stream_section(out, streams, commands)
+    if alternatives:
+        parts += _alternatives_section(alternatives)
     parts += ["## Figures", ""]
     for name, path in figures.items():
         if str(path).endswith(".png"):
@@ -137,6 +141,24 @@ def _stream_section(
         if commands:
             parts += ["```bash", *commands, "```", ""]
     parts += [f"![stream]({figure.relative_to(out)})", ""]
+    return parts
+
+
+def _alternatives_section(results: Sequence[dict[str, Any]]) -> list[str]:
+    """Each segmenter's table of ``geomprompt alternatives`` with its summary in words."""
+    from geomprompt.evaluation.alternatives import alternatives_markdown
+
+    parts = [
+        "## The alternatives: every way to handle failing depth, side by side",
+        "",
+        "The frozen model fed its sensor depth, zeros, GeomPrompt, Recovery or auto (the "
+        "routing step's router); the frozen segmenter fine-tuned with modality dropout (half of "
+        "the images without depth) or as an RGB-only model; and, on generated sequences, "
+        "holding the last depth frame judged good (docs/alternatives.md).",
+        "",
+    ]
+    for result in results:
+        parts += [f"### {result['segmenter']}", "", alternatives_markdown(result), ""]
     return parts
 
 

@@ -2,12 +2,15 @@
 
 Jobs (one per run of :func:`~geomprompt.demo.plan.build_demo_plan`, each on a one-thread worker
 process, run by :func:`geomprompt.jobs.run_jobs`, the executor of ``geomprompt reproduce``): per
-segmenter ``train-segmenter``; then its GeomPrompt and Recovery trainings; after GeomPrompt every
+segmenter ``train-segmenter``; then its GeomPrompt and Recovery trainings and the two
+fine-tunings of the alternatives (modality dropout, RGB-only); after GeomPrompt every
 evaluation; after Recovery the sweep, as one job per corruption so that every core stays busy to
 the end. The whole sweep is then run once more here: it finds every cell cached and writes
-``sweep.json``, ``sweep.csv`` and ``robustness.png`` as ``geomprompt sweep`` does. Last, per
+``sweep.json``, ``sweep.csv`` and ``robustness.png`` as ``geomprompt sweep`` does. Per
 segmenter, the routing step (:mod:`geomprompt.demo.routing`): ``fit-router`` on validation
-scenes, then ``stream-eval`` on the test split, whose table and figure go into the report.
+scenes, then ``stream-eval`` on the test split, whose table and figure go into the report. Last,
+per segmenter, ``geomprompt alternatives``: every way to handle failing depth on clean, missing
+and degraded depth, and the last-good-depth hold on generated sequences.
 
 A demo run again with the same ``out`` resumes: the generated scenes are reused when
 ``data/config.yaml`` holds the same settings, and every job finished by the earlier run with
@@ -38,8 +41,11 @@ from geomprompt.jobs import Execution, Job, Outcome, run_jobs
 
 __all__ = ["run_demo"]
 
-#: Start order among ready jobs: the long trainings first, the short sweep jobs last.
-_PRIORITY = {"train-segmenter": 0, "geomprompt": 1, "recovery": 2, "eval": 3, "sweep": 4}
+#: Start order among ready jobs: the long trainings first, the short sweep jobs, then the
+#: alternatives table (it reads every training and the router) last.
+_PRIORITY = {
+    "train-segmenter": 0, "geomprompt": 1, "recovery": 2, "eval": 3, "sweep": 4, "alternatives": 5
+}  # fmt: skip
 
 
 def run_demo(
@@ -81,14 +87,16 @@ def run_demo(
     if data is None:
         data = out / "data"
         made.commands.append(_timed(made.timings, "synth", _synth, data, plan, seed))
-    demo = build_demo_plan(plan, out, str(data), seed, device, segmenters)
+    demo = build_demo_plan(plan, out, str(data), seed, device, segmenters, generated)
     val_data, first = None, []
     if generated:  # fresh validation scenes for fit-router (routing, per frame)
-        from geomprompt.demo.routing import validation_scenes
+        from geomprompt.demo.routing import sequence_scenes, validation_scenes
 
         args = (out, tuple(plan.size), 2 * plan.n_test, seed)
         val_data, cmd = _timed(made.timings, "synth-validation", validation_scenes, *args)
         first.append(cmd)
+        args = (out, plan, seed)
+        made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
     jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
     processes = 0 if sequential else (os.cpu_count() or 1)
     done = run_jobs(jobs, Execution(processes, records=out / "jobs"))  # reuses finished jobs
@@ -100,7 +108,7 @@ def run_demo(
     from geomprompt.demo.report import summary_lines, write_demo_report
     from geomprompt.utils import write_json
 
-    write_demo_report(out, results, made.all_results, device=str(where), streams=made.streams)
+    write_demo_report(out, results, made.all_results, str(where), made.streams, made.alternatives)
     write_json(out / "results.json", results)
     print("\n".join(summary_lines(results, made.all_results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
@@ -116,6 +124,7 @@ class _Collected:
     timings: dict[str, float] = field(default_factory=dict)
     commands: list[str] = field(default_factory=list)
     streams: list[dict[str, Any]] = field(default_factory=list)
+    alternatives: list[dict[str, Any]] = field(default_factory=list)
 
 
 def _timed(timings: dict[str, float], key: str, fn: Any, *args: Any) -> Any:
@@ -135,7 +144,7 @@ def _collect(
 ) -> None:
     """Add each segmenter's timings, summary, results, commands and stream to ``made`` (its
     whole sweep is read back from the cells its jobs left)."""
-    from geomprompt.demo.routing import stream_summary
+    from geomprompt.demo.routing import alternatives_summary, stream_summary
 
     for name in segmenters:
         for key, outcome in done.items():
@@ -156,6 +165,12 @@ def _collect(
             **stream_summary(routing["result"]),
             "commands": commands,
         }
+        alternatives = done.get(f"{name}/alternatives")
+        if alternatives is not None and alternatives.result is not None:
+            made.alternatives.append(alternatives.result["result"])
+            made.segmenters[name]["alternatives"] = alternatives_summary(
+                alternatives.result["result"]
+            )
 
 
 # ------------------------------------------------------------------------- routing
@@ -292,6 +307,8 @@ def _key(segmenter: str, run: Any) -> str:
     """A run's job key: ``<segmenter>/<what>`` (``geomprompt``, ``recovery``, ``eval-gt``)."""
     if run.kind == "train":
         return f"{segmenter}/{run.config.method}"
+    if run.kind == "train-segmenter":
+        return f"{segmenter}/{Path(run.name).name}"
     if run.kind == "eval":
         return f"{segmenter}/eval-{Path(run.name).stem}"
     return f"{segmenter}/{run.kind}"
@@ -306,6 +323,8 @@ def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
         by_name = {r.name: _key(name, r) for r in demo.of(name)}
         for run in demo.of(name):
             needs = (seg, *(by_name[n] for n in run.needs))
+            if run.kind == "alternatives":  # its auto rows use the routing step's router
+                needs = (*needs, f"{name}/routing")
             rank = _PRIORITY[run.config.method if run.kind == "train" else run.kind]
             if run.kind == "sweep":
                 for corruption in run.config.corruptions or SWEEP_CORRUPTIONS:
@@ -319,8 +338,17 @@ def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
 
 def _describe(kind: str, cfg: Any) -> tuple[str, str]:
     """What the log says a demo job does, and its timing key."""
+    if kind == "train-segmenter" and cfg.init_checkpoint:
+        what = (
+            "RGB only" if cfg.depth_input == "zeros"
+            else f"modality dropout {cfg.modality_dropout:g}"
+        )  # fmt: skip
+        text = f"train-segmenter ({cfg.epochs} epoch(s) from the frozen segmenter, {what})"
+        return text, f"train-{Path(cfg.out).name}"
     if kind == "train-segmenter":
         return f"train-segmenter ({cfg.epochs} epochs, GT depth)", "train-segmenter"
+    if kind == "alternatives":
+        return "alternatives (clean, missing and degraded depth)", "alternatives"
     if kind == "train":
         return f"train --method {cfg.method} ({cfg.epochs} epochs)", f"train-{cfg.method}"
     if kind == "eval":
@@ -332,8 +360,9 @@ def _describe(kind: str, cfg: Any) -> tuple[str, str]:
 
 def run_job(kind: str, cfg: Any) -> dict[str, Any]:
     """Run one command's config in this process on one thread: ``train-segmenter``, ``train``,
-    ``eval`` or ``sweep`` (a training overwrites what an interrupted earlier run left). Returns
-    ``{"timings": {...}, "result": ...}`` (the result of an evaluation, else ``None``)."""
+    ``eval``, ``sweep`` or ``alternatives`` (a training overwrites what an interrupted earlier
+    run left). Returns ``{"timings": {...}, "result": ...}`` (the result of an evaluation or of
+    the alternatives table, else ``None``)."""
     import torch
 
     from geomprompt.reproduce.runner import run_command
@@ -345,7 +374,7 @@ def run_job(kind: str, cfg: Any) -> dict[str, Any]:
     text, key = _describe(kind, cfg)
     print(f"[demo] {name}: {text}", flush=True)
     result = run_command(kind, cfg, state="restart")
-    result = result if kind == "eval" else None
+    result = result if kind in ("eval", "alternatives") else None
     return {"timings": {f"{name}/{key}": round(time.time() - start, 1)}, "result": result}
 
 

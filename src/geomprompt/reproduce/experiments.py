@@ -10,6 +10,7 @@ config dataclasses' defaults (which are the paper's recipe) and its runs::
       train: {...}                   # every training run (PromptTrainConfig fields)
       geomprompt: {...}              # training runs with method geomprompt
       recovery: {...}                # training runs with method recovery
+      train-segmenter: {...}         # segmenter fine-tunings (SegmenterTrainConfig fields)
       eval: {...}                    # EvalConfig fields
       sweep: {...}                   # SweepConfig fields
       segmenters: {geminifusion: {eval: {...}}}   # the same, for one segmenter
@@ -21,6 +22,10 @@ config dataclasses' defaults (which are the paper's recipe) and its runs::
         prompt: geomprompt-frozen_vit   # the training run giving the prompt (default geomprompt)
       - sweep: robustness            # -> OUT/sweeps/<model>/robustness/
         recovery: recovery           # the training run giving Recovery (default recovery)
+      - train-segmenter: segmenter-rgb_only   # -> OUT/runs/<model>/segmenter-rgb_only/,
+        settings: {depth_input: zeros}        #    fine-tuned from the frozen segmenter
+      - alternatives: alternatives   # -> OUT/alternatives/<model>/alternatives/
+        rgb_only: segmenter-rgb_only # (also prompt, recovery, dropout: training runs it reads)
 
 :func:`build_plan` turns experiments into a :class:`~geomprompt.reproduce.plan.Plan` for any
 segmenters, checkpoints and settings: ``geomprompt reproduce`` passes the paper's (DFormer-Base and
@@ -61,11 +66,19 @@ __all__ = [
     "shipped_experiments",
 ]
 
-#: The shipped experiments in the paper's order.
+#: The paper's experiments, in its order: what ``reproduce`` plans by default. Beyond the paper,
+#: ``alternatives`` is shipped too (``--experiments alternatives``).
 EXPERIMENTS = ("main", "controls", "recovery", "ablations")
 #: Settings sections of an experiment file (and of ``overrides``).
-_SECTIONS = ("train", "geomprompt", "recovery", "eval", "sweep")
-_RUN_KINDS = ("train", "eval", "sweep")
+_SECTIONS = ("train", "geomprompt", "recovery", "train-segmenter", "eval", "sweep", "alternatives")
+_RUN_KINDS = ("train", "train-segmenter", "eval", "sweep", "alternatives")
+#: Keys of an ``alternatives`` run naming the training runs it reads (config field each fills).
+_ALTERNATIVE_INPUTS = {
+    "prompt": ("prompt_checkpoint", "geomprompt"),
+    "recovery": ("recovery_checkpoint", "recovery"),
+    "dropout": ("dropout_checkpoint", None),
+    "rgb_only": ("rgb_only_checkpoint", None),
+}
 #: Depth sources that need downloaded weights: the ``reproduce`` flag and a placeholder path.
 BASELINES: dict[str, tuple[str, str]] = {
     "da2": ("--depth-anything-model", "PATH/TO/Depth-Anything-V2-Base-hf"),
@@ -181,7 +194,7 @@ def load_experiment(name: str | Path) -> Experiment:
         kinds = [k for k in _RUN_KINDS if isinstance(entry, dict) and k in entry]
         if len(kinds) != 1:
             raise ValueError(f"{where}: runs[{i}] must have exactly one of {', '.join(_RUN_KINDS)}")
-        extra = set(entry) - {kinds[0], "name", "settings", "prompt", "recovery"}
+        extra = set(entry) - {kinds[0], "name", "settings", *_ALTERNATIVE_INPUTS}
         if extra:
             raise ValueError(f"{where}: runs[{i}]: unknown keys {sorted(extra)}")
     segs = data.get("segmenters")
@@ -213,10 +226,17 @@ def _check_layer(layer: Any, where: str, allow_segmenters: bool) -> None:
 
 # -------------------------------------------------------------------------------- plan
 def _classes() -> dict[str, type]:
+    from geomprompt.evaluation.alternatives import AlternativesConfig
     from geomprompt.evaluation.config import EvalConfig, SweepConfig
-    from geomprompt.training.config import PromptTrainConfig
+    from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig
 
-    return {"train": PromptTrainConfig, "eval": EvalConfig, "sweep": SweepConfig}
+    return {
+        "train": PromptTrainConfig,
+        "train-segmenter": SegmenterTrainConfig,
+        "eval": EvalConfig,
+        "sweep": SweepConfig,
+        "alternatives": AlternativesConfig,
+    }
 
 
 def _layers(layer: Mapping[str, Any], seg: Segmenter, sections: Sequence[str]) -> list[dict]:
@@ -336,7 +356,7 @@ def build_plan(
                 run = _make_run(
                     exp, i, entry, seg, out, data_text, overrides, baselines, classes, by_name
                 )
-                if run.kind == "train":
+                if run.kind in ("train", "train-segmenter"):
                     run.steps = optimizer_steps(run.config, n_split, nproc_per_node)
                 previous = by_name.get(run.name)
                 if previous is not None:
@@ -429,6 +449,27 @@ def _make_run(
                 values["depth_model"] = str(weights)
         cfg = _config(classes["eval"], values, where)
         row = (seg.model, row_what)
+    elif kind == "train-segmenter":
+        name = f"runs/{seg.model}/{target}"
+        path = out / name
+        values = {"data": data, "segmenter": seg.model, "init_checkpoint": checkpoint}
+        values.update({**_merged(exp.settings, {}, seg, [kind]), **own})
+        values.update(_merged({}, overrides, seg, [kind]))
+        values["out"] = str(path)
+        cfg = _config(classes[kind], values, where)
+        row = (seg.model, target)
+    elif kind == "alternatives":
+        name = f"alternatives/{seg.model}/{target}"
+        path = out / name
+        values = {**base, **_merged(exp.settings, {}, seg, [kind]), **own}
+        values.update(_merged({}, overrides, seg, [kind]))
+        for key, (field_name, default) in _ALTERNATIVE_INPUTS.items():
+            run_name = entry.get(key, default)
+            if run_name is not None:
+                values[field_name] = upstream(str(run_name))
+        values["out"] = str(path)
+        cfg = _config(classes[kind], values, where)
+        row = (seg.model, "alternatives")
     else:
         name = f"sweeps/{seg.model}/{target}"
         path = out / name

@@ -37,7 +37,7 @@ __all__ = [
     "train_images",
 ]
 
-KINDS = ("train", "eval", "sweep", "report")
+KINDS = ("train", "train-segmenter", "eval", "sweep", "alternatives", "report")
 #: Lines of SUN RGB-D's ``train.txt`` (used when the dataset is not at hand, e.g. for ``--print``).
 SUNRGBD_TRAIN_IMAGES = 5285
 
@@ -82,7 +82,8 @@ class Run:
     """One command of a plan.
 
     Attributes:
-        kind: ``train``, ``eval``, ``sweep`` or ``report``.
+        kind: ``train``, ``train-segmenter``, ``eval``, ``sweep``, ``alternatives`` or
+            ``report``.
         name: unique id within the plan: the output path relative to the plan's folder
             (``runs/dformer_base/geomprompt``, ``results/dformer_base/gt.json``,
             ``sweeps/dformer_base``, ``report``).
@@ -244,7 +245,8 @@ class Plan:
             if run.experiment != current:
                 current = run.experiment
                 lines += ["", f"# ---- {current}"]
-            extra = f", {_n(run.steps, 'optimizer step')}" if run.kind == "train" else ""
+            trains = run.kind in ("train", "train-segmenter")
+            extra = f", {_n(run.steps, 'optimizer step')}" if trains else ""
             if run.kind == "sweep":
                 extra = f", {_n(run.evaluations, 'evaluation')}"
             lines.append(f"# {run.name}{extra}")

@@ -2,11 +2,12 @@
 
 When is a run done?
 
-- ``train``: its folder has ``best/`` and ``summary.json`` (what :func:`geomprompt.training.loop.fit`
+- ``train`` and ``train-segmenter``: its folder has ``best/`` and ``summary.json`` (what :func:`geomprompt.training.loop.fit`
   leaves at the end). With ``last/trainer_state.pt`` but no summary it was interrupted and resumes
   (``resume=True``); a folder with neither (stopped before its first checkpoint) starts over.
 - ``eval``: its result JSON exists.
 - ``sweep``: its ``sweep.json`` exists; otherwise it runs and reuses the cells it already has.
+- ``alternatives``: its ``alternatives.json`` exists.
 - ``report``: ``tables.md`` is newer than every result and nothing ran this time.
 
 A finished run made with other settings than the plan's (its ``config.yaml`` /
@@ -43,7 +44,7 @@ IGNORED_FIELDS = frozenset(
 
 def config_path(run: Run) -> Path | None:
     """Where a run's resolved config is written (by the command itself)."""
-    if run.kind in ("train", "sweep"):
+    if run.kind in ("train", "train-segmenter", "sweep", "alternatives"):
         return run.path / "config.yaml"
     if run.kind == "eval":
         return run.path.with_suffix(".config.yaml")
@@ -63,7 +64,7 @@ def _differences(run: Run) -> list[str]:
 def run_state(run: Run) -> str:
     """``done``, ``resume`` (interrupted training), ``restart`` (a training folder without a
     checkpoint) or ``new``."""
-    if run.kind == "train":
+    if run.kind in ("train", "train-segmenter"):
         if (run.path / "best").is_dir() and (run.path / "summary.json").is_file():
             return "done"
         from geomprompt.training.checkpoint import last_checkpoint
@@ -77,6 +78,8 @@ def run_state(run: Run) -> str:
         return "done" if run.path.is_file() else "new"
     if run.kind == "sweep":
         return "done" if (run.path / "sweep.json").is_file() else "new"
+    if run.kind == "alternatives":
+        return "done" if (run.path / "alternatives.json").is_file() else "new"
     return "new"
 
 
@@ -98,7 +101,7 @@ def run_command(kind: str, cfg: Any, state: str = "new", nproc_per_node: int = 1
     """Run one command's config in this process and return what it returns.
 
     Args:
-        kind: ``train-segmenter``, ``train``, ``eval`` or ``sweep``.
+        kind: ``train-segmenter``, ``train``, ``eval``, ``sweep`` or ``alternatives``.
         cfg: the command's config dataclass.
         state: a training's :func:`run_state`: ``resume`` continues from its last checkpoint,
             ``restart`` overwrites what its folder holds, ``new`` (and ``done``) start it.
@@ -125,11 +128,17 @@ def run_command(kind: str, cfg: Any, state: str = "new", nproc_per_node: int = 1
         return run_eval(cfg)
     if kind == "sweep":
         return run_sweep_config(cfg)
-    raise ValueError(f"unknown command kind {kind!r}: train-segmenter, train, eval or sweep")
+    if kind == "alternatives":
+        from geomprompt.evaluation.alternatives import run_alternatives
+
+        return run_alternatives(cfg)
+    raise ValueError(
+        f"unknown command kind {kind!r}: train-segmenter, train, eval, sweep or alternatives"
+    )
 
 
 #: Start order among ready runs on worker processes (stable: plan order within a kind).
-_START_ORDER = {"train": 0, "sweep": 1, "eval": 2}
+_START_ORDER = {"train-segmenter": 0, "train": 0, "sweep": 1, "eval": 2, "alternatives": 3}
 
 #: ``fn(run, state)`` replacing how a kind of run runs (for tests and demos).
 Override = Callable[[Run, str], Any]

@@ -163,6 +163,11 @@ class SegmenterTrainConfig(TrainConfig):
         "share of the training images whose depth is replaced by the missing-depth input "
         "(zeros), drawn anew each epoch from --seed; 0 trains the plain RGB-D model",
     )
+    init_checkpoint: str | None = _f(
+        None,
+        "start from these segmenter weights (an official file, one of our checkpoints or a "
+        "train-segmenter run folder) instead of a random initialisation: fine-tuning",
+    )
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -178,6 +183,17 @@ class SegmenterTrainConfig(TrainConfig):
                 f"--modality-dropout {self.modality_dropout}: --depth-input zeros already "
                 "replaces the depth of every image; drop one of the two flags"
             )
+        if self.init_checkpoint:
+            set_here = [
+                f
+                for f, default in (("decoder_channels", 0), ("depth_prior_weight", 1.0))
+                if getattr(self, f) != default
+            ]
+            if set_here:
+                raise ValueError(
+                    f"--init-checkpoint {self.init_checkpoint} gives the architecture; drop "
+                    + ", ".join("--" + f.replace("_", "-") for f in set_here)
+                )
         if self.depth_prior_weight != 1.0 and not self.segmenter.startswith("dformerv2"):
             raise ValueError(
                 f"--depth-prior-weight {self.depth_prior_weight}: only DFormerv2 has a geometry "

@@ -257,6 +257,26 @@ def _set_depth_prior_weight(model: nn.Module, value: float) -> None:
             prior.weight[1].fill_(value)
 
 
+def _initial_segmenter(cfg: SegmenterTrainConfig, kwargs: dict[str, Any]) -> nn.Module:
+    """``--init-checkpoint``'s segmenter, checked against the dataset's class count."""
+    from pathlib import Path
+
+    from geomprompt.models.official import load_segmenter_model
+
+    if not Path(cfg.init_checkpoint).exists():
+        raise FileNotFoundError(
+            f"--init-checkpoint {cfg.init_checkpoint} does not exist (an official segmenter "
+            "file, one of our checkpoints or a train-segmenter run folder)"
+        )
+    model = load_segmenter_model(cfg.segmenter, cfg.init_checkpoint)
+    if int(model.num_classes) != kwargs["num_classes"]:
+        raise ValueError(
+            f"--init-checkpoint {cfg.init_checkpoint} predicts {model.num_classes} classes but "
+            f"{cfg.data} has {kwargs['num_classes']}: start from a model of this dataset"
+        )
+    return model
+
+
 class SegmenterTask(Task):
     """Train a DFormer, DFormerv2 or GeminiFusion on RGB + GT depth (``train-segmenter``);
     with ``--modality-dropout P`` a share ``P`` of the training images per epoch comes without
@@ -274,7 +294,10 @@ class SegmenterTask(Task):
             kwargs["drop_path_rate"] = cfg.drop_path_rate
         if cfg.decoder_channels:
             kwargs["decoder_channels"] = cfg.decoder_channels
-        model = create_model(cfg.segmenter, **kwargs)
+        if cfg.init_checkpoint:
+            model = _initial_segmenter(cfg, kwargs)
+        else:
+            model = create_model(cfg.segmenter, **kwargs)
         if cfg.depth_prior_weight != 1.0:
             _set_depth_prior_weight(model, cfg.depth_prior_weight)
         self.module = FrozenSegmenter(model, freeze=False).to(device)
@@ -305,6 +328,7 @@ class SegmenterTask(Task):
             "class_names": list(self.class_names),
             "depth_input": cfg.depth_input,
             "modality_dropout": cfg.modality_dropout,
+            "init_checkpoint": str(cfg.init_checkpoint) if cfg.init_checkpoint else None,
             # the depth it was trained on: the datasets' 8-bit per-image min-max, near = 0
             "depth_encoding": "minmax8",
         }
