@@ -19,6 +19,7 @@ _COMMAND_MODULES = (
     "geomprompt.training.cli",
     "geomprompt.evaluation.cli",
     "geomprompt.evaluation.routed.commands",
+    "geomprompt.evaluation.alternatives.commands",
     "geomprompt.reports.cli",
     "geomprompt.benchmark.cli",
     "geomprompt.export.cli",
