@@ -147,22 +147,33 @@ def test_costs(full):
     assert rows["modality_dropout"]["extra_training"] is None  # no summary.json: unknown
 
 
-def test_sensor_at_a_corruption_is_evals_broken_depth(full, root):
-    # sabotage: the conditions drawn with seed + 1 -> another corruption draw than eval's
-    from geomprompt.evaluation.evaluate import evaluate
+def test_every_row_sees_evals_depth_draws(root, tmp_path):
+    # sabotage: the corruption columns at 0.9 x --severity -> not eval's broken depth
+    from geomprompt.evaluation.alternatives.compute import ExtraModels, data_columns
+    from geomprompt.evaluation.evaluate import evaluate, load_frozen_segmenter
+    from geomprompt.evaluation.routed.routes import load_routing
+    from geomprompt.routing.router import load_router
 
-    res, _ = full
-    rows = _rows(res)
+    cfg = _cfg(root, tmp_path, max_images=3)
+    mods = load_routing(cfg)
+    extras = ExtraModels(*(load_frozen_segmenter("dformer_tiny", str(root / n), mods.device)
+                           for n in ("drop", "rgb")))  # fmt: skip
+    sums, n = data_columns(cfg, mods, extras, load_router(None))
+    assert n == 3
+
+    def cm(model, **kw):
+        got = evaluate(str(root / "seqs"), "dformer_tiny", str(root / model), protocol="single",
+                       max_images=3, device="cpu", precision="fp32", progress=False, **kw)  # fmt: skip
+        return np.array(got["confusion_matrix"])
+
     for kind in ("quantize", "noise"):
-        want = evaluate(
-            str(root / "seqs"), "dformer_tiny", str(root / "seg"), depth_source="broken",
-            corruption=kind, severity=0.6, protocol="single", max_images=4, device="cpu",
-            precision="fp32", progress=False,
-        )  # fmt: skip
-        assert rows["sensor"]["miou"][f"{kind} 0.6"] == round(want["miou"], 2)
-    clean = evaluate(str(root / "seqs"), "dformer_tiny", str(root / "seg"), protocol="single",
-                     max_images=4, device="cpu", precision="fp32", progress=False)  # fmt: skip
-    assert rows["sensor"]["miou"]["clean"] == round(clean["miou"], 2)
+        broken = {"depth_source": "broken", "corruption": kind, "severity": 0.6}
+        assert np.array_equal(sums[f"{kind} 0.6"]["sensor"], cm("seg", **broken))
+        assert np.array_equal(sums[f"{kind} 0.6"]["modality_dropout"], cm("drop", **broken))
+    assert np.array_equal(sums["clean"]["sensor"], cm("seg"))
+    assert np.array_equal(sums["missing"]["sensor"], cm("seg", depth_source="zeros"))
+    assert np.array_equal(sums["noise 0.6"]["rgb_only"], cm("rgb", depth_source="zeros"))
+    assert not np.array_equal(sums["noise 0.6"]["sensor"], sums["clean"]["sensor"])
 
 
 def test_summary_lines_from_the_numbers():
@@ -229,4 +240,5 @@ def test_cli_missing_checkpoint_exits_2(root, tmp_path, capsys):
     assert "Traceback" not in err
     lines = [x for x in err.splitlines() if ": error: " in x]
     assert len(lines) == 1 and "--recovery-checkpoint" in lines[0] and "does not exist" in lines[0]
+    assert "expected a `geomprompt train --method recovery` run" in lines[0]
     assert not (tmp_path / "out").exists()

@@ -75,6 +75,11 @@ def start_alternatives(cfg: AlternativesConfig) -> None:
 
     check_config(cfg)
     checks.output_folder("--out", cfg.out)
+    if not Path(str(cfg.data)).is_dir():
+        raise FileNotFoundError(
+            f"--data {cfg.data} is not a folder; expected a dataset folder in the SUN RGB-D / "
+            "NYUv2 layout (e.g. one written by `geomprompt synth`)"
+        )
     for name, what in _REQUIRED.items():
         path = getattr(cfg, name)
         if not Path(str(path)).exists():
