@@ -208,6 +208,42 @@ def test_hold_keeps_the_last_good_frame_of_its_sequence():
         held_depths(depths, ok[:2], [0] * 6)
 
 
+def test_hold_row_is_fed_the_held_depths(root, tmp_path):
+    # sabotage: the hold row fed the streamed depths -> it equals the sensor row
+    from geomprompt.data import RGBDDataset
+    from geomprompt.evaluation.alternatives.compute import (
+        ExtraModels,
+        sensor_cms,
+        sequences_column,
+        stream_options,
+    )
+    from geomprompt.evaluation.alternatives.hold import judged_ok
+    from geomprompt.evaluation.routed.routes import load_routing
+    from geomprompt.evaluation.routed.sequences import (
+        read_sequences,
+        sequence_frames,
+        sequence_stream,
+    )
+    from geomprompt.routing.router import load_router
+    from geomprompt.routing.scoring import health_of_frames
+
+    cfg = _cfg(root, tmp_path, max_images=None, sequences=str(root / "seqs"))
+    mods, router = load_routing(cfg), load_router(None)
+    sums, n = sequences_column(cfg, mods, ExtraModels(None, None), router)
+    seqs = str(root / "seqs")
+    frames = sequence_frames(read_sequences(seqs), "test", seqs)
+    stream = sequence_stream(stream_options(cfg), mods, seqs, frames)
+    ok = judged_ok(health_of_frames(stream, router.estimators["stats"]))
+    held = held_depths(stream.depths, ok, [k for k, _ in frames])
+    assert n == len(frames) and any(
+        h is not None and d is not h for h, d in zip(held, stream.depths)
+    )  # some frame holds an earlier frame's depth
+    want = sensor_cms(RGBDDataset(seqs, "test"), mods.segmenter, mods.protocol, stream.indices,
+                      held, device="cpu")  # fmt: skip
+    assert np.array_equal(sums["hold"], want.sum(0))
+    assert not np.array_equal(sums["hold"], sums["sensor"])
+
+
 def test_segmenter_runs_must_be_what_their_flags_say(root, tmp_path):
     # sabotage: the modality_dropout check dropped -> the plain model passes as a dropout model
     cases = [

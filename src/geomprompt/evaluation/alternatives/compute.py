@@ -168,6 +168,15 @@ def data_columns(
     return sums, len(images)
 
 
+def stream_options(cfg: AlternativesConfig) -> SimpleNamespace:
+    """What :func:`~geomprompt.evaluation.routed.sequences.sequence_stream` reads of a
+    ``stream-eval`` config, from ``cfg`` (the sequences carry their own conditions: no burst)."""
+    return SimpleNamespace(
+        split=cfg.split, max_images=cfg.max_images, seed=cfg.seed, burst=1.0,
+        progress=cfg.progress,
+    )  # fmt: skip
+
+
 def sequences_column(
     cfg: AlternativesConfig, mods: Any, extras: ExtraModels, router: Any
 ) -> tuple[dict[str, np.ndarray], int]:
@@ -185,11 +194,7 @@ def sequences_column(
     frames = sequence_frames(read_sequences(root), cfg.split, root)
     dataset = RGBDDataset(root, cfg.split)
     _check_classes(dataset, mods.segmenter, f"--sequences {root}")
-    view = SimpleNamespace(
-        split=cfg.split, max_images=cfg.max_images, seed=cfg.seed, burst=1.0,
-        progress=cfg.progress,
-    )  # fmt: skip
-    stream = sequence_stream(view, mods, root, frames)
+    stream = sequence_stream(stream_options(cfg), mods, root, frames)
     n = len(stream.cms)
     rows = _frame_rows(stream, router)
     health = rows.pop("_health")
