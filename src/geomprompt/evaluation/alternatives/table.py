@@ -122,6 +122,11 @@ def _column_words(column: str) -> str:
     return f"{kind} at {severity}"
 
 
+def _diff(d: float) -> str:
+    """A difference of mIoU, to one decimal (two where one would show 0.0)."""
+    return f"{d:+.2f}" if abs(d) < 0.05 else f"{d:+.1f}"
+
+
 def alternatives_summary(result: dict[str, Any]) -> list[str]:
     """Per condition: the best row and its mIoU, GeomPrompt's and auto's difference to it, and
     the rows GeomPrompt loses to (one line each, from the numbers)."""
@@ -134,7 +139,7 @@ def alternatives_summary(result: dict[str, Any]) -> list[str]:
         best = max(cells, key=lambda k: (cells[k], -ROW_KEYS.index(k)))
         line = f"{_column_words(col)}: best {SHORT[best]} {cells[best]:.1f}"
         diffs = [
-            f"{SHORT[k]} {cells[k]:.1f} ({cells[k] - cells[best]:+.1f})"
+            f"{SHORT[k]} {cells[k]:.1f} ({_diff(cells[k] - cells[best])})"
             for k in ("geomprompt", "auto")
             if k in cells and k != best
         ]
@@ -145,7 +150,7 @@ def alternatives_summary(result: dict[str, Any]) -> list[str]:
             beat = [k for k in cells if k != "geomprompt" and cells[k] > gp]
             if beat:
                 line += "; GeomPrompt loses to " + ", ".join(
-                    f"{SHORT[k]} ({cells[k] - gp:+.1f})" for k in beat
+                    f"{SHORT[k]} ({_diff(cells[k] - gp)})" for k in beat
                 )
             else:
                 line += "; no alternative beats GeomPrompt here"
