@@ -24,6 +24,7 @@ from geomprompt.evaluation.alternatives.checks import start_alternatives
 from geomprompt.evaluation.alternatives.hold import held_depths
 from geomprompt.models import create_model
 from geomprompt.models.io import save_pretrained
+from geomprompt.routing.router import Router
 
 TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64}
 # seed 95: the test split has clean, dropped and quantize frames (see tests/test_sequences.py)
@@ -108,11 +109,21 @@ def test_table_has_the_rows_and_columns_given(full, root, tmp_path):
     assert all(line in text for line in alternatives_summary(res))
     assert alternatives_markdown(res) + "\n" == text
     assert (out / "config.yaml").read_text().startswith("# geomprompt alternatives")
-    # without the extra checkpoints and the sequences: their rows and column are left out
-    small = run_alternatives(_cfg(root, tmp_path, corruptions=["noise"], max_images=2))
+    # without the extra checkpoints and the sequences: their rows and column are left out;
+    # a router that chose always-Recovery: auto is Recovery everywhere, its fit time counted
+    fixed = Router.default()
+    fixed.fixed = "recovery"
+    fixed.save(tmp_path / "router")
+    (tmp_path / "router" / "fit.json").write_text(json.dumps({"seconds": 9.0}))
+    small = run_alternatives(_cfg(root, tmp_path / "out", corruptions=["noise"], max_images=2,
+                                  router=str(tmp_path / "router")))  # fmt: skip
     assert small["conditions"] == ["clean", "missing", "noise 0.6"]
     assert [r["key"] for r in small["rows"]] == ["sensor", "zeros", "geomprompt", "recovery",
                                                  "auto"]  # fmt: skip
+    assert small["router_chosen"] == "always-recovery"
+    rows = _rows(small)
+    assert rows["auto"]["miou"] == rows["recovery"]["miou"]
+    assert rows["auto"]["extra_training"] == {"steps": 150, "seconds": 99.0}
 
 
 def test_known_relations_between_cells(full):

@@ -108,20 +108,21 @@ def _check_classes(dataset: Any, segmenter: nn.Module, where: str) -> None:
         )
 
 
-def _frame_rows(stream: Any, router: Any) -> dict[str, np.ndarray]:
-    """``{row: (N,K,K)}`` of the frozen segmenter's rows on a stream's frames."""
+def _frame_rows(stream: Any, router: Any) -> tuple[dict[str, np.ndarray], list]:
+    """``({row: (N,K,K)}, health per frame)`` of the frozen segmenter's rows on a stream's
+    frames (auto: the route the router's policy picks from the frame's health)."""
     from geomprompt.routing.scoring import health_of_frames, policy_routes
 
     health = health_of_frames(stream, router.estimators[router.estimator])
     auto = policy_routes(health, router.policy)
     cms = stream.cms
-    return {
+    rows = {
         "sensor": cms[:, 0],
         "recovery": cms[:, 1],
         "geomprompt": cms[:, 2],
         "auto": cms[np.arange(len(cms)), auto],
-        "_health": health,  # type: ignore[dict-item]
     }
+    return rows, health
 
 
 def data_columns(
@@ -150,8 +151,7 @@ def data_columns(
             conditions=[columns[k] for _, k in frames], images=[i for i, _ in frames],
             progress=False, **run,
         )  # fmt: skip
-        rows = _frame_rows(stream, router)
-        rows.pop("_health")
+        rows, _ = _frame_rows(stream, router)
         sensor = partial(sensor_cms, dataset, protocol=mods.protocol, **run)
         if extras.modality_dropout is not None:
             rows["modality_dropout"] = sensor(
@@ -196,8 +196,7 @@ def sequences_column(
     _check_classes(dataset, mods.segmenter, f"--sequences {root}")
     stream = sequence_stream(stream_options(cfg), mods, root, frames)
     n = len(stream.cms)
-    rows = _frame_rows(stream, router)
-    health = rows.pop("_health")
+    rows, health = _frame_rows(stream, router)
     sequence = [k for k, _ in frames[:n]]
     sensor = partial(
         sensor_cms, dataset, protocol=mods.protocol, images=stream.indices, seed=cfg.seed,
