@@ -23,6 +23,7 @@ def test_models_lists_every_family():
 def test_every_subcommand_is_registered():
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     expected = {
+        "alternatives",
         "models",
         "synth",
         "train",

@@ -41,8 +41,11 @@ TEST_PLAN = dataclasses.replace(QUICK, n_train=160, n_test=32, prompt_epochs=2, 
 #: Every step at the smallest size that runs (structure, not numbers).
 TINY_PLAN = DemoPlan(
     n_train=8, n_test=4, size=(64, 64), seg_epochs=1, prompt_epochs=1, recovery_epochs=1,
-    batch_size=4, seg_batch_size=4, precision="fp32",
+    batch_size=4, seg_batch_size=4, precision="fp32", sequences=4, sequence_frames=3,
 )  # fmt: skip
+#: Per segmenter besides its evaluations: train-segmenter, GeomPrompt, Recovery, the sweep, the
+#: two fine-tunings of the alternatives and their table.
+PER_SEGMENTER = 3 + 1 + 3
 
 
 @pytest.mark.slow
@@ -88,8 +91,31 @@ def test_demo_of_both_families_writes_every_output(tmp_path, fake_health_latency
         assert (out / "stream" / name / "stream.json").is_file()
         assert seg["stream"]["health_cost"]["paper_geomprompt"] == fake_health_latency["ratio"]
     assert on_disk["seconds"] > 0
-    # synth, then per segmenter: train-segmenter, two trainings, the evaluations, the sweep
-    assert len(on_disk["commands"]) == 1 + 2 * (3 + len(DEPTH_SOURCES) + 1)
+    assert "## The alternatives" in report and "the last depth frame judged good" in report
+    for name, seg in on_disk["segmenters"].items():
+        alt = seg["alternatives"]
+        assert set(alt["rows"]) == {
+            "sensor", "zeros", "geomprompt", "recovery", "auto", "modality_dropout", "rgb_only",
+            "hold",
+        }  # fmt: skip
+        assert (
+            alt["conditions"][:2] == ["clean", "missing"] and alt["conditions"][-1] == "sequences"
+        )
+        assert alt["rows"]["modality_dropout"]["changes_deployed_model"] is True
+        assert (
+            alt["summary"]
+            and (out / "alternatives" / name / "alternatives" / "alternatives.md").is_file()
+        )
+        tuned = json.loads(
+            (
+                out / "runs" / name / "segmenter-modality_dropout" / "best" / "config.json"
+            ).read_text()
+        )
+        assert tuned["modality_dropout"] == 0.5 and tuned["init_checkpoint"].endswith(
+            f"{name}/segmenter"
+        )
+    # synth (scenes, sequences), then per segmenter: its commands and its evaluations
+    assert len(on_disk["commands"]) == 2 + 2 * (PER_SEGMENTER + len(DEPTH_SOURCES))
     _parse_commands(on_disk["commands"])
     assert any(" --method geomprompt " in c for c in on_disk["commands"])
     assert any(c.startswith("geomprompt sweep ") and "--recovery-checkpoint" in c
@@ -133,12 +159,17 @@ def test_recovery_trains_at_its_own_learning_rates(tmp_path):
             plan.recovery_lr_decoder,
         )
         assert recovery.lr_decoder > prompt.lr_decoder
+        assert (recovery.use_adapter, recovery.p_clean) == (True, 0.2)  # the paper's
+        # GeminiFusion's Recovery: no adapter after the bounded correction, more clean images
+        trains = {r.config.method: r.config for r in demo.of("geminifusion_mit_b0", "train")}
+        assert (trains["recovery"].use_adapter, trains["recovery"].p_clean) == (False, 0.5)
+        assert trains["recovery"].use_lowpass and trains["geomprompt"].use_adapter
 
 
 def test_commands_use_the_new_flags_and_parse(tmp_path):
     demo = build_demo_plan(QUICK, tmp_path, tmp_path / "data", device="cpu")
     commands = [c for n in SEGMENTERS for c in demo.commands(n)]
-    assert len(commands) == 2 * (3 + len(DEPTH_SOURCES) + 1)
+    assert len(commands) == 2 * (PER_SEGMENTER + len(DEPTH_SOURCES))
     _parse_commands(commands)
     text = "\n".join(commands)
     assert "--output" not in text and "--amp" not in text and "--method prompt " not in text
@@ -158,13 +189,13 @@ def test_device_is_passed_to_every_run(tmp_path):
 
 
 def test_demo_jobs_wait_for_what_they_need_and_the_sweep_is_split(tmp_path):
-    from geomprompt.demo.run import _jobs
+    from geomprompt.demo.run import _jobs, with_routing_jobs
 
     demo = build_demo_plan(QUICK, tmp_path, "data")
-    jobs = _jobs(demo, tuple(SEGMENTERS))
+    jobs = with_routing_jobs(_jobs(demo, SEGMENTERS), demo, SEGMENTERS, tmp_path, None)
     check_jobs(jobs)
     keys = {j.key for j in jobs}
-    per_segmenter = 3 + len(DEPTH_SOURCES) + len(SWEEP_CORRUPTIONS)
+    per_segmenter = PER_SEGMENTER + len(DEPTH_SOURCES) + len(SWEEP_CORRUPTIONS)  # routing too
     assert len(jobs) == 2 * per_segmenter
     for name in SEGMENTERS:
         assert {f"{name}/sweep:{c}" for c in SWEEP_CORRUPTIONS} <= keys
@@ -174,9 +205,15 @@ def test_demo_jobs_wait_for_what_they_need_and_the_sweep_is_split(tmp_path):
         assert f"{name}/recovery" in needs[f"{name}/sweep:quantize"]
         part = next(j for j in jobs if j.key == f"{name}/sweep:noise").args[1]
         assert part.corruptions == ["noise"] and part.figure is False
-    # priority: segmenters, then GeomPrompt, then Recovery trainings, then evaluations, sweeps
+        table = needs[f"{name}/alternatives"]
+        assert {f"{name}/{k}" for k in ("segmenter-modality_dropout", "segmenter-rgb_only",
+                                        "geomprompt", "recovery", "routing")} <= set(table)  # fmt: skip
+        assert f"{name}/train-segmenter" in needs[f"{name}/segmenter-rgb_only"]
+    # priority: segmenter trainings, then GeomPrompt, then Recovery trainings, then evaluations,
+    # sweeps, the alternatives table
     first = [j.key.split("/", 1)[1].split(":")[0] for j in jobs]
-    ranks = ["train-segmenter", "geomprompt", "recovery", "eval", "sweep"]
+    ranks = [("train-segmenter", "segmenter-"), ("geomprompt",), ("recovery",), ("eval",),
+             ("routing", "sweep"), ("alternatives",)]  # fmt: skip
     order = [next(i for i, r in enumerate(ranks) if k.startswith(r)) for k in first]
     assert order == sorted(order)
 

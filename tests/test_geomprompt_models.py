@@ -151,6 +151,37 @@ def test_recovery_starts_as_identity_on_the_depth():
     torch.testing.assert_close(again[2], raw)
 
 
+def test_recovery_depth_branch_starts_at_the_tokens_scale():
+    """At initialisation the fuser sees the depth features at about the scale of the RGB tokens
+    beside them (not 1/50 of it, where the first corrections would be learned from RGB alone)."""
+    torch.manual_seed(0)
+    model = geomprompt_recovery_vits16(**TINY).eval()
+    depth_u8 = torch.randint(0, 256, (2, 1, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        tokens = model.encode_rgb(_rgb(2, 64, 64))
+        features = model.depth_encoder(model.normalise_depth(depth_u8))
+    assert features.shape[-2:] == tokens.shape[-2:]
+    assert 0.3 < float(features.std() / tokens.std()) < 3.0
+    assert all(float(c.bias.abs().max()) == 0 for c in model.depth_encoder.net[::2])
+
+
+def test_recovery_without_refinement_is_the_bounded_correction_alone():
+    """Without the adapter and the low-pass, the prompt is the corrected depth itself: good depth
+    can only move by the bound ``s``."""
+    torch.manual_seed(0)
+    model = geomprompt_recovery_vits16(residual_scale=20.0, use_adapter=False, use_lowpass=False,
+                                       **TINY).eval()  # fmt: skip
+    with torch.no_grad():
+        model.decoder.conv3.weight.normal_(0, 1.0)
+        model.adapter.conv3.weight.normal_(0, 1.0)  # a trained-looking adapter is not applied
+    depth_u8 = torch.randint(30, 220, (2, 1, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        prompt, _, raw = model.forward_u8(_rgb(2, 64, 64), depth_u8)
+    change = raw - depth_u8.float()
+    assert float(change.abs().max()) <= 20.0 + 1e-4 and float(change.abs().max()) > 1.0
+    torch.testing.assert_close(prompt, (raw / 255 - 0.48) / 0.28)
+
+
 def test_recovery_correction_is_bounded_and_clamped():
     torch.manual_seed(0)
     model = geomprompt_recovery_vits16(residual_scale=30.0, **TINY).eval()

@@ -484,7 +484,6 @@ def test_run_command_resumes_and_restarts_as_its_state_says(kind, monkeypatch) -
 
 def test_alternatives_plans_the_fine_tunings_and_the_table(sun, tmp_path, capsys) -> None:
     from geomprompt.evaluation.alternatives import AlternativesConfig
-
     from geomprompt.training.config import SegmenterTrainConfig
 
     out = tmp_path / "alt"

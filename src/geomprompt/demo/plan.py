@@ -117,10 +117,18 @@ SEGMENTERS: tuple[str, ...] = ("dformer_tiny", "geminifusion_mit_b0")
 #: ``depth_prior_weight``: DFormerv2's geometry prior starts weighted toward depth (10, official
 #: 1): at 1 the from-scratch model ignores depth (full plan, seed 0: GT 31.7 vs zeros 31.6); at
 #: 10 it relies on it (42.6 vs 15.7) and GeomPrompt recovers 46% of that gap (docs/segmenters.md).
+#: ``recovery``: settings of GeminiFusion's Recovery, which reads all three depth channels
+#: (DFormer the first only): no PromptAdapter after the bounded correction (a free per-pixel map
+#: of the three channels: trained with it, Recovery gave 39 mIoU whatever depth it was fed,
+#: against 55 for clean depth) and a clean share of 0.5 instead of the paper's 0.2, so that three
+#: epochs teach it to leave good depth alone (docs/prompt_modules.md has the measurements).
 SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
     "dformerv2_tiny": {"decoder_channels": 128, "depth_prior_weight": 10.0},
-    "geminifusion_mit_b0": {"prompt_input_scale": 2},
+    "geminifusion_mit_b0": {
+        "prompt_input_scale": 2,
+        "recovery": {"use_adapter": False, "p_clean": 0.5},
+    },
 }
 
 #: Every demo job reads its images in its own process (``--workers 0``): the jobs themselves
@@ -193,11 +201,14 @@ def overrides(
         "workers": _LOADER_WORKERS,
         "device": device,
     }
-    per_segmenter = {}
+    per_segmenter: dict[str, Any] = {}
     for name in segmenters:
-        scale = int(SEGMENTER_OPTIONS.get(name, {}).get("prompt_input_scale", 1))
+        options = SEGMENTER_OPTIONS.get(name, {})
+        scale = int(options.get("prompt_input_scale", 1))
         if scale != 1:
             per_segmenter[name] = {"geomprompt": {"input_scale": scale, "image_size": size * scale}}
+        if options.get("recovery"):
+            per_segmenter.setdefault(name, {})["recovery"] = dict(options["recovery"])
     return {
         "train": {
             **_common(plan, seed, device),
@@ -234,7 +245,8 @@ def overrides(
             "warmup_epochs": min(plan.warmup_epochs, plan.alternative_epochs),
         },
         "alternatives": {
-            **evaluation,
+            "protocol": plan.protocol,
+            "device": device,
             "corruptions": list(SWEEP_CORRUPTIONS),
             "severity": ALTERNATIVES_SEVERITY,
             "progress": False,

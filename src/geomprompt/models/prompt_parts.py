@@ -145,6 +145,12 @@ class DepthConditionEncoder(nn.Module):
 
     Four conv3x3 stride 2 padding 1, each followed by ReLU, ``3->32->64->64->64`` (``net.0``,
     ``net.2``, ``net.4``, ``net.6``).
+
+    The convolutions start with He (Kaiming) normal weights for ReLU and zero biases, so the
+    features start at about the scale of the normalised depth, as the ViT's tokens beside them
+    in the fuser do (unit scale). With PyTorch's default initialisation each layer shrinks
+    them, to about 1/50 of the tokens' scale after four: the fuser would start on the RGB alone
+    and Recovery learn its first corrections without seeing the depth (docs/prompt_modules.md).
     """
 
     def __init__(self, in_channels: int = 3, hidden: int = 32, out_channels: int = 64):
@@ -152,7 +158,10 @@ class DepthConditionEncoder(nn.Module):
         widths = [in_channels, hidden, 2 * hidden, out_channels, out_channels]
         layers: list[nn.Module] = []
         for cin, cout in zip(widths[:-1], widths[1:]):
-            layers += [nn.Conv2d(cin, cout, kernel_size=3, stride=2, padding=1), nn.ReLU()]
+            conv = nn.Conv2d(cin, cout, kernel_size=3, stride=2, padding=1)
+            nn.init.kaiming_normal_(conv.weight, nonlinearity="relu")
+            nn.init.zeros_(conv.bias)
+            layers += [conv, nn.ReLU()]
         self.net = nn.Sequential(*layers)
 
     def forward(self, x: Tensor) -> Tensor:

@@ -143,11 +143,14 @@ def list_experiments() -> str:
     from geomprompt.reproduce.experiments import build_plan, load_experiment, shipped_experiments
 
     lines = []
-    for name in shipped_experiments():
+    names = shipped_experiments()
+    width = max(len(n) for n in names)
+    for name in names:
         plan = build_plan("OUT", None, experiments=[name], report=False)
         exp = load_experiment(name)
         lines.append(
-            f"{name:10s} {len(plan):3d} runs {plan.steps:7d} optimizer steps  {exp.description}"
+            f"{name:{width}s} {len(plan):3d} runs {plan.steps:7d} optimizer steps  "
+            f"{exp.description}"
         )
     lines.append(
         "(runs and steps of each alone on the paper's segmenters; shared runs are planned once)"
