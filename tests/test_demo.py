@@ -131,8 +131,12 @@ def test_demo_plan_is_the_papers_plan_at_demo_scale(tmp_path):
         assert trains["geomprompt"].config.epochs == QUICK.prompt_epochs
         assert trains["recovery"].config.epochs == QUICK.recovery_epochs
         for run in demo.of(name):
-            assert run.config.segmenter_checkpoint == demo.segmenters[name].out
-            assert run.config.workers == 0  # the jobs read their images in-process
+            if run.kind == "train-segmenter":  # the alternatives' fine-tunings start from it
+                assert run.config.init_checkpoint == demo.segmenters[name].out
+            else:
+                assert run.config.segmenter_checkpoint == demo.segmenters[name].out
+            if run.kind != "alternatives":
+                assert run.config.workers == 0  # the jobs read their images in-process
         (sweep,) = demo.of(name, "sweep")
         assert sweep.config.corruptions == list(SWEEP_CORRUPTIONS)
         assert sweep.config.severities == list(SWEEP_SEVERITIES)

@@ -224,6 +224,7 @@ def models(tmp_path_factory):
     save_pretrained(
         create_model("geomprompt_recovery_vits16", **TINY), root / "rec", method="recovery", **meta
     )
+    torch.manual_seed(2)  # the segmenter's draws do not depend on how the modules above init
     seg = create_model("dformer_tiny", num_classes=12)
     with torch.no_grad():
         for name, p in seg.named_parameters():
