@@ -37,7 +37,9 @@ def _parse_commands(commands):
 #: gain at severity 0.9 +0.97 (quantize), +0.98 (dropout), -0.17 (noise). At these sizes
 #: GeminiFusion-B0's GeomPrompt does not reliably beat zeros (9.4 vs 9.8 with 160 scenes), so
 #: the second family runs the pipeline on a tiny plan below, for its structure only.
-TEST_PLAN = dataclasses.replace(QUICK, n_train=160, n_test=32, prompt_epochs=2, seg_epochs=4)
+TEST_PLAN = dataclasses.replace(
+    QUICK, n_train=160, n_test=32, prompt_epochs=2, seg_epochs=4, alternatives=False
+)
 #: Every step at the smallest size that runs (structure, not numbers).
 TINY_PLAN = DemoPlan(
     n_train=8, n_test=4, size=(64, 64), seg_epochs=1, prompt_epochs=1, recovery_epochs=1,
@@ -149,6 +151,13 @@ def test_demo_plan_is_the_papers_plan_at_demo_scale(tmp_path):
     assert scale["geminifusion_mit_b0"].image_size == 2 * max(QUICK.size)
     assert scale["dformer_tiny"].input_scale == 1
     assert demo.segmenters["dformer_tiny"].decoder_channels == 128
+
+
+def test_the_alternatives_can_be_left_out(tmp_path):
+    kinds = {r.kind for r in build_demo_plan(QUICK, tmp_path, "data").runs}
+    assert {"train-segmenter", "alternatives"} <= kinds
+    without = build_demo_plan(dataclasses.replace(QUICK, alternatives=False), tmp_path, "data")
+    assert {r.kind for r in without.runs} == {"train", "eval", "sweep"}
 
 
 def test_recovery_trains_at_its_own_learning_rates(tmp_path):

@@ -29,7 +29,7 @@ from holding import Held, hooks_folder
 
 TINY = DemoPlan(
     n_train=8, n_test=4, size=(64, 64), seg_epochs=1, prompt_epochs=1, recovery_epochs=1,
-    batch_size=4, seg_batch_size=4, precision="fp32",
+    batch_size=4, seg_batch_size=4, precision="fp32", alternatives=False,
 )  # fmt: skip
 SEGMENTERS = ("dformer_tiny",)
 SCRIPT = FAKE_LATENCY_CODE + (  # the latency is what a clock measured: not compared below

@@ -88,8 +88,10 @@ class DemoPlan:
     ema_rate: float = 0.05
     protocol: str = "single"
     precision: str = "bf16"
-    #: Epochs of the alternatives' fine-tunings of each frozen segmenter from its weights
-    #: (modality dropout, RGB-only).
+    #: Run the alternatives experiment (``False``: the paper's experiments only, a few minutes
+    #: less). Epochs of its fine-tunings of each frozen segmenter from its weights (modality
+    #: dropout, RGB-only).
+    alternatives: bool = True
     alternative_epochs: int = 1
     #: Sequences for the last-good-depth hold (``synth --sequences``; a quarter are test).
     sequences: int = 8
@@ -350,11 +352,14 @@ def build_demo_plan(
     for name in segmenters:  # the router the demo's routing step fits
         own = layered["segmenters"].setdefault(name, {})
         own["alternatives"] = {"router": str(out / "runs" / name / "router")}
+    experiments = (
+        EXPERIMENTS if plan.alternatives else tuple(e for e in EXPERIMENTS if e != "alternatives")
+    )
     full = build_plan(
         out,
         data,
         frozen,
-        EXPERIMENTS,
+        experiments,
         overrides=layered,
         every_segmenter=True,
         train_split_size=None if (Path(data) / "train.txt").is_file() else plan.n_train,

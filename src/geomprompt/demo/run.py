@@ -95,8 +95,9 @@ def run_demo(
         args = (out, tuple(plan.size), 2 * plan.n_test, seed)
         val_data, cmd = _timed(made.timings, "synth-validation", validation_scenes, *args)
         first.append(cmd)
-        args = (out, plan, seed)
-        made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
+        if plan.alternatives:  # the last-good-depth hold runs on generated sequences
+            args = (out, plan, seed)
+            made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
     jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
     processes = 0 if sequential else (os.cpu_count() or 1)
     done = run_jobs(jobs, Execution(processes, records=out / "jobs"))  # reuses finished jobs
