@@ -75,8 +75,7 @@ def sensor_cms(
         ``(N,K,K)`` int64, each frame's confusion matrix (rows = truth).
     """
     from geomprompt import runtime
-    from geomprompt.evaluation.metrics import confusion_matrix
-    from geomprompt.evaluation.protocols import predict
+    from geomprompt.evaluation.routed.routes import frame_confusion
     from geomprompt.routing.inference import route_logits
 
     dev = runtime.resolve_device(device)
@@ -90,13 +89,10 @@ def sensor_cms(
         raw = dataset[index]
         given = np.zeros_like(np.asarray(raw["depth_u8"])) if depth is None else depth
         item = transform({**raw, "depth_u8": given})
-        with torch.random.fork_rng(devices=fork):
-            torch.manual_seed(base + index)
-            scores = predict(
-                forward, item["rgb"][None].to(dev), item["depth"][None].to(dev), protocol,
-                precision=precision,
-            )  # fmt: skip
-        cms[f] = confusion_matrix(scores.argmax(1)[0].cpu(), item["label"], k).numpy()
+        cms[f] = frame_confusion(
+            forward, item["rgb"][None].to(dev), item["depth"][None].to(dev), item["label"],
+            protocol, base + index, k, precision, fork,
+        )  # fmt: skip
     return cms
 
 

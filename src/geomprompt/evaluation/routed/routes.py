@@ -17,7 +17,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from geomprompt import runtime
 from geomprompt.evaluation.routed.config import RoutingOptions
@@ -25,7 +25,10 @@ from geomprompt.routing.inference import route_logits
 from geomprompt.routing.policy import ROUTES
 from geomprompt.routing.stream import Condition, StreamFrames, apply_condition, draw_conditions
 
-__all__ = ["RoutingModules", "load_routing", "run_routes", "start_command", "stream_of"]
+__all__ = [
+    "RoutingModules", "frame_confusion", "load_routing", "run_routes", "start_command",
+    "stream_of",
+]  # fmt: skip
 
 
 class RoutingModules(NamedTuple):
@@ -91,6 +94,28 @@ def stream_of(
     )  # fmt: skip
 
 
+def frame_confusion(
+    forward: Any,
+    rgb: Tensor,
+    depth: Tensor,
+    label: Tensor,
+    protocol: Any,
+    seed: int,
+    num_classes: int,
+    precision: str = "fp32",
+    fork: Sequence[torch.device] = (),
+) -> np.ndarray:
+    """One frame under ``protocol``, the torch RNG seeded with ``seed`` for it alone (the NMF
+    bases): ``(1,3,h,w), (1,1,h,w), (h,w) -> (K,K)`` int64 confusion matrix (rows = truth)."""
+    from geomprompt.evaluation.metrics import confusion_matrix
+    from geomprompt.evaluation.protocols import predict
+
+    with torch.random.fork_rng(devices=list(fork)):
+        torch.manual_seed(seed)
+        scores = predict(forward, rgb, depth, protocol, precision=precision)
+    return confusion_matrix(scores.argmax(1)[0].cpu(), label, num_classes).numpy()
+
+
 def run_routes(
     dataset: Any,
     segmenter: nn.Module,
@@ -121,9 +146,6 @@ def run_routes(
         progress: a progress bar.
     """
     from tqdm import tqdm
-
-    from geomprompt.evaluation.metrics import confusion_matrix
-    from geomprompt.evaluation.protocols import predict
 
     dev = runtime.resolve_device(device)
     images = list(range(len(dataset))) if images is None else list(images)
@@ -156,11 +178,9 @@ def run_routes(
                 continue
             forward = partial(route_logits, route, segmenter, prompt=gp, recovery=rec)
             start = time.perf_counter()
-            with torch.random.fork_rng(devices=fork):
-                torch.manual_seed(base + index)
-                scores = predict(forward, rgb, d, protocol, precision=precision)
+            cm = frame_confusion(forward, rgb, d, item["label"], protocol, base + index, k,
+                                 precision, fork)  # fmt: skip
             seconds[route] += time.perf_counter() - start
-            cm = confusion_matrix(scores.argmax(1)[0].cpu(), item["label"], k).numpy()
             cms[f, r] = cm
             if route == "geomprompt":
                 cached[index] = cm
