@@ -172,10 +172,11 @@ def test_recovery_trains_at_its_own_learning_rates(tmp_path):
             plan.recovery_lr_decoder,
         )
         assert recovery.lr_decoder > prompt.lr_decoder
-        assert (recovery.use_adapter, recovery.p_clean) == (True, 0.2)  # the paper's
-        # GeminiFusion's Recovery: no adapter after the bounded correction, more clean images
+        assert (recovery.use_adapter, recovery.p_clean, recovery.keep_weight) == (True, 0.2, 0)
+        # GeminiFusion's Recovery: no adapter after the bounded correction, clean depth kept
         trains = {r.config.method: r.config for r in demo.of("geminifusion_mit_b0", "train")}
-        assert (trains["recovery"].use_adapter, trains["recovery"].p_clean) == (False, 0.5)
+        gf = trains["recovery"]
+        assert (gf.use_adapter, gf.p_clean, gf.keep_weight) == (False, 0.2, 20.0)
         assert trains["recovery"].use_lowpass and trains["geomprompt"].use_adapter
 
 

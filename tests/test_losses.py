@@ -9,7 +9,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from geomprompt.training.losses import delta_l1_loss, ohem_cross_entropy, prompt_loss, tv_loss
+from geomprompt.training.losses import (
+    delta_l1_loss,
+    keep_loss,
+    ohem_cross_entropy,
+    prompt_loss,
+    tv_loss,
+)
 
 
 def _binary_logits(p: np.ndarray, labels: np.ndarray) -> torch.Tensor:
@@ -137,3 +143,16 @@ def test_prompt_loss_combines_terms_with_given_weights():
     assert parts_plain["seg"].item() == pytest.approx(F.cross_entropy(logits, labels).item())
     # OHEM keeps the hard pixels only, so its mean CE is larger than the plain mean.
     assert parts["seg"].item() > parts_plain["seg"].item()
+
+
+def test_keep_loss_counts_only_the_clean_images_by_hand():
+    depth = torch.full((2, 1, 2, 2), 100.0)
+    raw = depth.expand(-1, 3, -1, -1).clone()
+    raw[0] += 51.0  # clean image moved by 51 grey levels everywhere
+    raw[1] -= 255.0  # corrupted image: its correction is Recovery's job, not counted
+    clean = torch.tensor([True, False])
+    assert keep_loss(raw, depth, clean).item() == pytest.approx(51.0 / 255.0 / 2)
+    assert keep_loss(depth.expand(-1, 3, -1, -1), depth, clean).item() == 0.0
+    assert keep_loss(raw, depth, torch.tensor([False, False])).item() == 0.0
+    with pytest.raises(ValueError, match="one size"):
+        keep_loss(raw, depth[..., :1], clean)

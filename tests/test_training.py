@@ -136,6 +136,38 @@ def test_resume_mid_epoch_is_exact(data, seg_ckpt, tmp_path):
     assert all(torch.equal(ea[k], eb[k]) for k in ea)
 
 
+def _clean_correction(run: Path, data: Path) -> float:
+    """Mean |raw - depth| (grey levels) of a trained Recovery on the clean training depth."""
+    from geomprompt.data import EvalTransform, RGBDDataset
+    from geomprompt.models.io import from_pretrained
+
+    module = from_pretrained(run / "last").eval()
+    ds = RGBDDataset(data, "train", transform=EvalTransform("single"))
+    moved = []
+    with torch.no_grad():
+        for i in range(len(ds)):
+            s = ds[i]
+            rgb, d = s["rgb"][None], s["depth"][None]
+            raw = module.forward_u8(rgb, d).raw
+            moved.append((raw - d).abs().mean().item())
+    return sum(moved) / len(moved)
+
+
+def test_keep_weight_holds_recovery_to_clean_depth(data, seg_ckpt, tmp_path):
+    kw = dict(method="recovery", p_clean=1.0, l1_weight=0.0, tv_weight=0.0, scale_start=80.0)
+    free = _cfg(data, tmp_path / "free", seg_ckpt, **kw)
+    held = _cfg(data, tmp_path / "held", seg_ckpt, keep_weight=100.0, **kw)
+    fit(PromptTask(), free)
+    summary = fit(PromptTask(), held)
+    assert all("keep" in h for h in summary["history"] if "loss" in h)
+    moved_free = _clean_correction(Path(free.out), data)
+    moved_held = _clean_correction(Path(held.out), data)
+    assert moved_free > 0.5, "the segmentation loss alone should move clean depth"
+    assert moved_held < moved_free / 3, (moved_held, moved_free)
+    with pytest.raises(ValueError, match="--method recovery"):
+        _cfg(data, tmp_path / "x", seg_ckpt, keep_weight=1.0).check()
+
+
 def test_existing_run_needs_resume_or_force(data, seg_ckpt, tmp_path):
     cfg = _cfg(data, tmp_path / "run", seg_ckpt, epochs=1)
     train_prompt(cfg)

@@ -129,7 +129,7 @@ SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformerv2_tiny": {"decoder_channels": 128, "depth_prior_weight": 10.0},
     "geminifusion_mit_b0": {
         "prompt_input_scale": 2,
-        "recovery": {"use_adapter": False, "p_clean": 0.5},
+        "recovery": {"use_adapter": False, "keep_weight": 20.0},
     },
 }
 

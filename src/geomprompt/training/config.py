@@ -115,6 +115,9 @@ class PromptTrainConfig(TrainConfig):
     p_clean: float = _f(0.2, "recovery: probability of clean depth per image")
     severity_min: float = _f(0.1, "recovery: lowest training severity")
     severity_max: float = _f(0.9, "recovery: highest training severity")
+    keep_weight: float = _f(
+        0.0, "recovery: weight of mean|correction|/255 on the clean images (0: the paper's loss)"
+    )
     ablation: str = _f("", "shortcut for one paper ablation", choices=("",) + ABLATIONS)
 
     def check(self) -> None:
@@ -124,7 +127,12 @@ class PromptTrainConfig(TrainConfig):
         c.positive(self, "lr_encoder", "lr_decoder", "scale_start", "scale_end")
         c.in_range(self, 0, 1, "lr_encoder", "lr_decoder", open_low=True)
         _check_ablation(self)
-        c.at_least(self, 0, "tv_weight", "l1_weight")
+        c.at_least(self, 0, "tv_weight", "l1_weight", "keep_weight")
+        if self.keep_weight > 0 and self.method != "recovery":
+            raise ValueError(
+                f"--keep-weight {self.keep_weight} weighs Recovery's correction of clean depth; "
+                "it needs --method recovery (GeomPrompt has no depth to keep)"
+            )
         c.at_least(self, 1, "input_scale")
         c.at_least(self, 16, "image_size")
         c.in_range(self, 0, 1, "p_clean", "severity_min", "severity_max")

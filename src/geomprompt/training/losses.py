@@ -137,3 +137,24 @@ def prompt_loss(
     l1 = delta_l1_loss(delta)
     total = seg + tv_weight * tv + l1_weight * l1
     return total, {"seg": seg, "tv": tv, "l1": l1}
+
+
+def keep_loss(raw: Tensor, depth_u8: Tensor, clean: Tensor) -> Tensor:
+    """Recovery's correction on the images left clean: ``mean_b clean_b * mean|raw_b - d_b| / 255``.
+
+    Args:
+        raw: ``(B,3,H,W)`` Recovery's 0..255 prompt, ``clamp(d + s*tanh(U(delta)), 0, 255)``.
+        depth_u8: ``(B,1,H,W)`` the depth it was given, on the 0..255 scale.
+        clean: ``(B,)`` bool, True where that depth is the sensor's, uncorrupted.
+
+    Returns:
+        A scalar: zero when Recovery passes every clean depth through unchanged; averaged over
+        the whole batch, so its weight does not depend on how many images are clean.
+    """
+    if raw.ndim != 4 or depth_u8.ndim != 4 or raw.shape[-2:] != depth_u8.shape[-2:]:
+        raise ValueError(
+            f"raw {tuple(raw.shape)} and depth {tuple(depth_u8.shape)} must be (B,C,H,W) "
+            "of one size"
+        )
+    moved = (raw - depth_u8).abs().mean(dim=(1, 2, 3)) / 255.0
+    return (moved * clean.to(moved.dtype)).mean()

@@ -21,7 +21,7 @@ from geomprompt import runtime as D
 from geomprompt.constants import IGNORE_INDEX
 from geomprompt.data.transforms import pad_to_multiple
 from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig, TrainConfig
-from geomprompt.training.losses import ohem_cross_entropy, prompt_loss
+from geomprompt.training.losses import keep_loss, ohem_cross_entropy, prompt_loss
 from geomprompt.training.schedule import residual_scale
 from geomprompt.utils import parse_hw
 
@@ -80,8 +80,9 @@ class TrainView(Dataset):
         if self.corrupter is not None:
             d = item["depth_u8"]
             d = d.numpy() if isinstance(d, Tensor) else np.asarray(d)
-            broken, _ = self.corrupter(d, rng)
+            broken, spec = self.corrupter(d, rng)
             item["depth_broken"] = torch.from_numpy(np.ascontiguousarray(broken)).float()[None]
+            item["depth_clean"] = spec.name is None
         return item
 
 
@@ -451,6 +452,10 @@ class PromptTask(Task):
             thresh=cfg.ohem_thresh,
             min_kept=cfg.ohem_min_kept,
         )
+        if self.recovery and cfg.keep_weight > 0:
+            keep = keep_loss(raw.float(), depth, batch["depth_clean"].to(device))
+            total = total + cfg.keep_weight * keep
+            parts = {**parts, "keep": keep}
         return total, {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}}
 
     def predict(self, model, rgb, depth, index):
