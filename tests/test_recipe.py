@@ -280,6 +280,7 @@ def test_prompt_defaults_are_the_papers_recipe():
         "p_clean": 0.2,
         "severity_min": 0.1,
         "severity_max": 0.9,
+        "keep_weight": 0.0,  # the paper's loss: no keep term
         "method": "geomprompt",
         # Deliberate difference (docs/recipe.md): validation on a split carved from train; the
         # authors pick the best EMA checkpoint on test (--val-split test).

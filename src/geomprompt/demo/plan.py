@@ -122,8 +122,9 @@ SEGMENTERS: tuple[str, ...] = ("dformer_tiny", "geminifusion_mit_b0")
 #: ``recovery``: settings of GeminiFusion's Recovery, which reads all three depth channels
 #: (DFormer the first only): no PromptAdapter after the bounded correction (a free per-pixel map
 #: of the three channels: trained with it, Recovery gave 39 mIoU whatever depth it was fed,
-#: against 55 for clean depth) and a clean share of 0.5 instead of the paper's 0.2, so that three
-#: epochs teach it to leave good depth alone (docs/prompt_modules.md has the measurements).
+#: against 55 for clean depth) and the keep term (``keep_weight``: the correction of the images
+#: left clean is penalised, so that it learns to leave good depth alone; clean depth 54.4 against
+#: 53.3 without it). docs/prompt_modules.md has the measurements.
 SEGMENTER_OPTIONS: dict[str, dict[str, Any]] = {
     "dformer_tiny": {"decoder_channels": 128},
     "dformerv2_tiny": {"decoder_channels": 128, "depth_prior_weight": 10.0},
