@@ -69,10 +69,12 @@ def option(
     required: bool = False,
     positional: bool = False,
     metavar: str | None = None,
+    repeatable: bool = False,
 ) -> Any:
     """A config field: its default, its ``--help`` line and its flag's options.
 
-    ``positional=True`` also takes the value as a positional argument.
+    ``positional=True`` also takes the value as a positional argument; ``repeatable=True`` (a
+    list) takes one item per use of the flag (``--x A=1 --x B=2``) instead of ``A,B``.
     """
     meta = {
         "help": help,
@@ -80,6 +82,7 @@ def option(
         "required": required,
         "positional": positional,
         "metavar": metavar,
+        "repeatable": repeatable,
     }
     if isinstance(default, (list, dict, tuple)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
@@ -247,6 +250,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
             )
         if kind is bool:
             parser.add_argument(name_flag, action=argparse.BooleanOptionalAction, **common)
+        elif kind is list and meta.get("repeatable"):
+            metavar = meta.get("metavar") or "VALUE"
+            parser.add_argument(name_flag, action="append", metavar=metavar, **common)
         elif kind is list:
             parser.add_argument(
                 name_flag,

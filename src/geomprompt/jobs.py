@@ -1,4 +1,5 @@
-"""Run a plan of jobs: in this process one after the other, or on worker processes.
+"""A plan of jobs as a graph: what each job needs, what is settled before anything runs, and the
+order in which the rest are handed to an executor.
 
 A :class:`Job` is one command of a plan: a picklable call (a module-level function and its
 arguments) under a key, with the keys of the jobs whose outputs it reads. :func:`run_jobs` runs
@@ -19,9 +20,10 @@ Before anything runs, each job is settled as one of:
   (atomically) once the call has returned: its function and arguments as JSON, and what it
   returned (results then must be JSON values, and are returned as they read back).
 
-Worker processes are started with ``spawn`` (no state inherited from this process), reused from
-job to job, and end when the process that started them is gone (a killed run leaves none
-behind writing into the folder its rerun works in).
+The rest are handed to an :class:`Executor` (:mod:`geomprompt.cluster.executors`: this process,
+``spawn`` worker processes, submitit's local or SLURM executors), each once every job it needs
+has finished: the order comes from here, where the jobs run from the executor. A job that fails
+marks every job that needs it skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -33,9 +35,12 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
-__all__ = ["Execution", "Job", "Outcome", "check_jobs", "job_call", "record_path", "run_jobs"]
+__all__ = [
+    "Execution", "Executor", "Handle", "Job", "JobError", "Outcome", "check_jobs", "job_call", "ready",
+    "record_path", "run_jobs",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,8 @@ class Job:
         finished: where its finished outputs are, when the caller found them there: the job is
             reused without being called (whatever its needs do).
         note: what the log says when it starts (default ``running``).
+        distributed: it may run as the ranks of one DDP training (on SLURM: one task per GPU
+            of ``--gpus-per-run`` on each of ``--nodes-per-run`` nodes); else one process.
     """
 
     key: str
@@ -60,14 +67,15 @@ class Job:
     skip: str = ""
     finished: str = ""
     note: str = ""
+    distributed: bool = False
 
 
 @dataclass(frozen=True)
 class Outcome:
-    """What became of one job: ``ran``, ``reused`` or ``skipped`` (``why``), with its result
-    (what ``fn`` returned, or what its record holds) and the seconds it ran."""
+    """What became of one job: ``ran``, ``reused``, ``skipped`` or ``failed`` (``why``), with
+    its result (what ``fn`` returned, or what its record holds) and the seconds it ran."""
 
-    status: Literal["ran", "reused", "skipped"]
+    status: Literal["ran", "reused", "skipped", "failed"]
     result: Any = None
     why: str = ""
     seconds: float = 0.0
@@ -78,17 +86,21 @@ class Execution:
     """How :func:`run_jobs` runs a plan.
 
     Attributes:
-        processes: 0 runs the jobs in this process, one after the other, in the order one worker
-            would take them; N runs them on up to N worker processes (at most one per job).
+        processes: without ``executor``: 0 runs the jobs in this process, one after the
+            other, in the order one worker would take them; N runs them on up to N worker
+            processes (at most one per job).
         records: a folder of job records (see the module docstring); ``None`` keeps none.
         log: where the progress lines go.
         prefix: the tag of those lines (``[jobs] KEY: reused ...``).
+        executor: where the jobs run (:mod:`geomprompt.cluster.executors`: submitit's local or
+            SLURM executors); ``None``: as ``processes`` says.
     """
 
     processes: int = 0
     records: str | os.PathLike | None = None
     log: Callable[[str], None] = print
     prefix: str = "jobs"
+    executor: Executor | None = None
 
     def say(self, key: str, what: str) -> None:
         self.log(f"[{self.prefix}] {key}: {what}")
@@ -158,7 +170,8 @@ def _call_and_record(record: str, call: dict[str, Any], fn: Callable[..., Any], 
     from geomprompt.utils import write_json
 
     value = json.loads(json.dumps(fn(*args)))
-    write_json(record, {"call": call, "result": value})
+    if int(os.environ.get("RANK", "0")) == 0:  # one record for the ranks of one training
+        write_json(record, {"call": call, "result": value})
     return value
 
 
@@ -202,6 +215,30 @@ def _settle(jobs: Sequence[Job], execution: Execution) -> dict[str, Outcome]:
 
 
 # ---------------------------------------------------------------------------- running
+class JobError(RuntimeError):
+    """A job failed where it ran; the message says how (its error's last line, its log)."""
+
+
+class Handle(Protocol):
+    """A submitted job: ``done()`` without blocking, then ``result()`` (raises its error)."""
+
+    def done(self) -> bool: ...
+
+    def result(self) -> Any: ...
+
+
+class Executor(Protocol):
+    """Where jobs run (:mod:`geomprompt.cluster.executors`): at most ``slots`` at once."""
+
+    slots: int
+
+    def submit(self, job: Job, fn: Callable[..., Any], args: tuple) -> Handle: ...
+
+    def wait(self, handles: Sequence[Handle]) -> None:
+        """Return once one of ``handles`` is done."""
+        ...
+
+
 def _call(job: Job, execution: Execution) -> tuple[Callable[..., Any], tuple]:
     """What runs the job: its own call, or its call that also writes its record."""
     if execution.records is None:
@@ -210,85 +247,89 @@ def _call(job: Job, execution: Execution) -> tuple[Callable[..., Any], tuple]:
     return _call_and_record, (record, job_call(job), job.fn, job.args)
 
 
-def _ready(pending: list[Job], outcomes: dict[str, Outcome]) -> list[Job]:
+def ready(pending: Sequence[Job], outcomes: dict[str, Outcome]) -> list[Job]:
+    """The jobs of ``pending`` whose needs have all run or been reused, in list order."""
     return [j for j in pending if all(n in outcomes for n in j.needs)]
 
 
-def _ran(job: Job, result: Any, start: float, execution: Execution) -> Outcome:
+def _blocked(pending: list[Job], outcomes: dict[str, Outcome], execution: Execution) -> None:
+    """Settle as skipped every pending job that needs a failed or skipped job."""
+    changed = True
+    while changed:
+        changed = False
+        for job in list(pending):
+            lost = [n for n in job.needs if outcomes.get(n, _RAN).status in ("failed", "skipped")]
+            if lost:
+                why = ", ".join(f"{n} ({outcomes[n].status})" for n in lost)
+                outcomes[job.key] = Outcome("skipped", why=f"needs {why}")
+                execution.say(job.key, f"skipped, {outcomes[job.key].why}")
+                pending.remove(job)
+                changed = True
+
+
+_RAN = Outcome("ran")
+
+
+def _finish(job: Job, handle: Handle, start: float, execution: Execution) -> Outcome:
+    """The outcome of a finished job: ``ran`` with its result, or ``failed`` with its error."""
     seconds = time.time() - start
+    try:
+        result = handle.result()
+    except JobError as error:  # told by the executor (the job's error in another process)
+        why = str(error)
+        execution.say(job.key, f"failed after {seconds:.0f} s: {why}")
+        return Outcome("failed", why=why, seconds=seconds)
+    except Exception as error:  # the job's own error: its dependents are skipped
+        lines = [line for line in str(error).strip().splitlines() if line.strip()]
+        why = f"{type(error).__name__}: {lines[-1] if lines else ''}".strip()
+        execution.say(job.key, f"failed after {seconds:.0f} s: {why}")
+        return Outcome("failed", why=why, seconds=seconds)
     execution.say(job.key, f"finished in {seconds:.0f} s")
     return Outcome("ran", result, seconds=seconds)
 
 
-def _run_here(pending: list[Job], outcomes: dict[str, Outcome], execution: Execution) -> None:
-    """Run ``pending`` in this process, the first ready job first."""
-    while pending:
-        job = _ready(pending, outcomes)[0]
-        pending.remove(job)
-        execution.say(job.key, job.note or "running")
-        start = time.time()
-        fn, args = _call(job, execution)
-        outcomes[job.key] = _ran(job, fn(*args), start, execution)
-
-
-def _exit_with(parent: int, every_s: float = 1.0) -> None:
-    """Worker initializer: end this worker when the process that started the jobs is gone.
-
-    A killed run (SIGKILL, a closed terminal) must not leave its workers computing on: they
-    would hold the cores and write into the folder its rerun works in. The pool only notices a
-    dead parent between jobs, so a daemon thread checks the parent every ``every_s`` seconds
-    and ends the worker at once (``os._exit``: its partial outputs are what a kill leaves)."""
-    import threading
-
-    def watch() -> None:
-        while True:
-            time.sleep(every_s)
-            if os.getppid() != parent:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
-def _run_on_pool(pending: list[Job], outcomes: dict[str, Outcome], execution: Execution) -> None:
-    """Run ``pending`` on worker processes, each job as soon as its needs are done. A job's
-    exception is raised once the jobs already running have finished."""
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    n = max(1, min(execution.processes, len(pending)))
-    execution.log(f"[{execution.prefix}] running {len(pending)} jobs on {n} worker processes")
-    running: dict[Any, tuple[Job, float]] = {}
-    context = mp.get_context("spawn")
-    with ProcessPoolExecutor(n, context, initializer=_exit_with, initargs=(os.getpid(),)) as pool:
-        while pending or running:
-            for job in _ready(pending, outcomes)[: n - len(running)]:
-                pending.remove(job)
-                execution.say(job.key, job.note or "running")
-                fn, args = _call(job, execution)
-                running[pool.submit(fn, *args)] = (job, time.time())
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in finished:
-                job, start = running.pop(future)
-                try:
-                    outcomes[job.key] = _ran(job, future.result(), start, execution)
-                except BaseException:
-                    pending.clear()  # start nothing more; the with block waits for the rest
-                    raise
+def _run(
+    pending: list[Job], outcomes: dict[str, Outcome], execution: Execution, executor: Executor
+) -> None:
+    """Submit each job of ``pending`` once every job it needs has finished (the first ready
+    job first, at most ``executor.slots`` at once) and collect what becomes of it."""
+    running: dict[str, tuple[Job, Handle, float]] = {}
+    while pending or running:
+        for job in ready(pending, outcomes)[: max(0, executor.slots - len(running))]:
+            pending.remove(job)
+            execution.say(job.key, job.note or "running")
+            fn, args = _call(job, execution)
+            running[job.key] = (job, executor.submit(job, fn, args), time.time())
+        if not running:
+            break  # nothing left can start: every pending job needs a skipped one
+        executor.wait([handle for _, handle, _ in running.values()])
+        for key in [k for k, (_, handle, _) in running.items() if handle.done()]:
+            job, handle, start = running.pop(key)
+            outcomes[key] = _finish(job, handle, start, execution)
+        _blocked(pending, outcomes, execution)
 
 
 def run_jobs(jobs: Sequence[Job], execution: Execution | None = None) -> dict[str, Outcome]:
     """Run every job of ``jobs`` (in priority order) that is not skipped or reused, each after
     the jobs it needs; returns key -> :class:`Outcome`, in the order of ``jobs``.
 
-    An exception in a job is raised here (on worker processes: once the jobs already running
-    have finished); the jobs that finished before it keep their records.
+    A job that raises is ``failed`` (its error's last line in ``why``) and every job that needs
+    it ``skipped``; the other jobs run on. The jobs that finished keep their records.
     """
     execution = execution or Execution()
     check_jobs(jobs)
     outcomes = _settle(jobs, execution)
     pending = [j for j in jobs if j.key not in outcomes]
-    if execution.processes <= 0:
-        _run_here(pending, outcomes, execution)
-    elif pending:
-        _run_on_pool(pending, outcomes, execution)
+    if pending:
+        executor = execution.executor
+        if executor is None:
+            from geomprompt.cluster.executors import local_executor
+
+            n, log = execution.processes, execution.log
+            executor = local_executor(n, len(pending), log, execution.prefix)
+        try:
+            _run(pending, outcomes, execution, executor)
+        finally:
+            if execution.executor is None and hasattr(executor, "close"):
+                executor.close()
     return {j.key: outcomes[j.key] for j in jobs}

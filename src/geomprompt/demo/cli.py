@@ -2,8 +2,9 @@
 
 Its flags are the fields of :class:`DemoConfig` (:func:`geomprompt.config.add_config_arguments`):
 ``--out`` (required), ``--quick``, ``--seed``, ``--data``, ``--device``, ``--sequential``,
-``--segmenters A,B,...`` and ``--config FILE.yaml``; the resolved config is written to
-``OUT/config.yaml``.
+``--segmenters A,B,...``, where the jobs run (``--executor``, the ``--slurm-*`` and ``--*-per-run``
+flags of :class:`geomprompt.cluster.options.ClusterConfig`) and ``--config FILE.yaml``; the
+resolved config is written to ``OUT/config.yaml``.
 
 The demo has no ``--workers``: every other command's ``--workers`` is its data-loader processes,
 but the demo's jobs are themselves the parallelism (one-thread processes, one per core) and read
@@ -17,6 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
+from geomprompt.cluster.options import ClusterConfig
 from geomprompt.config import (
     add_config_arguments,
     config_from_args,
@@ -33,7 +35,7 @@ __all__ = ["DemoConfig"]
 
 
 @dataclass
-class DemoConfig:
+class DemoConfig(ClusterConfig):
     """``geomprompt demo``: generate scenes, train two small segmenters, run the paper's plan at
     demo scale on them, write ``report.md`` and ``results.json``."""
 
@@ -58,6 +60,7 @@ class DemoConfig:
     )
 
     def check(self) -> None:
+        self.check_cluster()
         check_segmenters(self.segmenters)
 
 
@@ -73,7 +76,9 @@ def _run(args: argparse.Namespace) -> int:
     check_demo_inputs(cfg.out, cfg.data)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     write_config(cfg, Path(cfg.out) / "config.yaml")
-    run_demo(**{**dataclasses.asdict(cfg), "segmenters": tuple(cfg.segmenters)})
+    own = {f.name for f in dataclasses.fields(ClusterConfig)}
+    given = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in own}
+    run_demo(**given, segmenters=tuple(cfg.segmenters), cluster=ClusterConfig.of(cfg))
     return 0
 
 

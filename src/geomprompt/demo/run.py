@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from geomprompt.cluster.options import ClusterConfig
 from geomprompt.demo.plan import (
     FULL,
     QUICK,
@@ -57,6 +58,7 @@ def run_demo(
     sequential: bool = False,
     segmenters: tuple[str, ...] = SEGMENTERS,
     plan: DemoPlan | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> dict[str, Any]:
     """Run the demo into ``out``; returns what ``results.json`` holds.
 
@@ -71,11 +73,17 @@ def run_demo(
         sequential: run the jobs one after the other in this process.
         segmenters: registered segmenter names (default: :data:`SEGMENTERS`).
         plan: sizes and schedules (default: :data:`QUICK` or :data:`FULL`).
+        cluster: where the jobs run (default: this machine); their submitit folders are under
+            ``out/jobs/``. Checked, with what its executor needs here, before any work.
     """
     from geomprompt import runtime
+    from geomprompt.cluster.executors import plan_executor
 
     plan = plan or (QUICK if quick else FULL)
     check_demo_inputs(out, data)
+    cluster = cluster or ClusterConfig()
+    processes = 0 if sequential else (os.cpu_count() or 1)
+    executor = plan_executor(cluster, Path(out) / "jobs", max(1, processes))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
@@ -99,8 +107,11 @@ def run_demo(
             args = (out, plan, seed)
             made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
     jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
-    processes = 0 if sequential else (os.cpu_count() or 1)
-    done = run_jobs(jobs, Execution(processes, records=out / "jobs"))  # reuses finished jobs
+    execution = Execution(processes, records=out / "jobs", executor=executor)
+    done = run_jobs(jobs, execution)  # reuses finished jobs
+    failed = [f"{k}: {o.why}" for k, o in done.items() if o.status in ("failed", "skipped")]
+    if failed:
+        raise RuntimeError("demo jobs did not finish (rerun to go on):\n  " + "\n  ".join(failed))
     results: dict[str, Any] = {"segmenters": made.segmenters, "plan": dataclasses.asdict(plan)}
     results.update(seed=seed, data=str(data))
     _collect(made, demo, segmenters, done, first)

@@ -2,8 +2,10 @@
 
 ``--list`` lists the experiments, ``--print`` writes the plan as a shell script to stdout, and
 without either it runs the plan resumably (see :mod:`geomprompt.reproduce.runner`), one run after
-the other or, with ``--jobs N``, up to N runs at once on worker processes. The flags are the
-fields of :class:`ReproduceConfig` (``--config FILE`` reads them from YAML).
+the other or, with ``--jobs N``, up to N runs at once on worker processes, or with ``--executor
+slurm`` as sbatch jobs through submitit (``docs/cluster.md``); ``--status OUT`` says what became
+of each run. The flags are the fields of :class:`ReproduceConfig` (``--config FILE`` reads them
+from YAML).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
+from geomprompt.cluster.options import ClusterConfig
 from geomprompt.config import (
     add_config_arguments,
     config_from_args,
@@ -30,7 +33,7 @@ __all__ = ["ReproduceConfig", "plan_from_config"]
 
 
 @dataclass
-class ReproduceConfig:
+class ReproduceConfig(ClusterConfig):
     """``geomprompt reproduce``: every training, evaluation and sweep of the paper."""
 
     data: str | None = data_field(
@@ -80,7 +83,8 @@ class ReproduceConfig:
 
     def check(self) -> None:
         """An empty ``--experiments`` plans nothing: an error (see
-        :func:`geomprompt.config.check_config`)."""
+        :func:`geomprompt.config.check_config`); the cluster settings as SLURM reads them."""
+        self.check_cluster()
         if not self.experiments:
             raise ValueError(
                 f"--experiments: expected at least one experiment, e.g. {', '.join(EXPERIMENTS)} "
@@ -136,6 +140,12 @@ def _add(p: argparse.ArgumentParser) -> None:
     what.add_argument(
         "--print", action="store_true", help="write the plan as a shell script to stdout"
     )
+    what.add_argument(
+        "--status",
+        metavar="OUT",
+        help="what became of each run of the plan in OUT: waiting, queued, running, finished, "
+        "failed (its log's last lines, the command to rerun it), requeued N times",
+    )
 
 
 def list_experiments() -> str:
@@ -162,6 +172,11 @@ def _run(args: argparse.Namespace) -> int:
     if args.list:
         print(list_experiments())
         return 0
+    if args.status:
+        from geomprompt.cluster.status import format_status, plan_status
+
+        print(format_status(plan_status(args.status)))
+        return 0
     cfg = config_from_args(args, ReproduceConfig)
     if args.print:
         sys.stdout.write(plan_from_config(cfg).script())
@@ -173,14 +188,17 @@ def _run(args: argparse.Namespace) -> int:
 
     plan = plan_from_config(cfg)
     print(f"[reproduce] {plan.summary()} -> {plan.out}")
-    status = run_plan(plan, jobs=cfg.jobs, log=lambda line: print(line, flush=True))
+    status = run_plan(plan, jobs=cfg.jobs, log=lambda line: print(line, flush=True), cluster=cfg)
     skipped = [f"  {name}: {why}" for name, why in status.items() if why.startswith("skipped")]
+    failed = [f"  {name}: {why}" for name, why in status.items() if why.startswith("failed")]
     ran = sum(1 for v in status.values() if v == "ran")
     done = sum(1 for v in status.values() if v == "done")
-    print(f"[reproduce] {ran} ran, {done} were done, {len(skipped)} skipped")
-    if skipped:
-        print("\n".join(skipped))
-    return 0
+    print(f"[reproduce] {ran} ran, {done} were done, {len(skipped)} skipped, {len(failed)} failed")
+    if skipped or failed:
+        print("\n".join(skipped + failed))
+    if failed:
+        print(f"[reproduce] `geomprompt reproduce --status {plan.out}` shows their logs")
+    return 1 if failed else 0
 
 
 COMMANDS = {

@@ -13,9 +13,10 @@ When is a run done?
 A finished run made with other settings than the plan's (its ``config.yaml`` /
 ``.config.yaml``) is an error, raised before anything runs, never reused silently. Runs that
 need a flag that was not given, or a run that was skipped, are skipped with a message. The runs
-are the jobs of :func:`geomprompt.jobs.run_jobs`: in this process one after the other (``jobs=1``)
-or on up to ``jobs`` worker processes, each as soon as the runs it needs are done; the report is
-written last, in this process. The library functions are called in the process that runs the job
+are the jobs of :func:`geomprompt.jobs.run_jobs`: in this process one after the other (``jobs=1``),
+on up to ``jobs`` worker processes, or as submitit jobs on SLURM (:mod:`geomprompt.cluster`),
+each as soon as the runs it needs are done; the report is written last, in this process. A run
+that fails is reported with its error and every run that needs it is skipped. The library functions are called in the process that runs the job
 (``train_prompt``, ``run_eval``, ``run_sweep_config``, ``write_report``); training on several
 processes (``nproc_per_node > 1``) runs ``torchrun`` as a child process.
 """
@@ -23,6 +24,7 @@ processes (``nproc_per_node > 1``) runs ``torchrun`` as a child process.
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 from collections.abc import Callable
@@ -30,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from geomprompt.cluster.options import ClusterConfig
 from geomprompt.jobs import Execution, Job, Outcome, run_jobs
 from geomprompt.reproduce.plan import Plan, Run
 
@@ -146,27 +149,33 @@ Override = Callable[[Run, str], Any]
 
 @dataclass(frozen=True)
 class RunCall:
-    """One run of a plan as a job: the run, its :func:`run_state` when the plan started, the
-    processes per training, and the torch threads of the process running it (0: as they are)."""
+    """One run of a plan as a job: the run, the processes per training, and the torch threads
+    of the process running it (0: as they are)."""
 
     run: Run
-    state: str
     nproc_per_node: int = 1
     threads: int = 0
 
 
 def execute(call: RunCall, override: Override | None = None) -> None:
-    """Run ``call.run`` (a job of :func:`run_plan`) and check that it left a finished output."""
+    """Run ``call.run`` (a job of :func:`run_plan`) and check that it left a finished output.
+
+    Its :func:`run_state` is read when it starts, so a job requeued after a preemption (or
+    started again by a rerun) resumes a training from its last checkpoint."""
     run = call.run
     if call.threads:
         import torch
 
         torch.set_num_threads(call.threads)
+    state = run_state(run)
+    if state == "done":  # requeued after it had finished
+        return
     if override is not None:
-        override(run, call.state)
+        override(run, state)
     else:
-        run_command(run.kind, run.config, call.state, call.nproc_per_node)
-    if run_state(run) != "done":
+        run_command(run.kind, run.config, state, call.nproc_per_node)
+    rank = int(os.environ.get("RANK", "0"))  # the other ranks of a training may end first
+    if rank == 0 and run_state(run) != "done":
         raise RuntimeError(f"{run.name} ran but left no finished output in {run.path}")
 
 
@@ -183,7 +192,7 @@ def _job(run: Run, plan: Plan, threads: int, executors: dict[str, Override]) -> 
             + "; ".join(different)
             + "): pass another --out, or remove it to redo it"
         )
-    call = RunCall(run, state, plan.nproc_per_node, threads)
+    call = RunCall(run, plan.nproc_per_node, threads)
     what = {"resume": "resuming", "restart": "starting over"}.get(state, "running")
     return Job(
         run.name,
@@ -192,6 +201,7 @@ def _job(run: Run, plan: Plan, threads: int, executors: dict[str, Override]) -> 
         run.needs,
         finished=str(run.path) if state == "done" else "",
         note=f"{what}: {run.command(plan.nproc_per_node)}",
+        distributed=run.kind in ("train", "train-segmenter"),
     )
 
 
@@ -218,9 +228,10 @@ def _report_job(run: Run, ran_any: bool, executors: dict[str, Override]) -> Job:
 
 
 def _status(outcome: Outcome) -> str:
-    """``done`` (already), ``ran`` or ``skipped: <why>``, as :func:`run_plan` says it."""
-    if outcome.status == "skipped":
-        return f"skipped: {outcome.why}"
+    """``done`` (already), ``ran``, ``skipped: <why>`` or ``failed: <why>``, as
+    :func:`run_plan` says it."""
+    if outcome.status in ("skipped", "failed"):
+        return f"{outcome.status}: {outcome.why}"
     return "done" if outcome.status == "reused" else "ran"
 
 
@@ -228,7 +239,7 @@ def _write_report(
     run: Run, ran_any: bool, execution: Execution, executors: dict[str, Override]
 ) -> str:
     """Run the ``report`` run in this process; returns its :func:`run_plan` status."""
-    here = dataclasses.replace(execution, processes=0)
+    here = dataclasses.replace(execution, processes=0, executor=None)
     outcome = run_jobs([_report_job(run, ran_any, executors)], here)[run.name]
     if outcome.status != "ran":
         return _status(outcome)
@@ -242,36 +253,56 @@ def run_plan(
     jobs: int = 1,
     log: Callable[[str], None] = print,
     executors: dict[str, Override] | None = None,
+    cluster: ClusterConfig | None = None,
 ) -> dict[str, str]:
     """Run what of ``plan`` is not done yet and write the report at the end.
 
     Args:
         plan: the plan.
-        jobs: runs at a time: 1 runs them in this process, one after the other, in plan order;
-            N runs up to N at once on worker processes, each with ``cores // N`` torch threads,
-            each run as soon as the runs it needs are done (trainings first, then sweeps, then
-            evaluations, in plan order within each).
+        jobs: runs at a time on this machine: 1 runs them in this process, one after the
+            other, in plan order; N runs up to N at once on worker processes (or submitit-local
+            jobs), each with ``cores // N`` torch threads, each run as soon as the runs it
+            needs are done (trainings first, then sweeps, then evaluations, in plan order
+            within each).
         log: where progress lines go.
         executors: ``kind -> fn(run, state)`` replacing how a kind runs (for tests and demos;
-            module-level functions when ``jobs > 1``).
+            module-level functions when the runs leave this process).
+        cluster: where the runs run (:class:`geomprompt.cluster.options.ClusterConfig`;
+            default: this machine). Checked, with what its executor needs here, before any run
+            starts. Each submitted run has its folder under ``OUT/jobs/``.
 
     Returns:
-        Run name -> ``done`` (already), ``ran``, ``skipped: <why>``, in plan order.
+        Run name -> ``done`` (already), ``ran``, ``skipped: <why>`` or ``failed: <why>``, in
+        plan order.
     """
     from geomprompt import runtime
+    from geomprompt.cluster.executors import plan_executor
+    from geomprompt.cluster.status import write_outcomes, write_plan_index
 
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
+    cluster = cluster or ClusterConfig()
+    if cluster.executor != "local" and plan.nproc_per_node > 1:
+        raise ValueError(
+            f"--nproc-per-node {plan.nproc_per_node} runs torchrun on this machine; with "
+            f"--executor {cluster.executor} give the GPUs of a training as --gpus-per-run"
+        )
+    executor = plan_executor(cluster, plan.out / "jobs", jobs)
     executors = dict(executors or {})
     plan.out.mkdir(parents=True, exist_ok=True)
     (plan.out / "plan.sh").write_text(plan.script())
-    threads = max(1, runtime.cpu_cores() // jobs) if jobs > 1 else 0
+    parallel = jobs > 1 or executor is not None
+    threads = max(1, runtime.cpu_cores() // jobs) if jobs > 1 and executor is None else 0
     work = [_job(r, plan, threads, executors) for r in plan.runs if r.kind != "report"]
-    if jobs > 1:  # the long runs first keeps every process busy to the end
+    if parallel:  # the long runs first keeps every process busy to the end
         kinds = {r.name: r.kind for r in plan.runs}
         work.sort(key=lambda job: _START_ORDER[kinds[job.key]])
-    execution = Execution(processes=0 if jobs == 1 else jobs, log=log, prefix="reproduce")
-    status = {key: _status(o) for key, o in run_jobs(work, execution).items()}
+    write_plan_index(plan, cluster.executor)
+    processes = 0 if jobs == 1 else jobs
+    execution = Execution(processes, log=log, prefix="reproduce", executor=executor)
+    outcomes = run_jobs(work, execution)
+    write_outcomes(plan.out, outcomes)
+    status = {key: _status(o) for key, o in outcomes.items()}
     ran_any = "ran" in status.values()
     for run in plan.runs:
         if run.kind == "report":

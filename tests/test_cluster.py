@@ -1,0 +1,257 @@
+"""A plan's runs through submitit: the graph's order, failures, preemption and requeue, SLURM's
+sbatch options and environment, ``--status``, and the settings refused before anything is
+submitted.
+
+No cluster here: submitit's own ``LocalExecutor`` runs the preempted plan (real subprocesses,
+real pickling, real signals), and ``tests/fake_slurm.py`` puts ``sbatch``, ``srun``, ``sacct``,
+``squeue``, ``scancel`` and ``scontrol`` on ``PATH`` that run the submitted script here and
+answer as SLURM does.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from fake_runs import fake_run
+from geomprompt.cli import main
+from geomprompt.cluster.executors import job_folder
+from geomprompt.cluster.options import ClusterConfig, slurm_minutes
+from geomprompt.cluster.status import format_status, plan_status
+from geomprompt.reproduce import Segmenter, build_plan, paper_segmenters, run_plan
+from helpers import write_tiny_dataset
+
+pytest.importorskip("submitit")
+
+TESTS = Path(__file__).parent
+
+
+@pytest.fixture
+def job_env(monkeypatch):
+    """Job processes import this file's functions (submitit pickles them by reference)."""
+    path = os.environ.get("PYTHONPATH", "")
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(TESTS), path) if p))
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture
+def fake_slurm(tmp_path, monkeypatch, job_env) -> Path:
+    """The fake SLURM first on ``PATH``; returns its state folder."""
+    import fake_slurm
+
+    state = tmp_path / "slurm-state"
+    fake_slurm.install(tmp_path / "bin", state)
+    monkeypatch.setenv("PATH", f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}")
+    return state
+
+
+FAKE = {kind: fake_run for kind in ("train", "eval", "sweep")}
+
+
+def _paper_plan(tmp_path: Path, out: Path):
+    data = write_tiny_dataset(tmp_path / "SUNRGBD", n_train=4, n_test=2, size=(16, 16))
+    ckpt = tmp_path / "SUNRGBD_DFormer_Base.pth"
+    ckpt.write_bytes(b"not a real checkpoint")
+    segs = paper_segmenters({"dformer": str(ckpt)})
+    return build_plan(out, data, segs, ["main", "recovery"], report=False)
+
+
+# ------------------------------------------------------------------- fake SLURM
+def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch, capsys) -> None:
+    """The sbatch script carries what was asked for; a run starts only after the runs it
+    needs have finished; a failed run marks its dependents skipped with the reason and shows
+    in ``--status`` with its log and rerun command; the same command again runs only what is
+    left."""
+    calls = tmp_path / "calls.jsonl"
+    monkeypatch.setenv("GP_TEST_CALLS", str(calls))
+    out = tmp_path / "out"
+    plan = _paper_plan(tmp_path, out)
+    recovery = "runs/dformer_base/recovery"
+    monkeypatch.setenv("GP_TEST_FAIL", recovery)
+    cluster = ClusterConfig(
+        executor="slurm", slurm_partition="gpu", slurm_account="lab", slurm_qos="high",
+        gpus_per_run=1, cpus_per_run=4, mem_per_run="32G", time_per_run="1:30:00",
+        slurm_extra=["constraint=a100", "exclusive=user"],
+    )  # fmt: skip
+    lines: list[str] = []
+    status = run_plan(plan, log=lines.append, executors=FAKE, cluster=cluster)
+    sweep = "sweeps/dformer_base/robustness"
+    assert status[recovery].startswith("failed: RuntimeError: ") and "planted" in status[recovery]
+    assert status[sweep] == f"skipped: needs {recovery} (failed)"
+    ran = {c["name"]: c for c in map(json.loads, calls.read_text().splitlines())}
+    assert sorted(ran) == sorted(n for n, s in status.items() if s == "ran") and len(ran) == 4
+    for name, call in ran.items():
+        for need in plan.get(name).needs:
+            assert call["start"] >= ran[need]["end"], (name, need)
+
+    train = job_folder(out / "jobs", "runs/dformer_base/geomprompt")
+    (script,) = train.glob("*_submission.sh")
+    text = script.read_text()
+    for option in (
+        "--partition=gpu", "--account=lab", "--qos=high", "--gpus-per-node=1",
+        "--ntasks-per-node=1", "--cpus-per-task=4", "--mem=32G", "--time=90",
+        "--constraint=a100", "--exclusive=user", "--signal=USR2@90", "--nodes=1",
+    ):  # fmt: skip
+        assert f"#SBATCH {option}\n" in text, (option, text)
+    assert f"--output={train}/%j_0_log.out" in text
+    print(f"\n--- {script.name}\n{text}")  # noqa: T201 (shown with -s)
+
+    table = format_status(plan_status(out))
+    print(table)  # noqa: T201
+    assert "planted" in table and f"rerun: {plan.get(recovery).command()}" in table
+    assert "| RuntimeError: runs/dformer_base/recovery: CUDA out of memory (planted)" in table
+    row = {r.name: r for r in plan_status(out)}
+    assert row[recovery].state == "failed" and row[sweep].state == "skipped"
+    assert row["runs/dformer_base/geomprompt"].state == "finished"
+
+    monkeypatch.delenv("GP_TEST_FAIL")
+    calls.unlink()
+    again = run_plan(plan, log=lines.append, executors=FAKE, cluster=cluster)
+    rerun = [c["name"] for c in map(json.loads, calls.read_text().splitlines())]
+    assert rerun == [recovery, sweep]
+    assert {v for k, v in again.items() if k not in rerun and not v.startswith("skipped")} == {
+        "done"
+    }
+    assert {r.state for r in plan_status(out) if r.state != "skipped"} == {"finished"}
+
+
+# ------------------------------------------------------ preemption (LocalExecutor)
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            if int(stat.read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(stat.parent.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    return out
+
+
+def _preempt_when_checkpointed(run_path: Path, folder: Path, done: list) -> None:
+    """Send SIGUSR2 (SLURM's preemption signal for submitit) to the training's task once it
+    has written its first checkpoint."""
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        record = folder / "submitted.json"
+        if (run_path / "last" / "trainer_state.pt").exists() and record.exists():
+            controller = int(json.loads(record.read_text())["job_id"])
+            for task in _children(controller):
+                os.kill(task, signal.SIGUSR2)
+                done.append(task)
+            return
+        time.sleep(0.02)
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path, job_env):
+    from geomprompt.models import create_model
+    from geomprompt.models.io import save_pretrained
+
+    data = write_tiny_dataset(tmp_path / "data", n_train=6, n_test=2, size=(32, 32))
+    torch.manual_seed(0)
+    seg = create_model("dformer_tiny", num_classes=4, decoder_channels=32)
+    save_pretrained(seg, tmp_path / "seg", task="segmenter")
+    overrides = {
+        "train": {
+            "epochs": 8, "batch_size": 2, "effective_batch": 4, "crop": "32x32", "scales": [1.0],
+            "encoder": "vit_tiny_patch16_224", "image_size": 32, "warmup_epochs": 0,
+            "val_fraction": 0.34, "workers": 0, "device": "cpu", "checkpoint_every": 0,
+            "progress": False,
+        },
+        "eval": {"workers": 0, "device": "cpu", "progress": False, "examples": 0},
+    }  # fmt: skip
+    segs = [Segmenter("dformer", "dformer_tiny", str(tmp_path / "seg"))]
+
+    def plan(out: Path):
+        return build_plan(out, data, segs, ["main"], overrides=overrides, report=False)
+
+    ref = plan(tmp_path / "ref")
+    run_plan(ref, log=lambda _: None)  # uninterrupted, in this process
+    out = tmp_path / "out"
+    preempted = plan(out)
+    train = next(r for r in preempted.runs if r.kind == "train")
+    folder = job_folder(out / "jobs", train.name)
+    signalled: list[int] = []
+    watcher = threading.Thread(
+        target=_preempt_when_checkpointed, args=(train.path, folder, signalled), daemon=True
+    )
+    watcher.start()
+    cluster = ClusterConfig(executor="submitit-local", gpus_per_run=0)
+    status = run_plan(preempted, log=lambda _: None, cluster=cluster, jobs=2)
+    watcher.join(5)
+    assert signalled, "the training ended before its first checkpoint was seen"
+    assert {v for v in status.values() if not v.startswith("skipped")} == {"ran"}, status
+    assert len((folder / "requeues").read_text().splitlines()) == 1
+    (log,) = folder.glob("*_0_log.err")
+    assert "this job is preempted" in log.read_text() and "Requeued job" in log.read_text()
+    worst = 0.0
+    for name in ("model.safetensors", "ema.safetensors"):
+        a = load_file(str(ref.get(train.name).path / "last" / name))
+        b = load_file(str(train.path / "last" / name))
+        assert a.keys() == b.keys()
+        worst = max([worst, *((a[k].double() - b[k].double()).abs().max().item() for k in a)])
+    print(f"\nmax |weight difference| to the uninterrupted run: {worst}")  # noqa: T201
+    assert worst == 0.0
+    for run in (r for r in preempted.runs if r.kind == "eval" and r.path.is_file()):
+        mine = json.loads(run.path.read_text())
+        theirs = json.loads(ref.get(run.name).path.read_text())
+        assert mine["miou"] == theirs["miou"], run.name
+    table = format_status(plan_status(out))
+    print(table)  # noqa: T201
+    assert f"{train.name}  finished" in table and "1 time" in table
+
+
+# ------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    ("flags", "said"),
+    [
+        (["--executor", "pbs"], "invalid choice: 'pbs'"),
+        (["--slurm-partition", ""], "--slurm-partition '': expected a SLURM name"),
+        (["--slurm-account", "my lab"], "--slurm-account 'my lab': expected a SLURM name"),
+        (["--gpus-per-run", "-1"], "--gpus-per-run -1: expected a whole number >= 0"),
+        (["--nodes-per-run", "0"], "--nodes-per-run 0: expected a whole number >= 1"),
+        (["--mem-per-run=-4G"], "--mem-per-run '-4G': expected a size in SLURM's format"),
+        (["--time-per-run=-10"], "--time-per-run '-10': expected one of SLURM's time"),
+        (["--time-per-run", "1:2:3:4"], "--time-per-run '1:2:3:4': expected one of SLURM's"),
+        (["--time-per-run", "0"], "--time-per-run '0': expected a time above zero"),
+        (["--slurm-extra", "constraint"], "--slurm-extra 'constraint': expected KEY=VALUE"),
+        (["--slurm-extra", "time=5"], "--slurm-extra 'time=5': time is set by --time-per-run"),
+    ],
+)
+def test_settings_slurm_would_refuse_are_errors(flags, said, capsys) -> None:
+    try:
+        code = main(["reproduce", "--print", *flags])
+    except SystemExit as stop:  # argparse's own refusal of a choice
+        code = stop.code
+    assert code == 2
+    assert said in capsys.readouterr().err
+
+
+def test_slurm_time_formats() -> None:
+    assert [slurm_minutes(t) for t in ("90", "90:30", "1:30:00", "2-0", "1-2:30", "1-0:0:1")] == [
+        90, 91, 90, 2880, 1590, 1441,
+    ]  # fmt: skip
+
+
+def test_executor_needs_are_checked_before_anything_is_submitted(tmp_path, monkeypatch) -> None:
+    plan = _paper_plan(tmp_path, tmp_path / "out")
+    monkeypatch.setitem(sys.modules, "submitit", None)  # as if never installed
+    with pytest.raises(ModuleNotFoundError, match=r"submitit is not installed.*\[cluster\]"):
+        run_plan(plan, executors=FAKE, cluster=ClusterConfig(executor="slurm"))
+    monkeypatch.delitem(sys.modules, "submitit")
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    with pytest.raises(ValueError, match="sbatch, srun, sacct not found on PATH"):
+        run_plan(plan, executors=FAKE, cluster=ClusterConfig(executor="slurm"))
+    with pytest.raises(ValueError, match="--nproc-per-node 2 runs torchrun"):
+        plan.nproc_per_node = 2
+        run_plan(plan, executors=FAKE, cluster=ClusterConfig(executor="submitit-local"))
+    assert not (tmp_path / "out").exists()
