@@ -7,8 +7,9 @@ demo's margins).
 
 import dataclasses
 import json
-import operator
 import shlex
+import time
+from pathlib import Path
 
 import pytest
 
@@ -251,15 +252,54 @@ def test_scheduler_runs_every_job_once_after_its_needs():
     assert calls == ["a", "b", "c", "d"]  # the first ready job in list order goes first
 
 
-def test_scheduler_process_pool():
-    jobs = [
-        Job(f"j{i}", operator.mul, (i, 10), needs=(f"j{i - 1}",) if i else ()) for i in range(3)
-    ]
-    jobs.append(Job("free", operator.add, (1, 2)))
+def _after(folder: str, need: str, key: str, value: int) -> int:
+    """A job that reads what the job it needs wrote (an error when that is not there yet)."""
+    time.sleep(0.2)  # long enough for a job started too early to be seen
+    if need and not (Path(folder) / need).is_file():
+        raise RuntimeError(f"{key} started before {need} had finished")
+    (Path(folder) / key).write_text(str(value))
+    return value
+
+
+def test_scheduler_process_pool_starts_each_job_after_its_needs(tmp_path):
+    """On two worker processes, listed last first: each job of the chain reads its need's
+    output, so one started before its need has finished fails."""
+    chain = [
+        Job(f"j{i}", _after, (str(tmp_path), f"j{i - 1}" if i else "", f"j{i}", 10 * i),
+            needs=(f"j{i - 1}",) if i else ())
+        for i in range(3)
+    ]  # fmt: skip
+    jobs = [*reversed(chain), Job("free", _after, (str(tmp_path), "", "free", 3))]
     done = run_jobs(jobs, Execution(processes=2, log=lambda _: None))
-    assert {k: o.result for k, o in done.items()} == {
-        "j0": 0, "j1": 10, "j2": 20, "free": 3
+    assert {k: (o.status, o.result, o.why) for k, o in done.items()} == {
+        "j2": ("ran", 20, ""), "j1": ("ran", 10, ""), "j0": ("ran", 0, ""), "free": ("ran", 3, "")
     }  # fmt: skip
+
+
+def _fails_while(flag: str, value: int) -> int:
+    if Path(flag).exists():
+        raise RuntimeError("planted failure")
+    return value
+
+
+def test_records_of_jobs_that_are_not_reused_are_deleted(tmp_path):
+    """A job whose need changed loses its record, also when it then fails: else the next run
+    would reuse it although it never ran after its need's new output."""
+    records, flag = tmp_path / "records", tmp_path / "fail"
+    quiet = Execution(records=records, log=lambda _: None)
+
+    def plan(a: int) -> list[Job]:
+        return [Job("a", _fails_while, (str(tmp_path / "never"), a)),
+                Job("b", _fails_while, (str(flag), 2), needs=("a",))]  # fmt: skip
+
+    assert {o.status for o in run_jobs(plan(1), quiet).values()} == {"ran"}
+    flag.write_text("")
+    changed = run_jobs(plan(5), quiet)  # a changed: b runs again, and fails
+    assert (changed["a"].status, changed["b"].status) == ("ran", "failed")
+    assert changed["b"].why == "RuntimeError: planted failure"
+    flag.unlink()
+    again = run_jobs(plan(5), quiet)
+    assert (again["a"].status, again["b"].status) == ("reused", "ran")
 
 
 def test_scheduler_rejects_bad_graphs():
