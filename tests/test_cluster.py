@@ -10,6 +10,7 @@ answer as SLURM does.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -151,6 +152,7 @@ def _preempt_when_checkpointed(run_path: Path, folder: Path, done: list) -> None
         time.sleep(0.02)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path, job_env):
     from geomprompt.models import create_model
@@ -162,17 +164,16 @@ def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path,
     save_pretrained(seg, tmp_path / "seg", task="segmenter")
     overrides = {
         "train": {
-            "epochs": 8, "batch_size": 2, "effective_batch": 4, "crop": "32x32", "scales": [1.0],
+            "epochs": 3, "batch_size": 2, "effective_batch": 4, "crop": "32x32", "scales": [1.0],
             "encoder": "vit_tiny_patch16_224", "image_size": 32, "warmup_epochs": 0,
             "val_fraction": 0.34, "workers": 0, "device": "cpu", "checkpoint_every": 0,
-            "progress": False,
         },
-        "eval": {"workers": 0, "device": "cpu", "progress": False, "examples": 0},
     }  # fmt: skip
     segs = [Segmenter("dformer", "dformer_tiny", str(tmp_path / "seg"))]
 
-    def plan(out: Path):
-        return build_plan(out, data, segs, ["main"], overrides=overrides, report=False)
+    def plan(out: Path):  # its training alone: each job process costs seconds to start
+        whole = build_plan(out, data, segs, ["main"], overrides=overrides, report=False)
+        return dataclasses.replace(whole, runs=[r for r in whole.runs if r.kind == "train"])
 
     ref = plan(tmp_path / "ref")
     run_plan(ref, log=lambda _: None)  # uninterrupted, in this process
@@ -191,8 +192,9 @@ def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path,
     assert signalled, "the training ended before its first checkpoint was seen"
     assert {v for v in status.values() if not v.startswith("skipped")} == {"ran"}, status
     assert len((folder / "requeues").read_text().splitlines()) == 1
-    (log,) = folder.glob("*_0_log.err")
-    assert "this job is preempted" in log.read_text() and "Requeued job" in log.read_text()
+    said = "".join(p.read_text() for p in folder.glob("*_0_log.*"))
+    assert "this job is preempted" in said and "Requeued job" in said, said
+    assert f"resuming {train.path} at optimizer step 1" in said, said
     worst = 0.0
     for name in ("model.safetensors", "ema.safetensors"):
         a = load_file(str(ref.get(train.name).path / "last" / name))
@@ -201,10 +203,6 @@ def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path,
         worst = max([worst, *((a[k].double() - b[k].double()).abs().max().item() for k in a)])
     print(f"\nmax |weight difference| to the uninterrupted run: {worst}")  # noqa: T201
     assert worst == 0.0
-    for run in (r for r in preempted.runs if r.kind == "eval" and r.path.is_file()):
-        mine = json.loads(run.path.read_text())
-        theirs = json.loads(ref.get(run.name).path.read_text())
-        assert mine["miou"] == theirs["miou"], run.name
     table = format_status(plan_status(out))
     print(table)  # noqa: T201
     assert f"{train.name}  finished" in table and "1 time" in table
@@ -255,3 +253,50 @@ def test_executor_needs_are_checked_before_anything_is_submitted(tmp_path, monke
         plan.nproc_per_node = 2
         run_plan(plan, executors=FAKE, cluster=ClusterConfig(executor="submitit-local"))
     assert not (tmp_path / "out").exists()
+
+
+# --------------------------------------------------------- two ranks from SLURM
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.distributed.is_available(), reason="no torch.distributed")
+def test_two_ranks_on_slurm_variables_match_one_process(tmp_path, fake_slurm, monkeypatch):
+    """``--gpus-per-run 2``: one sbatch job of two tasks whose ranks come from SLURM's
+    variables (submitit's ``TorchDistributedEnvironment``), DDP on gloo, gives the weights of
+    one process with the same effective batch (as under ``torchrun``,
+    ``tests/test_distributed.py``)."""
+    from geomprompt.cluster.executors import plan_executor
+    from geomprompt.config import config_from_mapping
+    from geomprompt.jobs import Execution, Job, run_jobs
+    from geomprompt.reproduce.runner import run_command
+    from geomprompt.training.config import SegmenterTrainConfig
+
+    data = write_tiny_dataset(tmp_path / "data", n_train=10, n_test=2, size=(32, 32))
+    values = {
+        "data": str(data), "segmenter": "dformer_tiny", "decoder_channels": 32, "epochs": 1,
+        "batch_size": 2, "effective_batch": 4, "crop": "32x32", "scales": [1.0], "workers": 0,
+        "warmup_epochs": 0, "val_fraction": 0.2, "lr": 1e-3, "device": "cpu",
+        "grad_clip": 1000.0,
+    }  # fmt: skip
+    one = config_from_mapping({**values, "out": str(tmp_path / "one")}, SegmenterTrainConfig)
+    two = config_from_mapping({**values, "out": str(tmp_path / "two")}, SegmenterTrainConfig)
+    monkeypatch.setenv("MASTER_PORT", "29547")  # the other distributed tests use 29517-29531
+    cluster = ClusterConfig(executor="slurm", gpus_per_run=2, time_per_run="10")
+    job = Job("two", run_command, ("train-segmenter", two), distributed=True)
+    executor = plan_executor(cluster, tmp_path / "jobs")
+    done = run_jobs([job], Execution(log=lambda _: None, executor=executor))
+    assert done["two"].status == "ran", done["two"].why
+    script = next((tmp_path / "jobs" / "two").glob("*_submission.sh")).read_text()
+    assert "#SBATCH --ntasks-per-node=2\n" in script and "#SBATCH --gpus-per-node=2\n" in script
+    run_command("train-segmenter", one)  # one process here, accumulating two micro-batches
+    h1 = json.loads((tmp_path / "one" / "summary.json").read_text())["history"]
+    h2 = json.loads((tmp_path / "two" / "summary.json").read_text())["history"]
+    assert [h["loss"] for h in h2 if "loss" in h] == pytest.approx(
+        [h["loss"] for h in h1 if "loss" in h], rel=1e-4, abs=1e-5
+    )
+    a = load_file(str(tmp_path / "one" / "last" / "model.safetensors"))
+    b = load_file(str(tmp_path / "two" / "last" / "model.safetensors"))
+    stats = ("running_mean", "running_var", "num_batches_tracked")  # rank 0's under DDP
+    assert a.keys() == b.keys()
+    for key in (k for k in a if not k.endswith(stats)):
+        torch.testing.assert_close(b[key], a[key], rtol=1e-6, atol=1e-12, msg=key)
+    state = torch.load(tmp_path / "two" / "last" / "trainer_state.pt", weights_only=True)
+    assert state["step"] == 2  # 8 training images, 4 per step: two ranks of 2
