@@ -7,7 +7,8 @@ on ``PATH``); each runs this file with the tool's name. State lives in ``$FAKE_S
 ``ID.tasks`` (the pids of its tasks, for ``scancel --signal``).
 
 - ``sbatch SCRIPT``: reads its ``#SBATCH`` lines, prints ``Submitted batch job ID`` and runs the
-  script in the background (``run``) with SLURM's variables; the job is ``RUNNING``, then
+  script in the background (``run``) with SLURM's variables; the job is ``PENDING`` while a file
+  ``hold`` is in the state folder, then ``RUNNING``, then
   ``COMPLETED`` or ``FAILED`` by its exit code, or ``REQUEUED`` and run again after
   ``scontrol requeue``.
 - ``srun ... --output O --error E CMD``: ``--ntasks-per-node`` tasks of CMD with
@@ -95,6 +96,8 @@ def run(args: list[str]) -> int:
         "SLURM_NODEID": "0",
         "SLURM_JOB_NODELIST": "localhost",
     }
+    while (_state() / "hold").exists():  # a full cluster: the job waits in the queue
+        time.sleep(0.1)
     while True:
         _save(jid, State="RUNNING", start=time.time(), requeue=False)
         code = subprocess.call(["bash", str(_state() / f"{jid}.sh")], env=env)

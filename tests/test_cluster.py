@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -25,7 +26,7 @@ from safetensors.torch import load_file
 
 from fake_runs import fake_run
 from geomprompt.cli import main
-from geomprompt.cluster.executors import job_folder
+from geomprompt.cluster.executors import job_folder, requeues
 from geomprompt.cluster.options import ClusterConfig, slurm_minutes
 from geomprompt.cluster.status import format_status, plan_status
 from geomprompt.reproduce import Segmenter, build_plan, paper_segmenters, run_plan
@@ -125,6 +126,38 @@ def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch, capsys) -> None:
     assert {r.state for r in plan_status(out) if r.state != "skipped"} == {"finished"}
 
 
+def test_a_rerun_waits_on_the_jobs_still_queued_instead_of_submitting_them_again(
+    tmp_path, fake_slurm
+) -> None:
+    """The submitting process stopped while its jobs wait in the queue: the same plan again
+    finds each queued job by its folder's ``submitted.json`` and waits on it; a changed call is
+    submitted anew."""
+    import operator
+
+    from geomprompt.cluster.executors import plan_executor
+    from geomprompt.jobs import Execution, Job, run_jobs
+
+    (fake_slurm / "hold").write_text("")  # the cluster is full: jobs stay PENDING
+    cluster = ClusterConfig(executor="slurm", gpus_per_run=0, time_per_run="5")
+    job = Job("sum", operator.add, (2, 3))
+    first = plan_executor(cluster, tmp_path / "jobs").submit(job, job.fn, job.args)
+    assert not first.done() and len(list(fake_slurm.glob("*.json"))) == 1
+    lines: list[str] = []
+    rerun = Execution(
+        log=lines.append,
+        executor=plan_executor(cluster, tmp_path / "jobs", 1, Execution(log=lines.append).say),
+    )
+    (fake_slurm / "hold").unlink()
+    done = run_jobs([job], rerun)
+    assert (done["sum"].status, done["sum"].result) == ("ran", 5)
+    assert len(list(fake_slurm.glob("*.json"))) == 1, "the queued job was submitted again"
+    said = "\n".join(lines)
+    assert re.search(r"its job 1000 is still (PENDING|RUNNING): waiting on it", said), said
+    changed = Job("sum", operator.add, (2, 4))
+    again = run_jobs([changed], Execution(log=lines.append, executor=rerun.executor))
+    assert again["sum"].result == 6 and len(list(fake_slurm.glob("*.json"))) == 2
+
+
 # ------------------------------------------------------ preemption (LocalExecutor)
 def _children(pid: int) -> list[int]:
     out = []
@@ -191,7 +224,8 @@ def test_tiny_plan_on_submitit_local_is_requeued_and_resumes_bit_equal(tmp_path,
     watcher.join(5)
     assert signalled, "the training ended before its first checkpoint was seen"
     assert {v for v in status.values() if not v.startswith("skipped")} == {"ran"}, status
-    assert len((folder / "requeues").read_text().splitlines()) == 1
+    (job_id,) = set((folder / "starts").read_text().split())
+    assert requeues(folder, job_id) == 1
     said = "".join(p.read_text() for p in folder.glob("*_0_log.*"))
     assert "this job is preempted" in said and "Requeued job" in said, said
     assert f"resuming {train.path} at optimizer step 1" in said, said

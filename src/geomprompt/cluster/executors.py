@@ -16,7 +16,7 @@
 
 A job's submitit files (the sbatch script, the pickled call, ``*_log.out`` / ``*_log.err``) are
 in its own folder, :func:`job_folder`, with ``submitted.json`` (its executor and job id) and
-``requeues`` (one line per requeue).
+``starts`` (a line each time it starts: :func:`requeues`).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from geomprompt.jobs import Handle, Job, JobError, job_call
 
 __all__ = [
     "InProcess", "Pool", "Submitit", "Task", "job_folder", "local_executor", "plan_executor",
+    "requeues",
 ]  # fmt: skip
 
 
@@ -140,17 +141,23 @@ class Task:
     Args:
         fn: a module-level function (pickled by submitit).
         args: its arguments.
-        requeues: the file that gets one line per requeue (read by ``reproduce --status``).
+        starts: the file that gets one line (the job id) each time the job starts: a job that
+            started ``n`` times was requeued ``n - 1`` times (by submitit on ``SIGUSR2``, or by
+            SLURM itself after a preemption).
     """
 
-    def __init__(self, fn: Callable[..., Any], args: tuple, requeues: str) -> None:
-        self.fn, self.args, self.requeues = fn, args, requeues
+    def __init__(self, fn: Callable[..., Any], args: tuple, starts: str) -> None:
+        self.fn, self.args, self.starts = fn, args, starts
 
     def __call__(self) -> Any:
         from submitit import JobEnvironment
         from submitit.helpers import TorchDistributedEnvironment
 
-        if JobEnvironment().num_tasks > 1:  # the ranks of one training: DDP as under torchrun
+        env = JobEnvironment()
+        if env.global_rank == 0:
+            with open(self.starts, "a") as f:
+                f.write(f"{env.job_id}\n")
+        if env.num_tasks > 1:  # the ranks of one training: DDP as under torchrun
             TorchDistributedEnvironment().export(set_cuda_visible_devices=False, overwrite=True)
         return self.fn(*self.args)
 
@@ -159,9 +166,16 @@ class Task:
         What it resumes from is what the run saved (a training's last checkpoint)."""
         from submitit.helpers import DelayedSubmission
 
-        with open(self.requeues, "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
         return DelayedSubmission(self)
+
+
+def requeues(folder: str | os.PathLike, job_id: str) -> int:
+    """How many times job ``job_id`` (its files in ``folder``) was requeued."""
+    try:
+        lines = (Path(folder) / "starts").read_text().split()
+    except OSError:
+        return 0
+    return max(0, lines.count(str(job_id)) - 1)
 
 
 class _Submitted:
@@ -204,6 +218,7 @@ class Submitit:
         slots: jobs queued or running at once.
         poll_s: the longest wait between looks at the jobs (the first come sooner, doubling
             from 0.1 s, so that short jobs are seen at once and long ones cost few looks).
+        say: ``(key, what)`` -> a progress line (:meth:`geomprompt.jobs.Execution.say`).
     """
 
     def __init__(
@@ -213,9 +228,10 @@ class Submitit:
         parameters: Callable[[Job], dict[str, Any]],
         slots: int,
         poll_s: float = 10.0,
+        say: Callable[[str, str], None] = lambda key, what: None,
     ) -> None:
         self.make, self.root, self.parameters = make, Path(root), parameters
-        self.slots, self.poll_s = slots, poll_s
+        self.slots, self.poll_s, self.say = slots, poll_s, say
 
     def submit(self, job: Job, fn: Callable[..., Any], args: tuple) -> Handle:
         folder = job_folder(self.root, job.key)
@@ -223,14 +239,16 @@ class Submitit:
         executor = self.make(folder)
         found = self._still_queued(executor, folder, job)
         if found is not None:
+            self.say(job.key, f"its job {found.job_id} is still {found.state}: waiting on it")
             return _Submitted(found)
         executor.update_parameters(**self.parameters(job))
-        submitted = executor.submit(Task(fn, args, str(folder / "requeues")))
+        submitted = executor.submit(Task(fn, args, str(folder / "starts")))
         from geomprompt.utils import write_json
 
         record = {"executor": executor.__class__.__name__, "job_id": str(submitted.job_id)}
         record["tasks"] = submitted.num_tasks
         write_json(folder / "submitted.json", {**record, "call": job_call(job)})
+        self.say(job.key, f"submitted as job {submitted.job_id} (logs in {folder})")
         return _Submitted(submitted)
 
     @staticmethod
@@ -276,7 +294,12 @@ def _parameters(cluster: ClusterConfig, job: Job) -> dict[str, Any]:
     return params
 
 
-def plan_executor(cluster: ClusterConfig, root: str | os.PathLike, jobs: int = 1) -> Any:
+def plan_executor(
+    cluster: ClusterConfig,
+    root: str | os.PathLike,
+    jobs: int = 1,
+    say: Callable[[str, str], None] = lambda key, what: None,
+) -> Any:
     """The executor of ``cluster.executor``: ``None`` for ``local`` (the caller's processes),
     else :class:`Submitit` with its jobs' folders under ``root``; ``submitit-local`` runs up to
     ``jobs`` at once, ``slurm`` up to ``--slurm-array-parallelism``. Checks first what the
@@ -294,4 +317,4 @@ def plan_executor(cluster: ClusterConfig, root: str | os.PathLike, jobs: int = 1
         slots = cluster.slurm_array_parallelism
     else:
         make, slots = submitit.LocalExecutor, jobs
-    return Submitit(make, root, lambda job: _parameters(cluster, job), slots)
+    return Submitit(make, root, lambda job: _parameters(cluster, job), slots, say=say)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from geomprompt.cluster.executors import job_folder
+from geomprompt.cluster.executors import job_folder, requeues
 from geomprompt.jobs import Outcome
 
 __all__ = ["RunStatus", "format_status", "plan_status", "write_outcomes", "write_plan_index"]
@@ -138,8 +138,6 @@ def plan_status(out: str | os.PathLike) -> list[RunStatus]:
         name = run["name"]
         folder = job_folder(root, name)
         row = RunStatus(name, "waiting", rerun=run["command"])
-        requeues = _tail(folder / "requeues", 10**6)
-        row.requeues = len(requeues)
         record = _read(folder / "submitted.json")
         outcome = ended.get(name)
         live = isinstance(record, dict) and (
@@ -147,6 +145,7 @@ def plan_status(out: str | os.PathLike) -> list[RunStatus]:
         )
         if isinstance(record, dict):
             row.job_id = str(record["job_id"])
+            row.requeues = requeues(folder, row.job_id)
         if live:
             row.state, row.why = _submitted_state(folder, record)
         elif outcome is not None:

@@ -83,7 +83,7 @@ def run_demo(
     check_demo_inputs(out, data)
     cluster = cluster or ClusterConfig()
     processes = 0 if sequential else (os.cpu_count() or 1)
-    executor = plan_executor(cluster, Path(out) / "jobs", max(1, processes))
+    executor = plan_executor(cluster, Path(out) / "jobs", max(1, processes), Execution().say)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent

@@ -287,7 +287,8 @@ def run_plan(
             f"--nproc-per-node {plan.nproc_per_node} runs torchrun on this machine; with "
             f"--executor {cluster.executor} give the GPUs of a training as --gpus-per-run"
         )
-    executor = plan_executor(cluster, plan.out / "jobs", jobs)
+    say = Execution(log=log, prefix="reproduce").say
+    executor = plan_executor(cluster, plan.out / "jobs", jobs, say)
     executors = dict(executors or {})
     plan.out.mkdir(parents=True, exist_ok=True)
     (plan.out / "plan.sh").write_text(plan.script())
