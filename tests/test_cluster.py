@@ -47,9 +47,13 @@ def job_env(monkeypatch):
 
 @pytest.fixture
 def fake_slurm(tmp_path, monkeypatch, job_env) -> Path:
-    """The fake SLURM first on ``PATH``; returns its state folder."""
+    """The fake SLURM first on ``PATH``; returns its state folder. Its job ids start at 1000
+    in every test, so submitit's shared ``sacct`` cache is cleared (a cluster never reuses
+    an id)."""
     import fake_slurm
+    import submitit
 
+    submitit.SlurmJob.watcher.clear()
     state = tmp_path / "slurm-state"
     fake_slurm.install(tmp_path / "bin", state)
     monkeypatch.setenv("PATH", f"{tmp_path / 'bin'}{os.pathsep}{os.environ['PATH']}")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from geomprompt.cluster.executors import Pool
 from geomprompt.demo import DEPTH_SOURCES, FULL, QUICK, SEGMENTERS, DemoPlan, run_demo
 from geomprompt.demo.plan import (
     SWEEP_CORRUPTIONS,
@@ -270,7 +271,8 @@ def test_scheduler_process_pool_starts_each_job_after_its_needs(tmp_path):
         for i in range(3)
     ]  # fmt: skip
     jobs = [*reversed(chain), Job("free", _after, (str(tmp_path), "", "free", 3))]
-    done = run_jobs(jobs, Execution(processes=2, log=lambda _: None))
+    with Pool(2) as pool:
+        done = run_jobs(jobs, Execution(log=lambda _: None, executor=pool))
     assert {k: (o.status, o.result, o.why) for k, o in done.items()} == {
         "j2": ("ran", 20, ""), "j1": ("ran", 10, ""), "j0": ("ran", 0, ""), "free": ("ran", 3, "")
     }  # fmt: skip

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 
 from conftest import FAKE_LATENCY_CODE
+from geomprompt.cluster.executors import Pool
 from geomprompt.demo import DemoPlan
 from geomprompt.demo.plan import build_demo_plan
 from geomprompt.demo.run import _jobs, with_routing_jobs
@@ -143,7 +144,8 @@ def test_job_records_reuse_only_the_same_call_after_reused_needs(tmp_path):
         Job("d", _twice, ("dddd",)),
     ]
     lines: list[str] = []
-    done = run_jobs(jobs, Execution(processes=2, records=records, log=lines.append))
+    with Pool(2) as pool:
+        done = run_jobs(jobs, Execution(records=records, log=lines.append, executor=pool))
     assert {k: o.result for k, o in done.items()} == {"a": 2, "b": 4, "c": 6, "d": 8}
     assert {o.status for o in done.values()} == {"ran"}
     assert sorted(p.name for p in records.iterdir()) == ["a.json", "b.json", "c.json", "d.json"]
@@ -195,9 +197,11 @@ def test_killed_scheduler_takes_its_workers_with_it(tmp_path):
 
     script = (
         "import time\n"
+        "from geomprompt.cluster.executors import Pool\n"
         "from geomprompt.jobs import Execution, Job, run_jobs\n"
         "jobs = [Job('a', time.sleep, (120,)), Job('b', time.sleep, (120,))]\n"
-        "run_jobs(jobs, Execution(processes=2))\n"
+        "with Pool(2) as pool:\n"
+        "    run_jobs(jobs, Execution(executor=pool))\n"
     )
     proc = subprocess.Popen([sys.executable, "-c", script])
     workers: list[int] = []

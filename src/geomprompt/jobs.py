@@ -20,9 +20,9 @@ Before anything runs, each job is settled as one of:
   (atomically) once the call has returned: its function and arguments as JSON, and what it
   returned (results then must be JSON values, and are returned as they read back).
 
-The rest are handed to an :class:`Executor` (:mod:`geomprompt.cluster.executors`: this process,
-``spawn`` worker processes, submitit's local or SLURM executors), each once every job it needs
-has finished: the order comes from here, where the jobs run from the executor. A job that fails
+The rest are handed to an :class:`Executor` (:class:`InProcess`, or from
+:mod:`geomprompt.cluster.executors`: ``spawn`` worker processes, submitit's local or SLURM
+executors), each once every job it needs has finished: the order comes from here, where the jobs run from the executor. A job that fails
 marks every job that needs it skipped, with the reason.
 """
 
@@ -38,7 +38,8 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 __all__ = [
-    "Execution", "Executor", "Handle", "Job", "JobError", "Outcome", "check_jobs", "job_call", "ready",
+    "Execution", "Executor", "Handle", "InProcess", "Job", "JobError", "Outcome", "check_jobs",
+    "job_call", "ready",
     "record_path", "run_jobs",
 ]  # fmt: skip
 
@@ -86,17 +87,14 @@ class Execution:
     """How :func:`run_jobs` runs a plan.
 
     Attributes:
-        processes: without ``executor``: 0 runs the jobs in this process, one after the
-            other, in the order one worker would take them; N runs them on up to N worker
-            processes (at most one per job).
         records: a folder of job records (see the module docstring); ``None`` keeps none.
         log: where the progress lines go.
         prefix: the tag of those lines (``[jobs] KEY: reused ...``).
-        executor: where the jobs run (:mod:`geomprompt.cluster.executors`: submitit's local or
-            SLURM executors); ``None``: as ``processes`` says.
+        executor: where the jobs run: ``None`` in this process, one after the other, in the
+            order one worker would take them (:class:`InProcess`); else worker processes or
+            submitit's executors (:mod:`geomprompt.cluster.executors`).
     """
 
-    processes: int = 0
     records: str | os.PathLike | None = None
     log: Callable[[str], None] = print
     prefix: str = "jobs"
@@ -228,7 +226,8 @@ class Handle(Protocol):
 
 
 class Executor(Protocol):
-    """Where jobs run (:mod:`geomprompt.cluster.executors`): at most ``slots`` at once."""
+    """Where jobs run (:class:`InProcess`, :mod:`geomprompt.cluster.executors`): at most
+    ``slots`` at once."""
 
     slots: int
 
@@ -237,6 +236,37 @@ class Executor(Protocol):
     def wait(self, handles: Sequence[Handle]) -> None:
         """Return once one of ``handles`` is done."""
         ...
+
+
+class _Finished:
+    """A job run at once in this process: its result, or the error it raised."""
+
+    def __init__(self, fn: Callable[..., Any], args: tuple) -> None:
+        self._error: Exception | None = None
+        try:
+            self._value = fn(*args)
+        except Exception as error:  # handed to _finish, which marks the job failed
+            self._error = error
+
+    def done(self) -> bool:
+        return True
+
+    def result(self) -> Any:
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
+class InProcess:
+    """Each job in this process, when it is submitted."""
+
+    slots = 1
+
+    def submit(self, job: Job, fn: Callable[..., Any], args: tuple) -> Handle:
+        return _Finished(fn, args)
+
+    def wait(self, handles: Sequence[Handle]) -> None:
+        return None
 
 
 def _call(job: Job, execution: Execution) -> tuple[Callable[..., Any], tuple]:
@@ -321,15 +351,9 @@ def run_jobs(jobs: Sequence[Job], execution: Execution | None = None) -> dict[st
     outcomes = _settle(jobs, execution)
     pending = [j for j in jobs if j.key not in outcomes]
     if pending:
-        executor = execution.executor
-        if executor is None:
-            from geomprompt.cluster.executors import local_executor
-
-            n, log = execution.processes, execution.log
-            executor = local_executor(n, len(pending), log, execution.prefix)
-        try:
-            _run(pending, outcomes, execution, executor)
-        finally:
-            if execution.executor is None and hasattr(executor, "close"):
-                executor.close()
+        executor = execution.executor or InProcess()
+        describe = getattr(executor, "describe", None)
+        if describe is not None:
+            execution.log(f"[{execution.prefix}] {describe(len(pending))}")
+        _run(pending, outcomes, execution, executor)
     return {j.key: outcomes[j.key] for j in jobs}

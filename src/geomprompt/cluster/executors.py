@@ -1,7 +1,7 @@
 """Where the jobs of a plan run (the :class:`geomprompt.jobs.Executor` of
 :func:`geomprompt.jobs.run_jobs`).
 
-- :class:`InProcess`: one after the other in this process.
+- :class:`geomprompt.jobs.InProcess`: one after the other in this process.
 - :class:`Pool`: ``concurrent.futures`` worker processes started with ``spawn`` (nothing
   inherited from this process), which end when the process that started them is gone (a killed
   run leaves none behind writing into the folder its rerun works in).
@@ -21,6 +21,7 @@ in its own folder, :func:`job_folder`, with ``submitted.json`` (its executor and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -29,11 +30,10 @@ from pathlib import Path
 from typing import Any
 
 from geomprompt.cluster.options import ClusterConfig
-from geomprompt.jobs import Handle, Job, JobError, job_call
+from geomprompt.jobs import Handle, InProcess, Job, JobError, job_call
 
 __all__ = [
-    "InProcess", "Pool", "Submitit", "Task", "job_folder", "local_executor", "plan_executor",
-    "requeues",
+    "Pool", "Submitit", "Task", "job_folder", "plan_executor", "requeues",
 ]  # fmt: skip
 
 
@@ -43,37 +43,6 @@ def job_folder(root: str | os.PathLike, key: str) -> Path:
 
 
 # ------------------------------------------------------------------------ this machine
-class _Finished:
-    """A job run at once in this process: its result, or the error it raised."""
-
-    def __init__(self, fn: Callable[..., Any], args: tuple) -> None:
-        self._error: Exception | None = None
-        try:
-            self._value = fn(*args)
-        except Exception as error:  # handed to run_jobs, which marks the job failed
-            self._error = error
-
-    def done(self) -> bool:
-        return True
-
-    def result(self) -> Any:
-        if self._error is not None:
-            raise self._error
-        return self._value
-
-
-class InProcess:
-    """Each job in this process, when it is submitted."""
-
-    slots = 1
-
-    def submit(self, job: Job, fn: Callable[..., Any], args: tuple) -> Handle:
-        return _Finished(fn, args)
-
-    def wait(self, handles: Sequence[Handle]) -> None:
-        return None
-
-
 def _exit_with(parent: int, every_s: float = 1.0) -> None:
     """Worker initializer: end this worker when the process that started the jobs is gone.
 
@@ -92,7 +61,8 @@ def _exit_with(parent: int, every_s: float = 1.0) -> None:
 
 
 class Pool:
-    """Up to ``processes`` jobs at once on ``spawn`` worker processes, reused from job to job."""
+    """Up to ``processes`` jobs at once on ``spawn`` worker processes, reused from job to job
+    and started as jobs need them; ``with Pool(n) as pool:`` waits for the running ones."""
 
     def __init__(self, processes: int) -> None:
         import multiprocessing as mp
@@ -112,21 +82,18 @@ class Pool:
 
         wait(handles, return_when=FIRST_COMPLETED)  # type: ignore[arg-type]
 
+    def describe(self, jobs: int) -> str:
+        return f"running {jobs} jobs on {min(self.slots, jobs)} worker processes"
+
     def close(self) -> None:
         """Wait for the jobs still running (a job's error never leaves one computing on)."""
         self._pool.shutdown(wait=True, cancel_futures=True)
 
+    def __enter__(self) -> Pool:
+        return self
 
-def local_executor(
-    processes: int, jobs: int, log: Callable[[str], None], prefix: str
-) -> InProcess | Pool:
-    """:class:`InProcess` for ``processes <= 0``, else a :class:`Pool` of at most one worker
-    per job."""
-    if processes <= 0:
-        return InProcess()
-    n = max(1, min(processes, jobs))
-    log(f"[{prefix}] running {jobs} jobs on {n} worker processes")
-    return Pool(n)
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 # ----------------------------------------------------------------------------- submitit
@@ -273,6 +240,15 @@ class Submitit:
             time.sleep(delay)
             delay = min(self.poll_s, 2 * delay)
 
+    def describe(self, jobs: int) -> str:
+        return f"{jobs} jobs to submit, up to {self.slots} at once (their folders in {self.root})"
+
+    def __enter__(self) -> Submitit:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
 
 def _parameters(cluster: ClusterConfig, job: Job) -> dict[str, Any]:
     """The submitit parameters of ``job``: a training on ``--gpus-per-run`` GPUs (one task
@@ -300,21 +276,25 @@ def plan_executor(
     jobs: int = 1,
     say: Callable[[str, str], None] = lambda key, what: None,
 ) -> Any:
-    """The executor of ``cluster.executor``: ``None`` for ``local`` (the caller's processes),
-    else :class:`Submitit` with its jobs' folders under ``root``; ``submitit-local`` runs up to
-    ``jobs`` at once, ``slurm`` up to ``--slurm-array-parallelism``. Checks first what the
-    executor needs here (:func:`geomprompt.cluster.options.check_submission`)."""
+    """The executor of ``cluster.executor``, to use as ``with plan_executor(...) as ex:``.
+
+    ``local``: :class:`geomprompt.jobs.InProcess` for ``jobs <= 1``, else a :class:`Pool` of
+    ``jobs`` workers. ``submitit-local`` and ``slurm``: :class:`Submitit` with its jobs'
+    folders under ``root``, up to ``jobs`` at once on this machine, up to
+    ``--slurm-array-parallelism`` on SLURM. Checks first what the executor needs here
+    (:func:`geomprompt.cluster.options.check_submission`)."""
     from geomprompt.cluster.options import check_submission
 
     cluster.check_cluster()
     check_submission(cluster.executor)
     if cluster.executor == "local":
-        return None
+        return Pool(jobs) if jobs > 1 else contextlib.nullcontext(InProcess())
     import submitit
 
     if cluster.executor == "slurm":
         make: Callable[[Path], Any] = submitit.SlurmExecutor
-        slots = cluster.slurm_array_parallelism
+        slots, poll_s = cluster.slurm_array_parallelism, 10.0
     else:
-        make, slots = submitit.LocalExecutor, jobs
-    return Submitit(make, root, lambda job: _parameters(cluster, job), slots, say=say)
+        make, slots, poll_s = submitit.LocalExecutor, jobs, 1.0
+    params = lambda job: _parameters(cluster, job)  # noqa: E731
+    return Submitit(make, root, params, slots, poll_s, say)

@@ -76,7 +76,6 @@ def run_demo(
         cluster: where the jobs run (default: this machine); their submitit folders are under
             ``out/jobs/``. Checked, with what its executor needs here, before any work.
     """
-    from geomprompt import runtime
     from geomprompt.cluster.executors import plan_executor
 
     plan = plan or (QUICK if quick else FULL)
@@ -84,6 +83,23 @@ def run_demo(
     cluster = cluster or ClusterConfig()
     processes = 0 if sequential else (os.cpu_count() or 1)
     executor = plan_executor(cluster, Path(out) / "jobs", max(1, processes), Execution().say)
+    with executor as where:  # checked before any work; waits for its workers at the end
+        return _run_demo(out, quick, seed, data, device, segmenters, plan, where)
+
+
+def _run_demo(
+    out: str | os.PathLike,
+    quick: bool,
+    seed: int,
+    data: str | os.PathLike | None,
+    device: str,
+    segmenters: tuple[str, ...],
+    plan: DemoPlan,
+    executor: Any,
+) -> dict[str, Any]:
+    """:func:`run_demo` with its jobs on ``executor``."""
+    from geomprompt import runtime
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
@@ -107,7 +123,7 @@ def run_demo(
             args = (out, plan, seed)
             made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
     jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
-    execution = Execution(processes, records=out / "jobs", executor=executor)
+    execution = Execution(records=out / "jobs", executor=executor)
     done = run_jobs(jobs, execution)  # reuses finished jobs
     failed = [f"{k}: {o.why}" for k, o in done.items() if o.status in ("failed", "skipped")]
     if failed:

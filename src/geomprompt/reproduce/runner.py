@@ -239,7 +239,7 @@ def _write_report(
     run: Run, ran_any: bool, execution: Execution, executors: dict[str, Override]
 ) -> str:
     """Run the ``report`` run in this process; returns its :func:`run_plan` status."""
-    here = dataclasses.replace(execution, processes=0, executor=None)
+    here = dataclasses.replace(execution, executor=None)
     outcome = run_jobs([_report_job(run, ran_any, executors)], here)[run.name]
     if outcome.status != "ran":
         return _status(outcome)
@@ -288,20 +288,21 @@ def run_plan(
             f"--executor {cluster.executor} give the GPUs of a training as --gpus-per-run"
         )
     say = Execution(log=log, prefix="reproduce").say
-    executor = plan_executor(cluster, plan.out / "jobs", jobs, say)
     executors = dict(executors or {})
-    plan.out.mkdir(parents=True, exist_ok=True)
-    (plan.out / "plan.sh").write_text(plan.script())
-    parallel = jobs > 1 or executor is not None
-    threads = max(1, runtime.cpu_cores() // jobs) if jobs > 1 and executor is None else 0
-    work = [_job(r, plan, threads, executors) for r in plan.runs if r.kind != "report"]
-    if parallel:  # the long runs first keeps every process busy to the end
-        kinds = {r.name: r.kind for r in plan.runs}
-        work.sort(key=lambda job: _START_ORDER[kinds[job.key]])
-    write_plan_index(plan, cluster.executor)
-    processes = 0 if jobs == 1 else jobs
-    execution = Execution(processes, log=log, prefix="reproduce", executor=executor)
-    outcomes = run_jobs(work, execution)
+    with plan_executor(cluster, plan.out / "jobs", jobs, say) as executor:
+        plan.out.mkdir(parents=True, exist_ok=True)
+        (plan.out / "plan.sh").write_text(plan.script())
+        parallel = jobs > 1 or cluster.executor != "local"
+        threads = (
+            max(1, runtime.cpu_cores() // jobs) if parallel and cluster.executor == "local" else 0
+        )
+        work = [_job(r, plan, threads, executors) for r in plan.runs if r.kind != "report"]
+        if parallel:  # the long runs first keeps every process busy to the end
+            kinds = {r.name: r.kind for r in plan.runs}
+            work.sort(key=lambda job: _START_ORDER[kinds[job.key]])
+        write_plan_index(plan, cluster.executor)
+        execution = Execution(log=log, prefix="reproduce", executor=executor)
+        outcomes = run_jobs(work, execution)
     write_outcomes(plan.out, outcomes)
     status = {key: _status(o) for key, o in outcomes.items()}
     ran_any = "ran" in status.values()
