@@ -50,8 +50,9 @@ def fake_slurm(tmp_path, monkeypatch, job_env) -> Path:
     """The fake SLURM first on ``PATH``; returns its state folder. Its job ids start at 1000
     in every test, so submitit's shared ``sacct`` cache is cleared (a cluster never reuses
     an id)."""
-    import fake_slurm
     import submitit
+
+    import fake_slurm
 
     submitit.SlurmJob.watcher.clear()
     state = tmp_path / "slurm-state"
@@ -272,6 +273,11 @@ def test_settings_slurm_would_refuse_are_errors(flags, said, capsys) -> None:
     assert said in capsys.readouterr().err
 
 
+def test_status_of_a_folder_without_a_plan_says_so(tmp_path, capsys) -> None:
+    assert main(["reproduce", "--status", str(tmp_path)]) == 2
+    assert f"--status {tmp_path}: no plan there" in capsys.readouterr().err
+
+
 def test_slurm_time_formats() -> None:
     assert [slurm_minutes(t) for t in ("90", "90:30", "1:30:00", "2-0", "1-2:30", "1-0:0:1")] == [
         90, 91, 90, 2880, 1590, 1441,
@@ -325,8 +331,10 @@ def test_two_ranks_on_slurm_variables_match_one_process(tmp_path, fake_slurm, mo
     script = next((tmp_path / "jobs" / "two").glob("*_submission.sh")).read_text()
     assert "#SBATCH --ntasks-per-node=2\n" in script and "#SBATCH --gpus-per-node=2\n" in script
     run_command("train-segmenter", one)  # one process here, accumulating two micro-batches
-    h1 = json.loads((tmp_path / "one" / "summary.json").read_text())["history"]
-    h2 = json.loads((tmp_path / "two" / "summary.json").read_text())["history"]
+    s1 = json.loads((tmp_path / "one" / "summary.json").read_text())
+    s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert (s1["world_size"], s2["world_size"]) == (1, 2)  # the ranks came from SLURM's variables
+    h1, h2 = s1["history"], s2["history"]
     assert [h["loss"] for h in h2 if "loss" in h] == pytest.approx(
         [h["loss"] for h in h1 if "loss" in h], rel=1e-4, abs=1e-5
     )
