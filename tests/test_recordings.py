@@ -17,14 +17,16 @@ import pytest
 
 from geomprompt.data.synth.render import depth_to_uint8
 from geomprompt.data.synth.writer import render_item
-from geomprompt.depth_encoding import encode_depth, metric_depth, minmax8
+from geomprompt.depth_encoding import encode_depth, hole_fraction, metric_depth, minmax8
 from geomprompt.recordings import RecordingError, RecordingOptions, RecordingReader
 from geomprompt.recordings.decode import decode_colour, decode_depth_message
 from geomprompt.recordings.export import DEPTH_OFFSET_NS, write_sequence_recordings
 from geomprompt.recordings.pairing import Pairer, default_max_dt
 from test_recordings_fixtures import (
+    COLOUR_LAG,
     PERIOD,
     T0,
+    frame_mm,
     rgbd_streams,
     write_recording,
     write_sequence_folder,
@@ -59,6 +61,12 @@ def test_metric_depth_units_and_holes():
     )
     with pytest.raises(ValueError, match="holds no metric units"):
         metric_depth(np.zeros((2, 2), np.uint8))
+
+
+def test_hole_fraction_counts_nan_inf_zero_and_negative():
+    m = np.array([[np.nan, 0.0, -1.0, np.inf], [0.5, 1.0, 2.0, 3.0]], np.float32)
+    assert hole_fraction(m) == 0.5
+    assert hole_fraction(metric_depth(np.array([[0, 0, 0, 1000]], np.uint16))) == 0.75
 
 
 # ---------------------------------------------------------------------- message decoding
@@ -147,13 +155,32 @@ def test_bag_and_mcap_of_a_sequence_read_back(seqs):
         mm = cv2.imread(str(root / "DepthSensor" / "seq000_00004.png"), cv2.IMREAD_UNCHANGED)
         np.testing.assert_allclose(fs[4].depth_m, mm.astype(np.float32) / 1000, rtol=1e-6)
     reader = RecordingReader(paths[1])
-    assert reader.camera["fx"] == 60.0 and reader.max_dt == pytest.approx(0.05) and len(reader) == 6
+    assert (reader.camera["fx"], reader.camera["cx"], reader.camera["cy"]) == (60.0, 32.0, 24.0)
+    assert reader.max_dt == pytest.approx(0.05) and len(reader) == 6
     from geomprompt.predict.recording_source import RecordingSource
 
     source = RecordingSource(paths[1], root / "unused.mcap", None, None, None)
     fed = list(source.frames(raw=False))
     assert [f.depth is None for f in fed] == [False, False, True, True, False, False]
     np.testing.assert_array_equal(fed[4].depth, encode_depth(frames[".mcap"][4].depth_m))
+
+
+@pytest.mark.parametrize("suffix", [".bag", ".mcap"])
+def test_pairing_by_header_stamp_from_the_aligned_depth_topic(tmp_path, suffix):
+    # colour is received 80 ms after its stamp, depth 1 ms after; next to the depth aligned to
+    # the colour the recording holds the depth camera's own stream (other values)
+    path = write_recording(tmp_path / f"rs{suffix}", rgbd_streams(4, drop=(1,)))
+    reader = RecordingReader(path)
+    assert reader.topics.depth.topic == "/cam/aligned_depth_to_color/image_raw"
+    frames = list(reader)
+    assert [f.stamp_ns for f in frames] == [T0 + i * PERIOD for i in range(4)]
+    assert [f.log_ns - f.stamp_ns for f in frames] == [COLOUR_LAG] * 4
+    assert [f.depth_paired for f in frames] == [True, False, True, True]
+    assert [f.depth_dt_ms for f in frames] == pytest.approx([3.0, -97.0, 3.0, 3.0])
+    for i in (0, 2, 3):
+        np.testing.assert_allclose(frames[i].depth_m, frame_mm(i) / 1000, rtol=1e-6)
+    half_mm = RecordingReader(path, RecordingOptions(depth_scale=0.0005, max_frames=1))
+    np.testing.assert_allclose(next(iter(half_mm)).depth_m, frame_mm(0) * 0.0005, rtol=1e-6)
 
 
 def test_ros2_db3_folder_and_options(tmp_path):
@@ -164,7 +191,8 @@ def test_ros2_db3_folder_and_options(tmp_path):
     streams = rgbd_streams(5, drop=(1,))
     with Writer(tmp_path / "b", version=9) as w:
         conns = {k: w.add_connection(k, "sensor_msgs/msg/Image", typestore=ts) for k in streams}
-        for stamp, topic, fields in sorted((s, k, f) for k, v in streams.items() for s, f in v):
+        items = sorted((x[2], x[0], k, x[1]) for k, v in streams.items() for x in v)
+        for receive, stamp, topic, fields in items:
             hdr = ts.types["std_msgs/msg/Header"](
                 stamp=ts.types["builtin_interfaces/msg/Time"](
                     sec=stamp // 10**9, nanosec=stamp % 10**9
@@ -172,16 +200,16 @@ def test_ros2_db3_folder_and_options(tmp_path):
                 frame_id="cam",
             )
             msg = ts.types["sensor_msgs/msg/Image"](header=hdr, **fields)
-            w.write(conns[topic], stamp, ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
+            w.write(conns[topic], receive, ts.serialize_cdr(msg, "sensor_msgs/msg/Image"))
     frames = list(RecordingReader(tmp_path / "b", RecordingOptions(every=2, max_frames=2)))
     assert [f.index for f in frames] == [0, 2]
     tight = list(RecordingReader(tmp_path / "b", RecordingOptions(max_dt=0.001)))
-    assert not any(f.depth_paired for f in tight)  # depth is 2 ms off
+    assert not any(f.depth_paired for f in tight)  # depth is 3 ms off
 
 
 def test_realsense_layout_and_ambiguous_topics(tmp_path):
     rs = rgbd_streams(2, colour="/device_0/sensor_1/Color_0/image/data",
-                      depth="/device_0/sensor_0/Depth_0/image/data")  # fmt: skip
+                      depth="/device_0/sensor_0/Depth_0/image/data", unaligned_topic=None)  # fmt: skip
     reader = RecordingReader(write_recording(tmp_path / "rs.bag", rs))
     assert reader.topics.depth.topic.endswith("Depth_0/image/data")
     two = {**rgbd_streams(2), **rgbd_streams(2, colour="/b/color", depth="/b/depth")}
@@ -220,7 +248,7 @@ def test_sizes_resized_with_one_note_or_refused(tmp_path):
 
 def test_no_depth_topic_is_said_once(tmp_path):
     streams = rgbd_streams(3)
-    del streams["/cam/depth/image_raw"]
+    del streams["/cam/aligned_depth_to_color/image_raw"], streams["/cam/depth/image_rect_raw"]
     reader = RecordingReader(write_recording(tmp_path / "c.mcap", streams))
     frames = list(reader)
     assert len(frames) == 3 and not any(f.depth_paired for f in frames)
@@ -253,11 +281,11 @@ _KILL_SCRIPT = """
 import sys, time, numpy as np
 from types import SimpleNamespace as NS
 from geomprompt.recordings.writer import RecordingWriter
-w = RecordingWriter(sys.argv[1], ["a", "b"])
+w = RecordingWriter(sys.argv[1], [str(k) for k in range(7)])
 for i in range(1000):
     hdr = NS(stamp=NS(sec=1, nanosec=i), frame_id="cam")
     f = NS(log_ns=10**9 + i, header=hdr)
-    w.write(f, np.full((48, 64), i % 2, np.uint8), np.zeros((48, 64, 3), np.uint8), {"route": "x"})
+    w.write(f, np.full((48, 64), i % 7, np.uint8), np.full((48, 64, 3), i, np.uint8), {"n": i})
     print(i, flush=True)
     time.sleep(0.05)
 """
@@ -286,8 +314,16 @@ def test_a_killed_writer_leaves_the_frames_done_readable(tmp_path):
     assert len(labels) >= n
     from geomprompt.recordings.bag import open_recording
 
+    topics = ["/geomprompt/labels", "/geomprompt/overlay", "/geomprompt/route"]
     with open_recording(out) as rec:
-        msgs = [m.decode() for m in rec.messages(["/geomprompt/labels"])]
+        msgs = {t: [] for t in topics}
+        for m in rec.messages(topics):
+            msgs[m.topic].append(m.decode())
         assert any("ends inside" in x or "no readable index" in x for x in rec.notes)
-    assert len(msgs) >= n and [m.header.stamp.nanosec for m in msgs[:n]] == list(range(n))
-    assert json.loads(json.dumps({"ok": True}))
+    labels, overlays, routes = (msgs[t][:n] for t in topics)
+    assert len(labels) == len(overlays) == len(routes) == n
+    assert [m.header.stamp.nanosec for m in labels] == list(range(n))
+    for i in range(n):  # each frame's own content, whole
+        assert (np.asarray(labels[i].data) == i % 7).all() and labels[i].data.size == 48 * 64
+        assert (np.asarray(overlays[i].data) == i).all() and overlays[i].data.size == 48 * 64 * 3
+        assert json.loads(routes[i].data) == {"n": i}
