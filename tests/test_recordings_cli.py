@@ -14,13 +14,14 @@ import pytest
 from PIL import Image
 
 from geomprompt.cli import main
-from geomprompt.recordings.export import write_sequence_recordings
 from helpers import write_tiny_checkpoints
 from test_recordings_fixtures import (
     PERIOD,
     T0,
+    frame_mm,
     image_fields,
     rgbd_streams,
+    sequence_streams,
     write_recording,
     write_sequence_folder,
 )
@@ -33,7 +34,11 @@ def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec_cli")
     ckpt = write_tiny_checkpoints(root / "ckpt")
     seq = write_sequence_folder(root / "seq", frames=6, dropped=DROPPED)
-    bag, mcap = write_sequence_recordings(seq)
+    streams = sequence_streams(seq)  # receive times after the stamps, two depth topics
+    bag, mcap = (
+        write_recording(root / f"seq000.{x}", streams, "camera_color_optical_frame")
+        for x in ("bag", "mcap")
+    )
     return {"root": root, "ckpt": ckpt, "seq": seq, "bag": bag, "mcap": mcap}
 
 
@@ -61,6 +66,39 @@ def _stamp(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
+def _image(msg, channels: int = 1) -> np.ndarray:
+    return np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.width, channels)
+
+
+def _rrd(path: Path) -> dict[str, dict[str, list]]:
+    """Every entity of a Rerun file, read back by Rerun's reader: ``{path: {column: rows}}``
+    (the rows of its temporal chunks in frame order; static chunks under ``"static:" + path``)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[str, list]] = {}
+    for chunk in RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        key = ("static:" if chunk.is_static else "") + str(chunk.entity_path)
+        cols = out.setdefault(key, {})
+        for name in batch.schema.names:
+            cols.setdefault(name, []).extend(batch.column(name).to_pylist())
+    for cols in out.values():
+        if "frame" in cols:
+            order = np.argsort(cols["frame"], kind="stable")
+            for name in cols:
+                cols[name] = [cols[name][i] for i in order]
+    return out
+
+
+def _blend(rgb: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
+    """The overlay's image part as a viewer blends it: half colour, half the class's colour."""
+    from geomprompt.predict.overlay import palette
+
+    return (rgb.astype(np.float32) * 0.5 + palette(k)[labels].astype(np.float32) * 0.5).astype(
+        np.uint8
+    )
+
+
 @pytest.fixture(scope="module")
 def outputs(world):
     got = {}
@@ -84,11 +122,19 @@ def test_recordings_in_labels_and_routes_out(world, outputs):
         assert all(m.encoding == "mono8" and (m.height, m.width) == (48, 64) for m in labels)
         assert [m.encoding for m in topics["/geomprompt/overlay"]] == ["rgb8"] * 6
         assert [_stamp(m) for m in topics["/geomprompt/overlay"]] == stamps
+        for i, (over, lab) in enumerate(zip(topics["/geomprompt/overlay"], labels)):
+            rgb = cv2.imread(str(world["seq"] / "RGB" / f"seq000_{i:05d}.jpg"))[..., ::-1]
+            want = _blend(rgb, _image(lab)[..., 0], 4)
+            shown = _image(over, 3)[-48:, :64]  # the image part, below a banner, left of a legend
+            close = np.abs(shown.astype(int) - want.astype(int)).max(axis=2) <= 1
+            assert close.mean() >= 0.95, (key, i, close.mean())
         assert [json.loads(m.data) for m in topics["/geomprompt/classes"]] == [["a", "b", "c", "d"]]
         records = [json.loads(m.data) for m in routes]
         assert [r["depth_paired"] for r in records] == [i not in DROPPED for i in range(6)]
         assert [r["route"] for r in records if not r["depth_paired"]] == ["geomprompt"] * 2
         assert records[DROPPED[0]]["health"]["verdict"] == "missing"
+        assert [r["health"]["score"] for r in records if not r["depth_paired"]] == [1.0, 1.0]
+        assert all(0.0 <= r["health"]["score"] <= 1.0 for r in records)
         assert {"read", "encode", "health", "prompt", "segmenter"} <= set(records[0]["latency_ms"])
         assert records[0]["depth_dt_ms"] == pytest.approx(3.0)
     a = [np.frombuffer(m.data, np.uint8) for m in outputs["bag"]["/geomprompt/labels"]]
@@ -137,21 +183,52 @@ def test_millimetre_bag_agrees_with_the_8_bit_dataset_depth(world, outputs):
 
 
 def test_rerun_file_read_back_by_rerun(world, outputs):
-    from rerun.chunk import RrdReader
+    rrd = _rrd(world["root"] / "out.rrd")
+    frames = list(range(6))
+    assert rrd["/camera/rgb"]["frame"] == rrd["/camera/segmentation"]["frame"] == frames
+    assert rrd["/camera/prompt"]["frame"] == frames
+    labels = [_image(m)[..., 0] for m in outputs["mcap"]["/geomprompt/labels"]]
+    for i, buf in enumerate(rrd["/camera/segmentation"]["SegmentationImage:buffer"]):
+        np.testing.assert_array_equal(np.asarray(buf[0], np.uint8).reshape(48, 64), labels[i])
+    depth = rrd["/camera/depth"]
+    paired = [i for i in frames if i not in DROPPED]
+    assert depth["frame"] == paired  # the frames with paired depth
+    for i, buf, meter in zip(paired, depth["DepthImage:buffer"], depth["DepthImage:meter"]):
+        mm = cv2.imread(str(world["seq"] / "DepthSensor" / f"seq000_{i:05d}.png"), -1)
+        shown = np.frombuffer(bytes(buf[0]), np.float32).reshape(48, 64) / meter[0]  # metres
+        np.testing.assert_allclose(shown, mm / 1000.0, rtol=1e-6, atol=1e-7)
+    pinhole = rrd["static:/camera"]
+    k = np.asarray(pinhole["Pinhole:image_from_camera"][0][0]).reshape(3, 3).T  # column-major
+    np.testing.assert_allclose(k, [[60, 0, 32], [0, 60, 24], [0, 0, 1]])
+    assert pinhole["Pinhole:resolution"][0][0] == [64.0, 48.0]
+    names = [c["class_description"]["info"]["label"]
+             for c in pinhole["AnnotationContext:context"][0][0]]  # fmt: skip
+    assert names == ["a", "b", "c", "d"]
+    records = [json.loads(m.data) for m in outputs["mcap"]["/geomprompt/route"]]
+    scores = [v[0] for v in rrd["/route/health_score"]["Scalars:scalars"]]
+    assert scores == pytest.approx([r["health"]["score"] for r in records])
+    paired_rows = [v[0] for v in rrd["/route/depth_paired"]["Scalars:scalars"]]
+    assert paired_rows == [float(i not in DROPPED) for i in frames]
+    texts = rrd["/route/route"]["TextLog:text"]
+    assert [t[0].split(" ")[0] for t in texts] == [r["route"] for r in records]
 
-    reader = RrdReader(world["root"] / "out.rrd")
-    rows: dict[str, int] = {}
-    static: set[str] = set()
-    for chunk in reader.store().stream():
-        path = str(chunk.entity_path)
-        if chunk.is_static:
-            static.add(path)
-        else:
-            rows[path] = rows.get(path, 0) + chunk.num_rows
-    assert rows["/camera/rgb"] == rows["/camera/segmentation"] == rows["/camera/prompt"] == 6
-    assert rows["/camera/depth"] == 4  # the frames with paired depth
-    assert rows["/route/route"] == rows["/route/health_score"] == rows["/route/depth_paired"] == 6
-    assert "/camera" in static  # the annotation context (class names) and the pinhole
+
+def test_depth_units_and_pairing_window_flags(world, tmp_path):
+    # a sensor storing quarter millimetres (e.g. an L515: 0.25 mm per unit)
+    streams = rgbd_streams(2, unaligned_topic=None)
+    for _, fields, _ in streams["/cam/aligned_depth_to_color/image_raw"]:
+        fields["data"] = (fields["data"].view("<u2") * 4).view(np.uint8)
+    rec = write_recording(tmp_path / "l515.mcap", streams)
+    out, rrd = tmp_path / "o.mcap", tmp_path / "o.rrd"
+    argv = ["predict", str(rec), *_flags(world["ckpt"]), "--route", "sensor", "--out", str(out),
+            "--rerun", str(rrd), "--depth-scale", "0.00025", "--max-dt", "0.004"]  # fmt: skip
+    assert main(argv) == 0
+    records = [json.loads(m.data) for m in _read_out(out)["/geomprompt/route"]]
+    assert [r["depth_paired"] for r in records] == [True, True]  # depth 3 ms after the colour
+    depth = _rrd(rrd)["/camera/depth"]
+    for i, buf in enumerate(depth["DepthImage:buffer"]):
+        metres = np.frombuffer(bytes(buf[0]), np.float32).reshape(48, 64)
+        np.testing.assert_allclose(metres, frame_mm(i) / 1000.0, rtol=1e-6, atol=1e-7)
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -169,7 +246,9 @@ def test_bad_topic_encoding_aspect_and_flags_refused_before_work(world, tmp_path
     out = tmp_path / "o.mcap"
     _bad(capsys, ["predict", str(world["bag"]), *flags, "--depth-topic", "/nope", "--out", str(out)],
          "--depth-topic /nope: no such topic in the recording; its image topics: "
-         "/camera/color/image_raw (bgr8, 6 messages)")  # fmt: skip
+         "/camera/aligned_depth_to_color/image_raw (16UC1, 4 messages); "
+         "/camera/color/image_raw (bgr8, 6 messages); "
+         "/camera/depth/image_rect_raw (16UC1, 6 messages)")  # fmt: skip
     yuv = {"/c/color": [(T0, image_fields(np.zeros((48, 64, 2), np.uint8), "yuv422"))]}
     bad_enc = write_recording(tmp_path / "yuv.bag", yuv)
     _bad(capsys, ["predict", str(bad_enc), *flags, "--color-topic", "/c/color", "--out", str(out)],
@@ -208,7 +287,7 @@ def test_truncated_recording_keeps_a_valid_output_of_the_frames_done(world, tmp_
 
 def test_no_depth_topic_and_resized_depth_said_once(world, tmp_path, capsys):
     streams = rgbd_streams(3)
-    del streams["/cam/depth/image_raw"]
+    del streams["/cam/aligned_depth_to_color/image_raw"], streams["/cam/depth/image_rect_raw"]
     colour_only = write_recording(tmp_path / "c.mcap", streams)
     out = tmp_path / "o.mcap"
     assert main(["predict", str(colour_only), *_flags(world["ckpt"]), "--route", "auto",

@@ -72,7 +72,7 @@ UNALIGNED_TOPIC = "/camera/depth/image_rect_raw"
 INFO_TOPIC = "/camera/color/camera_info"
 
 
-def write_recording(path: Path, streams: dict[str, list[tuple]]) -> Path:
+def write_recording(path: Path, streams: dict[str, list[tuple]], frame_id: str = "cam") -> Path:
     """A ROS 1 ``.bag`` (``path`` ends in .bag) or ROS 2 ``.mcap``: ``streams[topic] =
     [(stamp_ns, fields) or (stamp_ns, fields, receive_ns), ...]`` (receive time = stamp when
     left out); ``fields`` with a ``k`` are a ``CameraInfo``, else an ``Image``. Messages are
@@ -100,7 +100,7 @@ def write_recording(path: Path, streams: dict[str, list[tuple]]) -> Path:
         for receive, stamp, topic, fields in items:
             sec, nsec = divmod(stamp, 1_000_000_000)
             hdr = {"stamp": t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
-                   "frame_id": "cam"} | ({"seq": 0} if ros1 else {})  # fmt: skip
+                   "frame_id": frame_id} | ({"seq": 0} if ros1 else {})  # fmt: skip
             header = t["std_msgs/msg/Header"](**hdr)
             kind = kinds[topic]
             if kind.endswith("CameraInfo"):
