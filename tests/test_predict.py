@@ -215,6 +215,9 @@ def test_predict_reads_16_bit_depth_as_millimetres_the_dataset_by_its_rule(ckpt,
     assert main([*args, "--trust-depth", "--out", str(tmp_path / "o")]) == 0
     fed = np.array(Image.open(tmp_path / "o" / "x_prompt.png"))
     np.testing.assert_array_equal(fed, want)
+    # routed: the millimetres are read the same way before the router and the sensor route
+    assert main([*args, "--route", "sensor", "--out", str(tmp_path / "r")]) == 0
+    np.testing.assert_array_equal(np.array(Image.open(tmp_path / "r" / "x_prompt.png")), want)
 
 
 def test_predict_folder_writes_all_files(ckpt, tmp_path, capsys):
@@ -254,6 +257,32 @@ def test_predict_video(ckpt, tmp_path, capsys):
     for i in range(3):
         for suffix in ("_labels.png", "_overlay.png", "_prompt.png"):
             assert (out / "clip" / f"frame_{i:06d}{suffix}").is_file()
+
+
+def test_each_video_starts_its_own_routing_hysteresis(ckpt, tmp_path, capsys):
+    # video a has no depth (all zeros: GeomPrompt at once), video b good depth; b's routes are
+    # the same after a as alone (a switch to the sensor route waits 3 frames within a video)
+    ramp = np.tile(np.linspace(40, 220, 64), (64, 1)).astype(np.uint8)
+    for name, depth in (("a", np.zeros((64, 64), np.uint8)), ("b", ramp)):
+        writer = cv2.VideoWriter(str(tmp_path / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"),
+                                 5, (64, 64))  # fmt: skip
+        (tmp_path / f"{name}_depth").mkdir()
+        for i in range(3):
+            writer.write(_rgb(seed=20 + i))
+            Image.fromarray(depth).save(tmp_path / f"{name}_depth" / f"{i:03d}.png")
+        writer.release()
+    flags = ["--recovery-checkpoint", str(ckpt / "rec"), "--route", "auto"]
+
+    def routes(out, *names):
+        depth = ",".join(str(tmp_path / f"{n}_depth") for n in names)
+        videos = [str(tmp_path / f"{n}.avi") for n in names]
+        assert main(_args(ckpt, *videos, "--depth", depth, *flags, "--out", str(out))) == 0
+        return {n: [f["route"] for f in json.loads((out / f"{n}.json").read_text())["frames"]]
+                for n in names}  # fmt: skip
+
+    both, alone = routes(tmp_path / "ab", "a", "b"), routes(tmp_path / "b_only", "b")
+    assert both["a"] == ["geomprompt"] * 3 and alone["b"][0] == "sensor", (both, alone)
+    assert both["b"] == alone["b"]
 
 
 def test_predict_image_with_depth_and_strict(ckpt, tmp_path, capsys):
