@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from geomprompt.app import render
 from geomprompt.app.cli import host_warning
 from geomprompt.app.config import AppConfig
 from geomprompt.app.explorer import Explorer, Setting
@@ -18,7 +19,6 @@ from geomprompt.app.models import demo_sources, load_models
 from geomprompt.app.player import StreamPlayer
 from geomprompt.app.views import explore_view, stream_view
 from geomprompt.cli import main
-from geomprompt.routing.policy import miou_of
 from test_app_support import tiny_demo
 
 
@@ -51,6 +51,15 @@ def test_severity_zero_is_the_sensors_own_depth_and_segmentation(explorer):
     assert np.array_equal(broken.labels["geomprompt"], clean.labels["geomprompt"])  # reads no depth
     assert (broken.labels["geomprompt"] != own).mean() > 0.05
     assert broken.miou["sensor"] is not None and 0 <= broken.miou["auto"] <= 100
+
+
+def test_a_frame_is_corrupted_as_evaluation_corrupts_that_image(explorer):
+    from geomprompt.corruptions import EVAL_SEED, corrupt, eval_rng
+
+    frame = _frame(explorer, 2)
+    out, _ = explorer.outcome(frame, Setting("noise", 0.8))
+    want = corrupt(frame.depth, "noise", 0.8, eval_rng(2, EVAL_SEED + explorer.models.seed))
+    np.testing.assert_array_equal(out.corrupted, want)
 
 
 def test_missing_depth_sends_auto_to_geomprompt(explorer):
@@ -92,6 +101,11 @@ def test_auto_is_the_auto_pipeline_and_its_route_is_shown_first(explorer):
     assert len(shown & {"sensor", "recovery", "geomprompt"}) == 1
     whole = explore_view(explorer, "test frame", "3", None, None, "dropout", 0.7)
     assert whole.summary["complete"] and all(v is not None for v in whole.images.values())
+    corrupted = explorer.outcome(frame, Setting("dropout", 0.7))[0].corrupted
+    for panel, fed_by, depth in (("Recovery's repaired depth", "recovery", corrupted),
+                                 ("GeomPrompt's prompt", "geomprompt", None)):  # fmt: skip
+        prompt = explorer.models.pipes[fed_by](frame.rgb, depth).prompt  # what that route fed
+        assert np.array_equal(whole.images[panel], render.depth_image(prompt, (48, 64))), panel
     ran = first.summary["timings_ms"][f"{route}: segmenter"]
     assert ran > 0 and whole.summary["timings_ms"][f"{route}: segmenter"] == ran  # run once
     assert whole.summary["timings_ms"]["total"] > first.summary["timings_ms"]["total"]
@@ -104,17 +118,42 @@ def test_auto_is_the_auto_pipeline_and_its_route_is_shown_first(explorer):
 
 
 def test_stream_player_records_routes_and_running_miou(explorer):
+    from geomprompt.constants import IGNORE_INDEX
+    from geomprompt.corruptions import EVAL_SEED, corrupt, eval_rng
+    from geomprompt.routing.stream import draw_conditions
+
     player = StreamPlayer(explorer, 6, seed=0)
     step = player.step(3)
     assert [r is not None for r in step.routes] == [True] * 4 + [False] * 2
-    cms = []
-    for i in range(4):
-        frame = dataset_frame(explorer.models.dataset, i % 4)
-        out, cached = explorer.outcome(frame, player.conditions[i])
-        assert cached and out.route == step.routes[i]
-        cms.append(out.cms)
-    assert step.running_miou["always-sensor"] == round(miou_of(sum(c["sensor"] for c in cms)), 2)
-    assert step.running_miou["auto"] == round(miou_of(sum(c["auto"] for c in cms)), 2)
+    # the stream rebuilt from the dataset, the evaluation's draws and the pipelines themselves
+    pipes, k = explorer.models.pipes, 4
+    cms = {r: np.zeros((k, k), np.int64) for r in ("sensor", "recovery", "geomprompt", "auto")}
+    routes = []
+    for i, c in enumerate(draw_conditions(6, 0, 1.0)[:4]):
+        sample = explorer.models.dataset.load(i)
+        depth = sample["depth_u8"]
+        if c.kind == "missing":
+            depth = np.zeros_like(depth)
+        elif c.kind != "clean":
+            depth = corrupt(depth, c.kind, c.severity, eval_rng(i, EVAL_SEED))
+        routes.append(pipes["auto"](sample["rgb"], depth).route)
+        labels = {
+            r: pipes[r](sample["rgb"], depth).labels for r in {"sensor", "geomprompt", routes[-1]}
+        }
+        labels["auto"] = labels[routes[-1]]
+        truth = np.asarray(sample["label"]).astype(np.int64)
+        keep = truth != IGNORE_INDEX
+        for r, pred in labels.items():
+            pairs = truth[keep] * k + pred[keep].astype(np.int64)
+            cms[r] += np.bincount(pairs, minlength=k * k).reshape(k, k)
+    assert step.routes[:4] == routes
+    for policy, r in (("always-sensor", "sensor"), ("always-geomprompt", "geomprompt"),
+                      ("auto", "auto")):  # fmt: skip
+        cm = cms[r].astype(float)
+        tp = np.diag(cm)
+        union = cm.sum(0) + cm.sum(1) - tp
+        miou = 100 * np.mean([t / u if u else 0.0 for t, u in zip(tp, union)])
+        assert step.running_miou[policy] == pytest.approx(miou, abs=0.006), policy
     view = stream_view(player, 99)  # past the end: the last frame
     assert view.summary["index"] == 5 and None not in view.summary["routes"]
     assert view.images["timeline"].shape[1] >= 640 and "auto took" in view.text["miou"]
@@ -166,6 +205,17 @@ def test_uploads_are_repaired_and_say_so(explorer, tmp_path):
     fed = upload_frame(str(tmp_path / "c.png"), str(tmp_path / "d.png")).depth
     assert fed.shape == (48, 64) and (fed[:, :32] == 0).all() and (fed[:, 32:] == 255).all()
     assert view.summary["size"] == [48, 64] and view.summary["miou"]["auto"] is None
+    # the same colour with another depth is another frame, computed anew
+    depth_mm[:, :] = 2000
+    depth_mm[:12] = 4000
+    cv2.imwrite(str(tmp_path / "d2.png"), depth_mm)
+    other = explore_view(
+        explorer, "upload", None, str(tmp_path / "c.png"), str(tmp_path / "d2.png"), "noise", 0.0
+    )
+    assert other.summary["cached"] is False
+    fed2 = upload_frame(str(tmp_path / "c.png"), str(tmp_path / "d2.png")).depth
+    assert (fed2[:24] == 255).all() and (fed2[24:] == 0).all()
+    assert np.array_equal(other.images["sensor depth"], render.depth_image(fed2, (48, 64)))
     no_depth = explore_view(explorer, "upload", None, str(tmp_path / "c.png"), None, "noise", 0.5)
     assert (
         "treated as missing depth" in no_depth.status and no_depth.summary["route"] == "geomprompt"
