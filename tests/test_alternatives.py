@@ -219,6 +219,15 @@ def test_hold_keeps_the_last_good_frame_of_its_sequence():
         held_depths(depths, ok[:2], [0] * 6)
 
 
+def test_only_a_depth_judged_usable_is_held():
+    from geomprompt.evaluation.alternatives.hold import judged_ok
+    from geomprompt.routing.health import DepthHealth
+
+    verdicts = ["usable", "degraded", "missing", "usable"]
+    health = [DepthHealth(v, "clean" if v == "usable" else "noise", 0.5, "") for v in verdicts]
+    assert judged_ok(health) == [True, False, False, True]
+
+
 def test_hold_row_is_fed_the_held_depths(root, tmp_path):
     # sabotage: the hold row fed the streamed depths -> it equals the sensor row
     from geomprompt.data import RGBDDataset
@@ -228,7 +237,6 @@ def test_hold_row_is_fed_the_held_depths(root, tmp_path):
         sequences_column,
         stream_options,
     )
-    from geomprompt.evaluation.alternatives.hold import judged_ok
     from geomprompt.evaluation.routed.routes import load_routing
     from geomprompt.evaluation.routed.sequences import (
         read_sequences,
@@ -244,8 +252,14 @@ def test_hold_row_is_fed_the_held_depths(root, tmp_path):
     seqs = str(root / "seqs")
     frames = sequence_frames(read_sequences(seqs), "test", seqs)
     stream = sequence_stream(stream_options(cfg), mods, seqs, frames)
-    ok = judged_ok(health_of_frames(stream, router.estimators["stats"]))
-    held = held_depths(stream.depths, ok, [k for k, _ in frames])
+    # per frame, the latest depth of its sequence judged usable (searched backwards), else none
+    verdicts = [h.verdict for h in health_of_frames(stream, router.estimators["stats"])]
+    seq = [k for k, _ in frames]
+    held = []
+    for i in range(len(frames)):
+        good = [j for j in range(i, -1, -1) if seq[j] == seq[i] and verdicts[j] == "usable"
+                and stream.depths[j] is not None]  # fmt: skip
+        held.append(stream.depths[good[0]] if good else None)
     assert n == len(frames) and any(
         h is not None and d is not h for h, d in zip(held, stream.depths)
     )  # some frame holds an earlier frame's depth

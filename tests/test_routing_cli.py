@@ -22,6 +22,7 @@ from geomprompt.predict import Pipeline
 from geomprompt.routing.health import KINDS
 from geomprompt.routing.policy import RoutePolicy
 from geomprompt.routing.router import Router, load_router
+from geomprompt.routing.stream import draw_conditions
 from helpers import write_tiny_dataset
 
 TINY = {"encoder": "vit_tiny_patch16_224", "image_size": 64}
@@ -232,6 +233,11 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     assert set(router.estimators) == {"stats", "head"}
     fitted = json.loads((tmp_path / "router" / "fit.json").read_text())
     assert fitted["frames"] == 6 and "always-sensor" in fitted["validation_miou"]
+    # the validation stream is the one of --burst 3 (truth = the rows of the kind confusion)
+    truth = [c.kind for c in draw_conditions(6, 0, 3.0)]
+    want = [truth.count(k) for k in KINDS]
+    for name in ("stats", "head"):
+        assert [sum(r) for r in fitted["health"][name]["confusion_kinds"]] == want, name
     stream = ["stream-eval", "--data", data, *_flags(ckpt), "--router", str(tmp_path / "router"),
               "--protocol", "single", "--passes", "2", "--burst", "3", "--latency-size", "64x64",
               "--no-progress", "--device", "cpu", "--out", str(tmp_path / "stream")]  # fmt: skip
@@ -240,7 +246,7 @@ def test_fit_router_then_stream_eval(ckpt, tmp_path):
     assert {"always-sensor", "always-recovery", "always-geomprompt", "auto", "oracle",
             "auto-hysteresis"} <= set(res["miou"])  # fmt: skip
     assert sum(map(sum, res["routing_confusion"])) == res["frames"] == 6
-    assert sum(map(sum, res["health"]["head"]["confusion_kinds"])) == 6
+    assert [sum(r) for r in res["health"]["head"]["confusion_kinds"]] == want
     assert len(res["frames_detail"]) == 6 and (tmp_path / "stream" / "stream.png").is_file()
     assert "oracle" in (tmp_path / "stream" / "stream.md").read_text()
     lat = res["latency"]  # the checkpoint's GeomPrompt and the paper's ViT-S/16, at 64x64
