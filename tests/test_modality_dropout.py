@@ -231,3 +231,33 @@ def test_init_checkpoint_fine_tunes_from_the_given_weights(data, spied, tmp_path
     argv = [a for a in argv if a not in ("--decoder-channels", "32")]
     assert main([*argv, "--init-checkpoint", str(tmp_path / "nothing")]) == 2
     assert f"--init-checkpoint {tmp_path / 'nothing'} does not exist" in capsys.readouterr().err
+
+
+class _Columns:
+    """``n`` 8x12 samples whose label, colour and depth hold the column number (depth > 0)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        cols = np.tile(np.arange(12, dtype=np.uint8), (8, 1))
+        rgb = np.stack([cols * 10] * 3, -1)
+        return {"rgb": rgb, "depth_u8": cols * 10 + 10, "label": cols.astype(np.int64),
+                "index": i, "name": str(i)}  # fmt: skip
+
+
+def test_which_images_lose_their_depth_is_drawn_apart_from_the_flip():
+    # the dropout draw has its own stream: whether an image is flipped says nothing about
+    # whether it loses its depth (one shared stream made the two the same on every image)
+    from geomprompt.data.transforms import TrainTransform
+
+    view = TrainView(_Columns(64), TrainTransform(crop=(8, 12), scales=(1.0,)), seed=5, epoch=1,
+                     depth_dropout=0.5)  # fmt: skip
+    items = [view[i] for i in range(64)]
+    flipped = np.array([int(it["label"][0, 0]) == 11 for it in items])
+    dropped = np.array([bool((it["depth"] == 0).all()) for it in items])
+    assert 16 <= flipped.sum() <= 48 and 16 <= dropped.sum() <= 48
+    assert 0.25 <= float((flipped == dropped).mean()) <= 0.75

@@ -168,6 +168,30 @@ def test_keep_weight_holds_recovery_to_clean_depth(data, seg_ckpt, tmp_path):
         _cfg(data, tmp_path / "x", seg_ckpt, keep_weight=1.0).check()
 
 
+def test_recovery_items_say_whether_their_depth_was_left_clean():
+    # the keep term counts the images left clean: an item is clean exactly when the sampler
+    # left its depth as it was
+    import numpy as np
+
+    from geomprompt.corruptions import CorruptionSampler
+    from geomprompt.data.transforms import TrainTransform
+    from geomprompt.training.tasks import TrainView
+    from test_modality_dropout import _Columns
+
+    sampler = CorruptionSampler(p_clean=0.5, severity_range=(0.6, 0.9))
+    view = TrainView(_Columns(16), TrainTransform(crop=(8, 12), scales=(1.0,)), seed=2, epoch=0,
+                     corrupter=sampler)  # fmt: skip
+    items = [view[i] for i in range(16)]
+    clean = [bool(it["depth_clean"]) for it in items]
+    assert 3 <= sum(clean) <= 13
+    for it, c in zip(items, clean):
+        same = np.array_equal(it["depth_broken"][0].numpy(), it["depth_u8"].numpy().astype(float))
+        assert not c or same  # a clean item's depth is untouched
+    assert any(not c and not np.array_equal(it["depth_broken"][0].numpy(),
+                                            it["depth_u8"].numpy().astype(float))
+               for it, c in zip(items, clean))  # fmt: skip
+
+
 def test_existing_run_needs_resume_or_force(data, seg_ckpt, tmp_path):
     cfg = _cfg(data, tmp_path / "run", seg_ckpt, epochs=1)
     train_prompt(cfg)
