@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import geomprompt as gp
-from helpers import TINY_PROMPT, write_tiny_checkpoints
+from helpers import TINY_PROMPT, write_tiny_checkpoints, write_tiny_dataset
 
 
 def test_import_is_light_and_every_name_resolves():
@@ -44,6 +44,8 @@ def test_load_segmenter_and_prompt_read_what_the_files_say(tmp_path):
     assert all(
         torch.equal(a, b) for a, b in zip(seg.state_dict().values(), same.state_dict().values())
     )
+    free = gp.load_segmenter("dformer_tiny", ckpt / "seg", freeze=False)  # train-segmenter's
+    assert not free.frozen and all(p.requires_grad for p in free.parameters())
     rec = gp.load_prompt(ckpt / "rec")
     assert isinstance(rec, gp.PromptCheckpoint) and rec.method == "recovery"
     assert rec.segmenter == "dformer_tiny" and rec.flag == "--recovery-checkpoint"
@@ -73,3 +75,14 @@ def test_synth_and_training_calls_check_their_options_like_the_flags(tmp_path):
         gp.train_segmenter(out, "dformer_tiny", tmp_path / "run", epochz=3)
     with pytest.raises(ValueError, match="segmenter='dformer_base'"):
         gp.train_prompt(out, tmp_path / "official.pth", tmp_path / "gp")
+
+
+def test_train_prompt_trains_the_method_asked(tmp_path):
+    data = write_tiny_dataset(tmp_path / "data", n_train=4, n_test=1, size=(32, 32))
+    ckpt = write_tiny_checkpoints(tmp_path / "ckpt")
+    options = dict(encoder="vit_tiny_patch16_224", image_size=32, epochs=1, batch_size=2,
+                   effective_batch=2, crop="32x32", scales=[1.0], warmup_epochs=0, workers=0,
+                   val_fraction=0.25, device="cpu")  # fmt: skip
+    gp.train_prompt(data, ckpt / "seg", tmp_path / "rec", method="recovery", **options)
+    run = gp.load_prompt(tmp_path / "rec")
+    assert run.method == "recovery" and run.flag == "--recovery-checkpoint"

@@ -74,6 +74,21 @@ def test_require_names_the_extra(monkeypatch):
     }
 
 
+def test_each_package_is_named_with_the_extra_that_installs_it():
+    # read against pyproject.toml's extras: the package's distribution is in that extra's list
+    import re
+
+    tomllib = pytest.importorskip("tomllib", reason="Python 3.11 reads pyproject.toml")
+
+    pyproject = Path(__file__).parents[1] / "pyproject.toml"
+    extras = tomllib.loads(pyproject.read_text())["project"]["optional-dependencies"]
+    dist = {"rerun": "rerun-sdk", "gradio_client": "gradio-client"}  # import name -> distribution
+    norm = lambda name: re.sub(r"[-_.]+", "-", name).lower()  # noqa: E731
+    for package, extra in EXTRAS.items():
+        listed = {norm(re.split(r"[<>=!~;\[ ]", req, maxsplit=1)[0]) for req in extras[extra]}
+        assert norm(dist.get(package, package)) in listed, (package, extra, sorted(listed))
+
+
 def test_missing_extra_reads_only_optional_packages():
     assert "[baselines]" in missing_extra(ModuleNotFoundError("x", name="transformers.models"))
     assert missing_extra(ModuleNotFoundError("x", name="torchvision")) is None
