@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from geomprompt.routing.stream import draw_conditions
 from test_app_support import app_url
 
 pytest.importorskip("gradio_client", reason="the [app] extra: pip install -e '.[app]'")
@@ -81,7 +82,12 @@ def test_api_stream_frames(url):
     assert set(summary["running_miou"]) == {
         "always-sensor", "always-recovery", "always-geomprompt", "auto"
     }  # fmt: skip
-    assert "Frame 4 of 6" in out[2]
+    # the stream of --burst 3 (served so by test_app_support.app_url), frame by frame
+    c = draw_conditions(6, 0, 3.0)[3]
+    said = f"depth {c.kind}" if c.kind in ("clean", "missing") else f"{c.kind} at severity"
+    assert "Frame 4 of 6" in out[2] and said in out[2], out[2]
+    if c.kind not in ("clean", "missing"):
+        assert f"{c.kind} at severity {c.severity:.2f}" in out[2], out[2]
     nxt = client.predict(3, api_name="/stream_tick")  # what the play timer calls
     assert nxt[0] == 4 and nxt[-2]["index"] == 4
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import atexit
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -73,12 +74,19 @@ def lively_segmenter(seed: int = 0):
     return model
 
 
+def geomprompt_command() -> list[str]:
+    """How a user starts the installed package: its ``geomprompt`` entry point next to this
+    interpreter (``python -m geomprompt`` where there is none). The environment is passed as it
+    is: what it imports is what is installed (or what the caller's own PYTHONPATH names)."""
+    script = shutil.which("geomprompt", path=str(Path(sys.executable).parent))
+    return [script] if script else [sys.executable, "-m", "geomprompt"]
+
+
 def start_app(demo: Path, *args: str, timeout: float = 120.0) -> tuple[subprocess.Popen, str]:
     """``geomprompt app --demo DEMO --port 0 ARGS`` in a subprocess; ``(process, url)`` once it
     serves (its output is read until the ``serving on`` line)."""
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1] / "src")}
-    env.update(GRADIO_ANALYTICS_ENABLED="False", OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "geomprompt", "app", "--demo", str(demo), "--port", "0", *args]
+    env = {**os.environ, "GRADIO_ANALYTICS_ENABLED": "False", "OMP_NUM_THREADS": "1"}
+    cmd = [*geomprompt_command(), "app", "--demo", str(demo), "--port", "0", *args]
     proc = subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
     )
@@ -96,10 +104,10 @@ def start_app(demo: Path, *args: str, timeout: float = 120.0) -> tuple[subproces
 
 
 def app_url(root: Path) -> str:
-    """The URL of the tiny demo's app (6 stream frames), started once per test session in a
-    subprocess and stopped when the session ends."""
+    """The URL of the tiny demo's app (6 stream frames in bursts of mean 3), started once per
+    test session in a subprocess and stopped when the session ends."""
     if "url" not in _SERVED:
-        proc, url = start_app(tiny_demo(root), "--stream-frames", "6")
+        proc, url = start_app(tiny_demo(root), "--stream-frames", "6", "--burst", "3")
         atexit.register(stop_app, proc)
         _SERVED["url"] = url
     return _SERVED["url"]
