@@ -31,16 +31,17 @@ from test_routing_known import (
 
 HW = (96, 128)
 #: A clean frame then a missing one; 2 classes, 4 pixels each, per route (sensor, Recovery,
-#: GeomPrompt). Coordinate ascent from the default policy (clean -> sensor, missing ->
-#: GeomPrompt: [[4,4],[4,4]], 33.33) finds no single kind whose move helps (clean -> Recovery
-#: 32.92, -> GeomPrompt 22.62; missing -> sensor 26.95, -> Recovery 32.92), yet always-Recovery
-#: ([[5,3],[3,5]]) is 45.45: always-sensor 26.95, always-GeomPrompt 22.62.
+#: GeomPrompt). Coordinate ascent of the thresholds from the default policy (clean -> sensor,
+#: missing -> GeomPrompt: [[4,4],[4,4]], 33.33) finds no single kind whose move helps, but the
+#: fitted policy routes each frame to the best route of its kind (Recovery for both: frame mIoU
+#: 41.1 vs 25.0 clean, 62.5 vs 25.0 missing), i.e. always-Recovery ([[5,3],[3,5]], 45.45):
+#: always-sensor 26.95, always-GeomPrompt 22.62. The fixed policy wins the tie.
 STUCK = [
     [[[0, 4], [0, 4]], [[4, 0], [3, 1]], [[0, 4], [2, 2]]],
     [[[2, 2], [3, 1]], [[1, 3], [0, 4]], [[4, 0], [4, 0]]],
 ]
 STUCK_MIOU = {"always-sensor": 26.95, "always-recovery": 45.45, "always-geomprompt": 22.62,
-              "auto-stats": 33.33}  # fmt: skip
+              "auto-stats": 45.45}  # fmt: skip
 
 
 def _stream(cms: list, kinds: list[str]) -> StreamFrames:
@@ -63,7 +64,7 @@ def _saved(router: Router, tmp_path, drop: tuple[str, ...] = ()) -> dict:
 
 def test_always_recovery_is_kept_where_it_beats_every_fitted_policy(tmp_path):
     # sabotage: choose_policy returning f"fitted:{best_fitted}" always kept the stuck thresholds
-    # (auto 33.33, chosen fitted:stats)
+    # (chosen fitted:stats)
     frames = _stream(STUCK, ["clean", "missing"])
     router, scores = choose_router(frames, {"stats": StatsHealth()})
     val = scores["validation_miou"]
@@ -75,7 +76,7 @@ def test_always_recovery_is_kept_where_it_beats_every_fitted_policy(tmp_path):
     assert result["health"]["stats"]["kind_accuracy"] == 100.0  # clean and missing named right
     assert result["chosen"] == "always-recovery"
     assert result["miou"]["auto"] == result["miou"]["always-recovery"] == 45.45
-    assert result["miou"]["auto-stats"] == pytest.approx(33.33, abs=0.01)
+    assert result["miou"]["auto-stats"] == pytest.approx(45.45, abs=0.01)
     assert result["route_share"] == {"sensor": 0.0, "recovery": 1.0, "geomprompt": 0.0}
     assert result["auto_minus_best_fixed"] == 0.0
     assert "auto follows a fixed policy: always GeomPrompt-Recovery" in stream_markdown(result)

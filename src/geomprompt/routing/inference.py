@@ -90,7 +90,8 @@ def route_frame(pipe: Any, depth: Any, hw: tuple[int, int], sequence: bool = Fal
             )
         health, u8 = router.health(depth, hw)
         _, expected = router.policies[router.estimator].route(health.kind, health.severity)
-        decision = RouteDecision(pipe.route, health, expected, pipe.route, u8)
+        why = f"{pipe.route}: the route was set (--route {pipe.route})"
+        decision = RouteDecision(pipe.route, health, expected, pipe.route, u8, why)
     if decision.route != "geomprompt" and decision.depth_u8 is None:
         decision.depth_u8 = np.zeros(hw, np.uint8)
         decision.health.reason += "; the sensor / Recovery route got all-zero depth"

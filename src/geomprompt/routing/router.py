@@ -47,6 +47,8 @@ class RouteDecision:
         expected_miou: route -> validation mIoU of frames like this one (``None``: unknown).
         policy_route: what the policy asked for before hysteresis.
         depth_u8: ``(H,W)`` uint8 the sensor / Recovery routes are fed, or ``None``.
+        why: the policy's reason, with the expected mIoU behind it (and the hysteresis, when it
+            kept another route).
     """
 
     route: str
@@ -54,12 +56,14 @@ class RouteDecision:
     expected_miou: dict[str, float | None]
     policy_route: str
     depth_u8: np.ndarray | None = None
+    why: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "route": self.route,
             "policy_route": self.policy_route,
             "expected_miou": self.expected_miou,
+            "why": self.why,
             "health": self.health.to_dict(),
         }
 
@@ -99,7 +103,13 @@ class Router:
     def policy(self) -> RoutePolicy | FixedPolicy:
         """The policy :meth:`decide` follows (the fitted one, or the fixed route)."""
         fitted = self.policies[self.estimator]
-        return fitted if self.fixed is None else FixedPolicy(self.fixed, fitted)
+        if self.fixed is None:
+            return fitted
+        val = dict(self.info.get("validation_miou", {}))
+        stream = {k: float(v) for k, v in val.items() if k.startswith("always-")}
+        if f"auto-{self.estimator}" in val:
+            stream["auto-fitted"] = float(val[f"auto-{self.estimator}"])
+        return FixedPolicy(self.fixed, fitted, stream)
 
     @classmethod
     def default(cls) -> Router:
@@ -151,14 +161,16 @@ class Router:
         if not usable:
             usable = available
         options = available if self.fixed in available else usable
-        wanted, expected = self.policy.route(health.kind, health.severity, options)
-        route = wanted
+        choice = self.policy.choose(health.kind, health.severity, options)
+        wanted, route, why = choice.route, choice.route, choice.reason
         if sequence:
             decisive = health.estimator == "input" and health.verdict == "missing"
             route = self.smoother.update(wanted, decisive)
             if route not in usable:
                 route = wanted
-        return RouteDecision(route, health, expected, wanted, u8)
+            if route != wanted:
+                why = f"{route}: kept by the hysteresis (the policy asks for {why})"
+        return RouteDecision(route, health, choice.expected, wanted, u8, why)
 
     def reset(self) -> None:
         """Forget the hysteresis state (a new video)."""

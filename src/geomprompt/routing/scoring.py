@@ -3,7 +3,7 @@ health confusion matrices (shared by ``fit-router`` and ``stream-eval``)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -11,6 +11,7 @@ import numpy as np
 from geomprompt.routing.health import KINDS, VERDICTS, DepthHealth, estimate_health
 from geomprompt.routing.policy import (
     FIXED_POLICIES,
+    NOISE_Z,
     ROUTES,
     FixedPolicy,
     RoutePolicy,
@@ -48,22 +49,44 @@ def fixed_mious(cms: np.ndarray) -> dict[str, float]:
     return {f"always-{r}": stream_miou(cms, [i] * n) for i, r in enumerate(ROUTES)}
 
 
-def choose_policy(fitted: dict[str, float], fixed: dict[str, float]) -> str:
+def choose_policy(
+    fitted: dict[str, float],
+    fixed: dict[str, float],
+    se: Callable[[str, str], float] | None = None,
+    noise_z: float = NOISE_Z,
+) -> str:
     """The candidate with the highest validation mIoU: ``fitted:<estimator>`` or a fixed
-    policy (``always-<route>``).
+    policy (``always-<route>``), where its lead is more than its noise.
 
     Args:
         fitted: ``{estimator: mIoU}`` of each estimator's fitted policy on the stream.
         fixed: ``{"always-<route>": mIoU}`` (:func:`fixed_mious`) of the routes available.
+        se: ``se(a, b)``: the standard error of the mIoU difference of candidates ``a`` and
+            ``b`` (names as returned, e.g. ``"fitted:head"``, ``"always-sensor"``); ``None``:
+            no noise (any lead counts).
+        noise_z: the lead a candidate needs over the simpler one, in standard errors.
 
-    A fixed policy wins a tie with a fitted one (the same score without relying on the health
-    estimate); among fitted policies the learned head wins a tie, among fixed ones the route
-    using more of the sensor.
+    A fixed policy other than always-sensor needs to beat always-sensor by more than
+    ``noise_z`` standard errors, and a fitted policy the best fixed one: else the simpler one
+    is kept. A fixed policy wins a tie with a fitted one (the same score without relying on
+    the health estimate); among fitted policies the learned head wins a tie, among fixed ones
+    the route using more of the sensor.
     """
+
+    def leads(a: str, score_a: float, b: str, score_b: float) -> bool:
+        need = noise_z * se(a, b) if se is not None else 0.0
+        return score_a - score_b > max(need, 1e-9)
+
     best_fitted = max(fitted, key=lambda n: (fitted[n], n == "head"))
     best_fixed = max(fixed, key=lambda n: (fixed[n], -FIXED_POLICIES.index(n))) if fixed else None
-    if best_fixed is not None and fixed[best_fixed] >= fitted[best_fitted] - 1e-9:
-        return best_fixed
+    sensor = FIXED_POLICIES[0]
+    if best_fixed not in (None, sensor) and sensor in fixed:
+        if not leads(best_fixed, fixed[best_fixed], sensor, fixed[sensor]):
+            best_fixed = sensor
+    if best_fixed is not None:
+        name = f"fitted:{best_fitted}"
+        if not leads(name, fitted[best_fitted], best_fixed, fixed[best_fixed]):
+            return best_fixed
     return f"fitted:{best_fitted}"
 
 

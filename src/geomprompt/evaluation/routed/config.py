@@ -77,6 +77,12 @@ class FitRouterConfig(RoutingOptions):
     head_maps: int = option(200, "train-split depth maps the health head learns from")
     head_per_map: int = option(18, "labelled conditions per map for the head")
     head_steps: int = option(800, "optimizer steps of the health head")
+    noise_z: float = option(
+        2.0,
+        "a route or policy is chosen over the simpler one (the sensor, a fixed policy) only "
+        "when it leads on validation by more than this many bootstrap standard errors over "
+        "the validation images (0: any lead)",
+    )
     out: str | None = out_field("output folder (router.json, fit.json, config.yaml)")
 
     def check(self) -> None:
@@ -85,6 +91,7 @@ class FitRouterConfig(RoutingOptions):
         super().check()
         c.in_range(self, 0, 1, "val_fraction", open_low=True)
         c.at_least(self, 1, "head_maps", "head_per_map", "head_steps")
+        c.at_least(self, 0, "noise_z")
 
 
 @dataclass

@@ -28,6 +28,7 @@ import numpy as np
 
 from geomprompt.evaluation.routed.config import FitRouterConfig
 from geomprompt.evaluation.routed.routes import load_routing, start_command, stream_of
+from geomprompt.routing.policy import NOISE_Z
 
 __all__ = ["choose_router", "fit_router", "validation_images"]
 
@@ -102,9 +103,11 @@ def _estimators(cfg: FitRouterConfig) -> tuple[dict[str, Any], dict[str, int]]:
     return {"stats": stats, "head": head}, {"maps": len(maps), "samples": int(len(kinds))}
 
 
-def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict, dict]:
-    """Per estimator, the policy fitted to the stream's mIoU, its scores and its unrounded
-    stream mIoU: ``(policies, scores, mious)``."""
+def _fit_policies(
+    frames: Any, estimators: dict[str, Any], noise_z: float
+) -> tuple[dict, dict, dict, dict]:
+    """Per estimator, the policy fitted to the stream's mIoU, its scores, its unrounded
+    stream mIoU and its route per frame: ``(policies, scores, mious, routes)``."""
     from geomprompt.routing.health import KINDS
     from geomprompt.routing.policy import fit_policy
     from geomprompt.routing.scoring import (
@@ -114,47 +117,69 @@ def _fit_policies(frames: Any, estimators: dict[str, Any]) -> tuple[dict, dict, 
         stream_miou,
     )
 
-    policies, scores, mious = {}, {}, {}
+    policies, scores, mious, routes = {}, {}, {}, {}
+    groups = np.asarray(frames.indices)
     for name, estimator in estimators.items():
         health = health_of_frames(frames, estimator)
         k = np.array([KINDS.index(h.kind) for h in health])
         s = np.array([h.severity for h in health])
-        policies[name] = fit_policy(k, s, frames.cms)
-        mious[name] = stream_miou(frames.cms, policy_routes(health, policies[name]))
+        policies[name] = fit_policy(k, s, frames.cms, groups=groups, noise_z=noise_z)
+        routes[name] = policy_routes(health, policies[name])
+        mious[name] = stream_miou(frames.cms, routes[name])
         scores[name] = {"auto_miou": round(mious[name], 2), **health_scores(frames, health)}
-    return policies, scores, mious
+    return policies, scores, mious, routes
 
 
-def choose_router(frames: Any, estimators: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+def choose_router(
+    frames: Any, estimators: dict[str, Any], noise_z: float = NOISE_Z
+) -> tuple[Any, dict[str, Any]]:
     """The router of a validation stream: each estimator's fitted policy, then the best of
-    them and the fixed policies.
+    them and the fixed policies, a candidate beating a simpler one only by more than
+    ``noise_z`` bootstrap standard errors over the validation images.
 
     Args:
         frames: the :class:`~geomprompt.routing.stream.StreamFrames` of the validation stream
             (``cms`` ``(N,3,K,K)``: every route on every frame).
         estimators: ``{name: health estimator}``.
+        noise_z: the lead over the simpler candidate a choice needs, in standard errors
+            (0: any lead).
 
     Returns:
         ``(Router, scores)``: ``scores`` holds ``estimator`` (the best fitted one, whose health
         estimate comes with every decision), ``chosen``, ``validation_miou`` (every candidate
-        and ``auto``, the chosen one), ``oracle_miou`` and ``health``.
+        and ``auto``, the chosen one), ``validation_se`` (the standard error of each lead that
+        was weighed), ``oracle_miou`` and ``health``.
     """
-    from geomprompt.routing.policy import RouteSmoother
+    from geomprompt.routing.policy import ROUTES, RouteSmoother, bootstrap_se
     from geomprompt.routing.router import Router
     from geomprompt.routing.scoring import choose_policy, fixed_mious, oracle_routes, stream_miou
 
-    policies, scores, mious = _fit_policies(frames, estimators)
+    policies, scores, mious, fitted_routes = _fit_policies(frames, estimators, noise_z)
     fixed = fixed_mious(frames.cms)
-    chosen = choose_policy(mious, fixed)
+    n = len(frames.cms)
+    routes_of = {f"always-{r}": np.full(n, i, np.int64) for i, r in enumerate(ROUTES)}
+    routes_of.update({f"fitted:{k}": v for k, v in fitted_routes.items()})
+    weighed: dict[str, float] = {}
+
+    def se(a: str, b: str) -> float:
+        value = bootstrap_se(frames.cms, routes_of[a], routes_of[b], np.asarray(frames.indices))
+        weighed[f"{a} vs {b}"] = round(value, 3)
+        return value
+
+    chosen = choose_policy(mious, fixed, se, noise_z)
     best = choose_policy(mious, {}).split(":", 1)[1]
     candidates = {**fixed, **{f"auto-{n}": v for n, v in mious.items()}}
     auto = fixed[chosen] if chosen in fixed else mious[best]
     route = chosen[len("always-") :] if chosen in fixed else None
+    validation = {k: round(v, 2) for k, v in {**candidates, "auto": auto}.items()}
     router = Router(estimators, policies, best, RouteSmoother(), fixed=route)
+    router.info = {"chosen": chosen, "validation_miou": validation}
     return router, {
         "estimator": best,
         "chosen": chosen,
-        "validation_miou": {k: round(v, 2) for k, v in {**candidates, "auto": auto}.items()},
+        "validation_miou": validation,
+        "validation_se": weighed,
+        "noise_z": noise_z,
         "oracle_miou": round(stream_miou(frames.cms, oracle_routes(frames.cms)), 2),
         "health": scores,
     }
@@ -176,7 +201,7 @@ def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     images = images * cfg.passes
     conditions = draw_conditions(len(images), cfg.seed, cfg.burst)
     frames = stream_of(cfg, mods, dataset, images, conditions)
-    router, scores = choose_router(frames, estimators)
+    router, scores = choose_router(frames, estimators, cfg.noise_z)
     fit = {
         "segmenter": cfg.segmenter,
         "validation": where,
