@@ -13,7 +13,10 @@ answers to one corruption's fingerprint:
 * sharpness (``blur``): the energy of one-pixel steps against four-pixel steps, which falls
   when step edges become ramps;
 * row steps (``banding``): jumps of the row-wise median that span the whole width;
-* range (``scale_shift``): percentiles and clipping at 0 and 255.
+* range (``scale_shift``): percentiles and clipping at 0 and 255, and the widest empty stretch
+  of values between the median and the farthest depth (``top_gap``): a window or a doorway
+  whose far depth sets the top of a per-image min-max map leaves the room in the low values
+  with a gap above it, which a scaled map does not have.
 
 All of it is numpy on the uint8 map (a few milliseconds at 480x640, see
 :func:`geomprompt.evaluation.routed.latency.health_latency`).
@@ -40,6 +43,7 @@ FEATURE_NAMES: tuple[str, ...] = (
     "p50",
     "p95",
     "p99",
+    "top_gap",
     "noise_log",
     "noise_mean_log",
     "sharpness_x",
@@ -94,12 +98,18 @@ def _levels(counts: np.ndarray) -> list[float]:
 
 
 def _percentiles(counts: np.ndarray) -> list[float]:
-    """Percentiles 1, 5, 50, 95, 99 of the non-zero values, on 0..1."""
+    """Percentiles 1, 5, 50, 95, 99 of the non-zero values, on 0..1, and the longest run of
+    empty values between the median and the largest value, on 0..1."""
     cum = counts[1:].cumsum()
     if cum[-1] <= 0:
-        return [0.0] * 5
+        return [0.0] * 6
     q = cum / cum[-1]
-    return [float(np.searchsorted(q, p) + 1) / 255.0 for p in (0.01, 0.05, 0.5, 0.95, 0.99)]
+    out = [float(np.searchsorted(q, p) + 1) / 255.0 for p in (0.01, 0.05, 0.5, 0.95, 0.99)]
+    median = int(np.searchsorted(q, 0.5)) + 1
+    top = int(np.flatnonzero(counts)[-1])
+    occupied = np.flatnonzero(counts[median : top + 1])
+    gap = int(np.diff(occupied).max()) - 1 if occupied.size > 1 else 0
+    return [*out, gap / 255.0]
 
 
 def _noise(f: np.ndarray, valid: np.ndarray) -> list[float]:
@@ -154,7 +164,7 @@ _SAMPLES = 128
 
 def depth_features(depth_u8: np.ndarray) -> np.ndarray:
     """The statistics of one depth map: ``(H,W)`` uint8 -> ``(F,)`` float32, named by
-    :data:`FEATURE_NAMES` (``F = 21``)."""
+    :data:`FEATURE_NAMES` (``F = 22``)."""
     d = np.ascontiguousarray(depth_u8)
     if d.ndim != 2 or d.dtype != np.uint8 or min(d.shape) < 3:
         raise ValueError(f"depth_features takes an (H,W) uint8 map, got {d.dtype} {d.shape}")

@@ -30,10 +30,12 @@ from geomprompt.routing.features import FEATURE_NAMES, depth_features
 
 __all__ = [
     "KINDS",
+    "MISSING_BELOW",
     "VERDICTS",
     "DepthHealth",
     "HealthEstimator",
     "StatsHealth",
+    "describe_depth",
     "estimate_health",
     "prepare_depth",
     "verdict_of",
@@ -47,6 +49,9 @@ VERDICTS: tuple[str, ...] = ("usable", "degraded", "missing")
 _DIM_16BIT = 64 * 256
 #: Aspect ratios that differ by more than this cannot be aligned by a resize.
 _ASPECT_TOLERANCE = 0.03
+#: Depth is ``missing`` only where less than this share of the pixels holds a valid (non-zero)
+#: value; a map with more is judged on what it shows, holes and all (real sensors leave 5-20%).
+MISSING_BELOW = 0.05
 
 
 @dataclass
@@ -168,10 +173,11 @@ def prepare_depth(
     if nonzero.size == 0:
         return u8, notes, _missing("; ".join([*notes, "the depth is all zero"]))
     lo, hi = np.percentile(nonzero, [1, 99]) if nonzero.size > 1 else (nonzero[0], nonzero[0])
-    if nonzero.size < 0.02 * u8.size or hi - lo < 3:
+    if nonzero.size < MISSING_BELOW * u8.size or hi - lo < 3:
         what = (
-            f"only {100 * nonzero.size / u8.size:.1f}% of the depth is non-zero"
-            if nonzero.size < 0.02 * u8.size
+            f"only {100 * nonzero.size / u8.size:.1f}% of the depth is valid (non-zero; "
+            f"under {100 * MISSING_BELOW:.0f}% counts as missing)"
+            if nonzero.size < MISSING_BELOW * u8.size
             else f"the depth is flat (values {int(lo)}..{int(hi)}): no geometry"
         )
         return u8, notes, _missing("; ".join([*notes, what]))
@@ -205,6 +211,7 @@ DEFAULT_THRESHOLDS: dict[str, float] = {
     "p01_high": 0.23,
     "p99_low": 0.89,
     "p99_high": 0.997,
+    "top_gap": 0.1,
 }
 
 
@@ -237,6 +244,7 @@ class StatsHealth:
             "p01_high": q("p01", 1 - margin) + 0.005,
             "p99_low": q("p99", margin) - 0.005,
             "p99_high": q("p99", 1 - margin) + 0.005,
+            "top_gap": DEFAULT_THRESHOLDS["top_gap"],
         }
         return cls(t)
 
@@ -263,10 +271,13 @@ class StatsHealth:
         if sharp < t["sharpness_low"]:
             return "blur", (t["sharpness_low"] - sharp) / max(t["sharpness_low"], 1e-3)
         p01, p99 = _f(x, "p01"), _f(x, "p99")
-        off = max(p01 - t["p01_high"], t["p99_low"] - p99, p99 - t["p99_high"], 0.0)
-        clipped = _f(x, "full_fraction_log") > t["full_fraction_log"] or (
-            zero_log > t["zero_fraction_log"]
-        )
+        # a far region detached from the rest (a window, a doorway) holds the top of the
+        # min-max range: the rest sits low and the far values may pile up at 255, unscaled
+        detached = _f(x, "top_gap") > t.get("top_gap", DEFAULT_THRESHOLDS["top_gap"])
+        top = (0.0, 0.0) if detached else (t["p99_low"] - p99, p99 - t["p99_high"])
+        off = max(p01 - t["p01_high"], *top, 0.0)
+        full = _f(x, "full_fraction_log") > t["full_fraction_log"] and not detached
+        clipped = full or zero_log > t["zero_fraction_log"]
         if off > 0 or clipped:
             return "scale_shift", 0.2 + 4.0 * off
         return "clean", 0.0
@@ -281,6 +292,36 @@ class StatsHealth:
 
     def to_dict(self) -> dict[str, Any]:
         return {"type": "stats", "thresholds": dict(self.thresholds)}
+
+
+def describe_depth(depth_u8: np.ndarray, features: np.ndarray | None = None) -> str:
+    """What a depth map shows, in words: its valid share, the pattern of its holes and its
+    range, e.g. ``valid 82% (holes 18%: blocks and edges), values 3..255 of 255``.
+
+    Args:
+        depth_u8: ``(H,W)`` uint8 depth (0 = hole).
+        features: its :func:`~geomprompt.routing.features.depth_features` (computed if not
+            given).
+    """
+    x = depth_features(depth_u8) if features is None else features
+    holes = float((depth_u8 == 0).mean())
+    valid = f"valid {100 * (1 - holes):.0f}%"
+    if holes > 0:
+        isolated, blocky = _f(x, "zero_isolated"), _f(x, "zero_blocky")
+        pattern = (
+            "scattered pixels"
+            if isolated > max(blocky, 0.5)
+            else "blocks"
+            if blocky >= 0.5
+            else "thin runs and edges"
+        )
+        valid += f" (holes {100 * holes:.0f}%: {pattern})"
+    nz = depth_u8[depth_u8 > 0]
+    lo, hi = (int(nz.min()), int(nz.max())) if nz.size else (0, 0)
+    text = f"{valid}, values {lo}..{hi} of 255"
+    if _f(x, "top_gap") > DEFAULT_THRESHOLDS["top_gap"]:
+        text += f", a far region detached from the rest (gap {_f(x, 'top_gap') * 255:.0f} levels)"
+    return text
 
 
 def estimate_health(
@@ -307,20 +348,24 @@ def estimate_health(
         verdict.ms = (time.perf_counter() - start) * 1e3
         return verdict, u8
     assert u8 is not None
-    probs, severity = estimator.predict(depth_features(u8))
+    features = depth_features(u8)
+    probs, severity = estimator.predict(features)
     kind = KINDS[int(np.argmax(probs))]
+    seen = describe_depth(u8, features)
+    overruled = ""
+    if kind == "missing":  # prepare_depth found at least MISSING_BELOW valid: not missing
+        others = np.array(probs, np.float64)
+        others[KINDS.index("missing")] = -1.0
+        kind = KINDS[int(np.argmax(others))]
+        overruled = f" (the {estimator.name} estimate said missing; valid depth is above "
+        overruled += f"{100 * MISSING_BELOW:.0f}%)"
+        if kind != "clean" and not probs[KINDS.index(kind)] > 0:
+            kind = "clean"
     if kind == "clean":
         severity = 0.0
-    elif kind == "missing":
-        severity = 1.0
     verdict_name = verdict_of(kind, severity, degraded_from)
-    reason = (
-        "looks clean"
-        if kind == "clean"
-        else f"looks like {kind} at severity ~{severity:.2f}"
-        if kind != "missing"
-        else "almost no valid depth"
-    )
+    looks = "looks clean" if kind == "clean" else f"looks like {kind} at severity ~{severity:.2f}"
+    reason = f"{seen}; {looks}{overruled}"
     if notes:
         reason = "; ".join([*notes, reason])
         if verdict_name == "usable":
