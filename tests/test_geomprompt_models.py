@@ -337,7 +337,7 @@ def test_registered_through_create_model():
 @pytest.mark.parametrize("builder", [geomprompt_vits16, geomprompt_recovery_vits16])
 def test_input_scale_runs_the_vit_on_an_upsampled_image(builder):
     torch.manual_seed(0)
-    model = builder(input_scale=2, residual_scale=30.0, **TINY).eval()
+    model = builder(input_scale=2, scale_size=64, residual_scale=30.0, **TINY).eval()
     with torch.no_grad():
         model.decoder.conv3.bias.fill_(3.0)
     seen = []
@@ -353,6 +353,31 @@ def test_input_scale_runs_the_vit_on_an_upsampled_image(builder):
         assert (raw - 127.5).abs().max() <= 30.0 + 1e-4 and (raw - 127.5).max() > 25.0
     with pytest.raises(ValueError, match="input_scale"):
         builder(input_scale=0, **TINY)
+
+
+def test_input_scale_is_resolved_against_the_frame_size():
+    # sabotage: scale_for returning self.input_scale fed the ViT 1280x960 at a 640x480 frame
+    # (the demo's GeminiFusion GeomPrompt: x2 for its 96x128 training images)
+    model = geomprompt_vits16(encoder="vit_tiny_patch16_224", image_size=64, input_scale=2,
+                              scale_size=128)  # fmt: skip
+    assert model.scale_for((96, 128)) == 2 and model.scale_for((48, 64)) == 2
+    assert model.scale_for((480, 640)) == 1 and model.scale_for((128, 160)) == 1
+    assert geomprompt_vits16(input_scale=4, scale_size=128, **TINY).scale_for((192, 256)) == 2
+    # without scale_size (checkpoints from before it): image_size // input_scale, the demo's rule
+    old = geomprompt_vits16(encoder="vit_tiny_patch16_224", image_size=256, input_scale=2)
+    assert old.scale_for((96, 128)) == 2 and old.scale_for((480, 640)) == 1
+    seen = []
+
+    def tokens(x: torch.Tensor) -> torch.Tensor:  # what the ViT is fed, without its cost
+        seen.append(x.shape)
+        n = model.encoder.num_prefix_tokens + (x.shape[-2] // 16) * (x.shape[-1] // 16)
+        return torch.zeros(x.shape[0], n, model.encoder.embed_dim)
+
+    model.encoder.forward_features = tokens
+    with torch.no_grad():
+        prompt, delta, raw = model.eval()(_rgb(1, 480, 640))
+    assert seen[-1][-2:] == (480, 640)
+    assert raw.shape == (1, 3, 480, 640) and delta.shape == (1, 1, 60, 80)
 
 
 def test_input_scale_recovery_still_starts_as_identity():

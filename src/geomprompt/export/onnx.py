@@ -170,12 +170,13 @@ class PromptOnnxModel(nn.Module):
         """``(B,3,H,W)[, (B,1,H,W)] -> (B,3,H,W)``."""
         m = self.module
         x = rgb
-        if getattr(m, "input_scale", 1) > 1:  # as encode_rgb: the ViT sees the upscaled image
-            x = F.interpolate(rgb, scale_factor=m.input_scale, mode="bilinear", align_corners=False)
+        factor = m.scale_for(rgb.shape[-2:])  # as encode_rgb: the ViT sees the upscaled image
+        if factor > 1:
+            x = F.interpolate(rgb, scale_factor=factor, mode="bilinear", align_corners=False)
         tokens = self.encoder(x)
         if not self.is_recovery:
             delta = m.decoder(tokens)
-            raw = (m.gray_mean + m.residual(delta)).expand(-1, 3, -1, -1)
+            raw = (m.gray_mean + m.residual(delta, rgb.shape[-2:])).expand(-1, 3, -1, -1)
             return m.refine(raw)
         if depth is None:
             raise ValueError("GeomPrompt-Recovery needs depth (B,1,H,W) on the 0..255 scale")
@@ -184,7 +185,7 @@ class PromptOnnxModel(nn.Module):
         feats = m.depth_encoder(depth_norm)
         feats = F.interpolate(feats, size=tokens.shape[-2:], mode="bilinear", align_corners=False)
         delta = m.decoder(m.fuser(torch.cat([tokens, feats], dim=1)))
-        raw = (depth_raw + m.residual(delta)).clamp(0.0, 255.0)
+        raw = (depth_raw + m.residual(delta, rgb.shape[-2:])).clamp(0.0, 255.0)
         return m.refine(raw)
 
 

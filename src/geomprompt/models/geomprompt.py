@@ -117,13 +117,17 @@ class _PromptModule(nn.Module):
         lowpass_factor: int = 2,
         pretrained_file: str | Path | None = None,
         input_scale: int = 1,
+        scale_size: int | None = None,
     ) -> None:
         super().__init__()
         if lowpass_factor < 1:
             raise ValueError(f"lowpass_factor must be >= 1, got {lowpass_factor}")
         if int(input_scale) != input_scale or input_scale < 1:
             raise ValueError(f"input_scale must be a positive integer, got {input_scale}")
+        if scale_size is not None and scale_size < 1:
+            raise ValueError(f"scale_size must be a positive side length, got {scale_size}")
         self.input_scale = int(input_scale)
+        self.scale_size = int(scale_size) if scale_size else None
         self.encoder = _build_encoder(
             encoder, pretrained, image_size, dynamic_img_size, pretrained_file
         )
@@ -178,16 +182,30 @@ class _PromptModule(nn.Module):
                 "build it with dynamic_img_size=True to run at other sizes"
             )
 
+    def scale_for(self, hw: tuple[int, int] | torch.Size) -> int:
+        """The factor the ViT upsamples a ``(H, W)`` frame by: ``input_scale`` is a setting for
+        the training images, whose longer side is ``scale_size`` (when not stored:
+        ``image_size // input_scale``, the demo's convention). The working size it aims at,
+        ``input_scale * scale_size``, is kept: the factor is
+        ``floor(input_scale * scale_size / max(H, W))`` clamped to ``[1, input_scale]``, so a
+        frame of the training size gets ``input_scale`` and one at least half the working size
+        gets 1 (a 640x480 frame is never upsampled by a checkpoint trained on 96x128 at x2)."""
+        if self.input_scale == 1:
+            return 1
+        reference = self.scale_size or max(1, self.image_size // self.input_scale)
+        factor = (self.input_scale * reference) // max(1, int(max(hw[-2], hw[-1])))
+        return int(min(self.input_scale, max(1, factor)))
+
     def encode_rgb(self, rgb: Tensor) -> Tensor:
-        """Patch tokens as a grid: ``(B,3,H,W) -> (B,C,H/16,W/16)`` (prefix tokens dropped).
+        """Patch tokens as a grid: ``(B,3,H,W) -> (B,C,fH/16,fW/16)`` (prefix tokens dropped),
+        ``f`` = :meth:`scale_for` of the frame.
 
         The grid is a channels-last view of the tokens (no copy); the decoder's convolutions run
         several times faster on CPU in that layout, with the same values.
         """
-        if self.input_scale > 1:
-            rgb = F.interpolate(
-                rgb, scale_factor=self.input_scale, mode="bilinear", align_corners=False
-            )
+        factor = self.scale_for(rgb.shape[-2:])
+        if factor > 1:
+            rgb = F.interpolate(rgb, scale_factor=factor, mode="bilinear", align_corners=False)
         b, _, h, w = rgb.shape
         tokens = self.encoder.forward_features(rgb)[:, self.encoder.num_prefix_tokens :, :]
         return tokens.reshape(b, h // _PATCH, w // _PATCH, -1).permute(0, 3, 1, 2)
@@ -203,19 +221,22 @@ class _PromptModule(nn.Module):
             prompt = self.adapter(prompt)
         return low_pass_projection(prompt, self.lowpass_factor)
 
-    def residual(self, delta: Tensor) -> Tensor:
+    def residual(self, delta: Tensor, hw: tuple[int, int] | torch.Size | None = None) -> Tensor:
         """``s*tanh(upsample(delta))``: ``(B,1,H/8,W/8) -> (B,1,H,W)``.
 
-        With ``input_scale`` f > 1, delta is ``(B,1,fH/8,fW/8)`` and the upsampled residual is
-        average-pooled by f back to ``(B,1,H,W)``.
+        With an upsampled ViT input (:meth:`scale_for` f > 1 of the frame ``hw``), delta is
+        ``(B,1,fH/8,fW/8)`` and the upsampled residual is average-pooled by f back to
+        ``(B,1,H,W)``; ``hw=None``: no pooling.
         """
         r = self.residual_scale * torch.tanh(self.upsampler(delta))
-        return F.avg_pool2d(r, self.input_scale) if self.input_scale > 1 else r
+        factor = r.shape[-1] // int(hw[-1]) if hw is not None else 1
+        return F.avg_pool2d(r, factor) if factor > 1 else r
 
     def extra_repr(self) -> str:
         return (
             f"residual_scale={float(self.residual_scale):g}, use_adapter={self.use_adapter}, "
-            f"lowpass_factor={self.lowpass_factor}, input_scale={self.input_scale}"
+            f"lowpass_factor={self.lowpass_factor}, input_scale={self.input_scale}, "
+            f"scale_size={self.scale_size}"
         )
 
 
@@ -255,6 +276,9 @@ class GeomPrompt(_PromptModule):
         input_scale: the ViT sees the RGB bilinearly upsampled by this integer factor (1 in the
             paper). For small images, e.g. 96x128 (only 6x8 tokens at /16), 2 gives the token
             density of a 480x640 frame per scene detail; the residual is pooled back to HxW.
+            A setting for the training size: larger frames get less (:meth:`scale_for`).
+        scale_size: the longer side of the training images ``input_scale`` was chosen for
+            (``None``: ``image_size // input_scale``).
     """
 
     gray_mean: Tensor
@@ -267,7 +291,8 @@ class GeomPrompt(_PromptModule):
         """``(B,3,H,W) -> ((B,3,H,W), (B,1,H/8,W/8), (B,3,H,W))`` = (prompt, delta, raw)."""
         self._check_rgb(rgb)
         delta = self.decoder(self.encode_rgb(rgb))
-        raw = (self.gray_mean + self.residual(delta)).expand(-1, 3, -1, -1).contiguous()
+        raw = (self.gray_mean + self.residual(delta, rgb.shape[-2:])).expand(-1, 3, -1, -1)
+        raw = raw.contiguous()
         return PromptOutput(self.refine(raw), delta, raw)
 
 
@@ -323,7 +348,7 @@ class GeomPromptRecovery(_PromptModule):
         fused = torch.cat([rgb_features, depth_features], dim=1)
         delta = self.decoder(self.fuser(fused.contiguous(memory_format=torch.channels_last)))
         depth_raw = (depth * self.depth_std + self.depth_mean) * 255.0
-        raw = (depth_raw + self.residual(delta)).clamp(0.0, 255.0)
+        raw = (depth_raw + self.residual(delta, rgb.shape[-2:])).clamp(0.0, 255.0)
         return PromptOutput(self.refine(raw), delta, raw)
 
     def normalise_depth(self, depth_u8: Tensor) -> Tensor:
@@ -348,6 +373,7 @@ def _options(kwargs: dict[str, Any]) -> dict[str, Any]:
         "lowpass_factor",
         "pretrained_file",
         "input_scale",
+        "scale_size",
     }
     unknown = sorted(set(kwargs) - allowed)
     if unknown:

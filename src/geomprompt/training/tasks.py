@@ -378,6 +378,7 @@ class PromptTask(Task):
             encoder=cfg.encoder,
             image_size=cfg.image_size,
             input_scale=cfg.input_scale,
+            scale_size=max(parse_hw(cfg.crop)) if cfg.input_scale > 1 else None,
             residual_scale=cfg.scale_start,
             use_adapter=cfg.use_adapter,
             use_lowpass=cfg.use_lowpass,
