@@ -76,7 +76,7 @@ def _flags(ckpt):
 
 
 def _everything_to(route: str) -> Router:
-    t = {"sensor": (1.01, 1.01), "recovery": (0.0, 1.01), "geomprompt": (0.0, 0.0)}[route]
+    t = {"sensor": (1.01, 1.01), "recovery": (-0.01, 1.01), "geomprompt": (-0.01, -0.01)}[route]
     r = Router.default()
     r.policies["stats"] = RoutePolicy(dict.fromkeys(KINDS, t))
     return r

@@ -118,7 +118,7 @@ def test_every_route_runs_on_the_frames_corrupted_depth(frames):
 def _router(policy: dict[str, str]) -> Router:
     """The default router whose statistics policy sends each kind to ``policy[kind]`` (else
     ``policy["*"]``)."""
-    at = {"sensor": (1.01, 1.01), "recovery": (0.0, 1.01), "geomprompt": (0.0, 0.0)}
+    at = {"sensor": (1.01, 1.01), "recovery": (-0.01, 1.01), "geomprompt": (-0.01, -0.01)}
     r = Router.default()
     r.policies["stats"] = RoutePolicy({k: at[policy.get(k, policy["*"])] for k in KINDS})
     return r

@@ -234,7 +234,7 @@ def models(tmp_path_factory):
         w.sub_(w.mean(1, keepdim=True))
     save_pretrained(seg, root / "seg")
     always = Router.default()
-    always.policies["stats"] = RoutePolicy(dict.fromkeys(KINDS, (0.0, 1.01)))
+    always.policies["stats"] = RoutePolicy(dict.fromkeys(KINDS, (-0.01, 1.01)))
     always.save(root / "recovery_router")
     return root
 

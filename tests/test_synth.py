@@ -86,11 +86,13 @@ def test_render_item_is_deterministic_and_varies():
     a, b = render_item(0, "train", 3, SIZE), render_item(0, "train", 3, SIZE)
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.depth, b.depth)
+    np.testing.assert_array_equal(a.holes, b.holes)  # the sensor's holes are fixed by the seed
     np.testing.assert_array_equal(a.label, b.label)
     others = [render_item(0, "train", 4, SIZE), render_item(0, "test", 3, SIZE)]
     others.append(render_item(1, "train", 3, SIZE))
     for o in others:
         assert not np.array_equal(a.rgb, o.rgb)
+        assert not np.array_equal(a.holes, o.holes)
 
 
 def test_frame_value_ranges():
@@ -146,13 +148,43 @@ def test_generate_dataset_layout_and_loader(tmp_path):
     assert depth.dtype == np.uint8 and depth.min() == 0 and depth.max() == 255
     frame = render_item(7, "train", 2, SIZE)
     np.testing.assert_array_equal(label, frame.label)
-    np.testing.assert_array_equal(depth, depth_to_uint8(frame.depth))
+    np.testing.assert_array_equal(depth, depth_to_uint8(frame.sensor_depth))
+    assert frame.holes.any() and (depth[frame.holes] == 0).all()  # the sensor's holes are 0
     ds = RGBDDataset(out, "train", transform=TrainTransform(crop=SIZE))
     assert ds.classes == SYNTH_CLASSES and len(ds) == 5
     s = ds[2]
     assert s["rgb"].shape == (3, *SIZE) and s["label"].dtype == torch.int64
     assert int(s["label"][s["label"] != 255].max()) < len(SYNTH_CLASSES)
     assert len(RGBDDataset(out, "test")) == 2
+
+
+def test_clean_frames_carry_sensor_like_holes():
+    # sabotage: `holes = (depth < NEAR_LIMIT) | (depth > far)` as `np.zeros(hw, bool)` in
+    # sensor_holes left the clean frames hole-free (the share test fails); dropping the edge term
+    # left no hole beside the depth edges
+    from geomprompt.data.synth import sensor
+    from geomprompt.data.synth.sensor import NEAR_LIMIT, sensor_holes
+
+    frames = [render_item(0, "train", i, SIZE) for i in range(12)]
+    shares = np.array([f.holes.mean() for f in frames])
+    assert 0.04 < shares.mean() < 0.3 and (shares > 0).all()  # real clean depth: 7-19%
+    for f in frames:  # holes come in blobs and runs, not as isolated pixels (dropout's mark)
+        h = f.holes
+        inner = h[1:-1, 1:-1]
+        neighbours = h[:-2, 1:-1] | h[2:, 1:-1] | h[1:-1, :-2] | h[1:-1, 2:]
+        assert (inner & ~neighbours).sum() <= 0.1 * max(1, inner.sum())
+    # each cause on a hand-made frame: range limits, and the far side of a depth edge
+    rng = np.random.default_rng(0)
+    scene = sample_scene(np.random.default_rng(1), *SIZE)
+    depth = np.full(SIZE, 2.0, np.float32)
+    depth[:, : SIZE[1] // 2] = 1.0  # a near object on the left
+    depth[:4] = 0.2  # nearer than the sensor sees
+    depth[-4:] = 20.0  # beyond any far limit
+    holes = sensor_holes(depth, np.zeros(SIZE, np.int64), scene, rng)
+    assert holes[:4].all() and holes[-4:].all() and NEAR_LIMIT > 0.2
+    edge = sensor._far_side_of_edges(depth, 1)
+    assert edge[10:-10, SIZE[1] // 2].all() and not edge[10:-10, SIZE[1] // 2 - 1].any()
+    assert holes[10:-10, SIZE[1] // 2 : SIZE[1] // 2 + 1].any()
 
 
 def test_generate_dataset_is_identical_across_runs_and_workers(tmp_path):

@@ -91,7 +91,7 @@ def books(rng: np.random.Generator) -> Material:
 def metal(rng: np.random.Generator) -> Material:
     """Legs, handles and lamp poles: grey or black, plain."""
     a = _hsv(rng, (0, 1), (0.0, 0.1), (0.1, 0.8))
-    return Material(tx.PLAIN, a, a, 2.0, 0.0, 0.05, _offset(rng))
+    return Material(tx.PLAIN, a, a, 2.0, 0.0, 0.05, _offset(rng), finish="shiny")
 
 
 def lampshade(rng: np.random.Generator) -> Material:
@@ -103,7 +103,7 @@ def lampshade(rng: np.random.Generator) -> Material:
 def sky(rng: np.random.Generator) -> Material:
     """Window glass seen against daylight: bright, bluish, emissive."""
     a = _hsv(rng, (0.5, 0.62), (0.05, 0.35), (0.8, 1.0))
-    return Material(tx.PLAIN, a, a, 1.0, 0.0, 0.04, _offset(rng), emissive=True)
+    return Material(tx.PLAIN, a, a, 1.0, 0.0, 0.04, _offset(rng), emissive=True, finish="glass")
 
 
 def any_material(rng: np.random.Generator) -> Material:

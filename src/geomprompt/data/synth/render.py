@@ -13,6 +13,7 @@ import numpy as np
 from geomprompt.data.synth.layout import sample_scene
 from geomprompt.data.synth.raycast import raycast
 from geomprompt.data.synth.scene import Scene
+from geomprompt.data.synth.sensor import sensor_holes
 from geomprompt.data.synth.shading import shade
 from geomprompt.depth_encoding import minmax8
 
@@ -25,25 +26,39 @@ class Frame:
         rgb: sRGB image ``(H, W, 3)`` uint8.
         depth: camera-z depth in metres ``(H, W)`` float32.
         label: class labels ``(H, W)`` uint8, 0 = unlabelled, 1..K = ``SYNTH_CLASSES``.
+        holes: ``(H, W)`` bool, where a depth sensor would return nothing
+            (:func:`~geomprompt.data.synth.sensor.sensor_holes`), or ``None`` (a perfect render).
     """
 
     rgb: np.ndarray
     depth: np.ndarray
     label: np.ndarray
+    holes: np.ndarray | None = None
+
+    @property
+    def sensor_depth(self) -> np.ndarray:
+        """``(H, W)`` float32 metres as a sensor reads them: :attr:`depth` with NaN holes."""
+        if self.holes is None:
+            return self.depth
+        return np.where(self.holes, np.float32(np.nan), self.depth).astype(np.float32)
 
 
-def render(scene: Scene, rng: np.random.Generator) -> Frame:
-    """Ray cast and shade ``scene`` (``rng`` draws exposure and sensor noise)."""
+def render(scene: Scene, rng: np.random.Generator, holes: bool = True) -> Frame:
+    """Ray cast and shade ``scene`` (``rng`` draws exposure and sensor noise, then the sensor's
+    holes when ``holes``: drawn after the shading, so the colour does not depend on them)."""
     h, w = scene.camera.height, scene.camera.width
     hits = raycast(scene)
     rgb = shade(scene, hits, rng)
     label = scene.surf_label[hits.surf].reshape(h, w)
-    return Frame(rgb=rgb, depth=hits.depth.reshape(h, w), label=label)
+    depth = hits.depth.reshape(h, w)
+    missing = sensor_holes(depth, hits.surf.reshape(h, w), scene, rng) if holes else None
+    return Frame(rgb=rgb, depth=depth, label=label, holes=missing)
 
 
-def render_random(rng: np.random.Generator, height: int, width: int) -> Frame:
-    """Draw a random room from ``rng`` and render it at ``height x width``."""
-    return render(sample_scene(rng, height, width), rng)
+def render_random(rng: np.random.Generator, height: int, width: int, holes: bool = True) -> Frame:
+    """Draw a random room from ``rng`` and render it at ``height x width`` (with the sensor's
+    holes unless ``holes`` is false)."""
+    return render(sample_scene(rng, height, width), rng, holes)
 
 
 def depth_to_uint8(depth: np.ndarray) -> np.ndarray:

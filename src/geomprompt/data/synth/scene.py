@@ -92,6 +92,8 @@ class Material:
         contrast: noise amplitude.
         offset: noise-bank offset ``(2,)`` so that two materials do not share a noise field.
         emissive: if true, shading adds a constant glow (lamp shades).
+        finish: ``""``, ``"shiny"`` (metal) or ``"glass"`` (window panes): where a depth
+            sensor loses its signal (:mod:`.sensor`).
     """
 
     kind: int
@@ -102,6 +104,7 @@ class Material:
     contrast: float = 0.2
     offset: np.ndarray = field(default_factory=lambda: np.zeros(2, np.float32))
     emissive: bool = False
+    finish: str = ""
 
     def jittered(self, rng: np.random.Generator, amount: float = 0.15) -> Material:
         """The same texture with the albedo scaled by ``U(1-amount, 1+amount)`` (a copy)."""
@@ -115,6 +118,7 @@ class Material:
             self.contrast,
             self.offset.copy(),
             self.emissive,
+            self.finish,
         )
 
 

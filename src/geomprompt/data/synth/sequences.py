@@ -129,7 +129,7 @@ class _LockedExposure:
 
 def _write_frame(root: Path, stem: str, scene: Scene, shading: Any, state: dict) -> None:
     """Render ``scene`` and write the frame's five (or four, when dropped) files."""
-    frame = render(scene, shading)
+    frame = render(scene, shading, holes=False)  # the sensor's holes: not yet on sequences
     metric = np.clip(np.round(frame.depth * 1000.0), 1, 65535).astype(np.uint16)
     clean = depth_to_uint8(metric.astype(np.float32))
     _imwrite(root / "RGB" / f"{stem}.jpg", frame.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])

@@ -3,7 +3,10 @@
 Layout written under ``out_dir``::
 
     RGB/<name>.jpg      sRGB, JPEG quality 95
-    Depth/<name>.png    8-bit grey, min-max normalised per image, near = 0 (black)
+    Depth/<name>.png    8-bit grey, min-max normalised per image over the valid pixels,
+                        near = 0 (black), 0 also where a depth sensor would return nothing
+                        (:mod:`.sensor`: range limits, depth edges, glass, shiny and dark
+                        surfaces)
     labels/<name>.png   8-bit grey, 0 = unlabelled, 1..K = the classes in classes.txt
     train.txt, test.txt lines "RGB/<name>.jpg"
     classes.txt         the K class names, one per line, in label order
@@ -67,7 +70,7 @@ def _write_item(job: tuple[str, int, str, int, tuple[int, int]]) -> str:
     name = item_name(split, index)
     _imwrite(root / "RGB" / f"{name}.jpg", frame.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
     png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    _imwrite(root / "Depth" / f"{name}.png", depth_to_uint8(frame.depth), png)
+    _imwrite(root / "Depth" / f"{name}.png", depth_to_uint8(frame.sensor_depth), png)
     _imwrite(root / "labels" / f"{name}.png", frame.label, png)
     return name
 
