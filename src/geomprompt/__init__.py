@@ -13,7 +13,8 @@ has no side effects (no CUDA, network or global state).
   (and the types they return: :class:`FrozenSegmenter`, :class:`PromptCheckpoint`,
   :class:`PromptOutput`);
 * inference: :class:`Pipeline` (one call per frame, ``route="auto"``; ``run_recording`` for a
-  robot recording), :class:`PipelineResult`, :func:`read_image`, :func:`read_depth`;
+  robot recording), :class:`PipelineResult`, :func:`read_image`, :func:`read_depth` (the segmenter's depth),
+  :func:`read_depth_m` (metres; ``depth_format="tum"``, ``"sunrgbd-raw"``, ``"nyu-raw"``, ...);
 * robot recordings: :class:`RecordingReader` (paired colour + metric depth frames of a
   ``.bag`` / ``.mcap`` / ROS 2 bag, :class:`RecordingOptions`), :func:`encode_depth` (metric
   depth -> the segmenter's 8-bit depth);
@@ -43,6 +44,7 @@ __all__ = [
     "load_prompt",
     "load_segmenter",
     "read_depth",
+    "read_depth_m",
     "read_image",
     "synth",
     "train_prompt",
@@ -61,6 +63,7 @@ _WHERE = {
     "PipelineResult": "predict",
     "read_image": "predict.io",
     "read_depth": "predict.io",
+    "read_depth_m": "predict.io",
     "RecordingReader": "recordings.reader",
     "RecordingOptions": "recordings.reader",
     "encode_depth": "depth_encoding",

@@ -67,8 +67,12 @@ def dataset_frame(dataset: Any, choice: Any) -> Frame:
     )
 
 
-def upload_frame(colour: str | Path | None, depth: str | Path | None = None) -> Frame:
-    """An uploaded colour image (and optional depth image) as a :class:`Frame` (no label).
+def upload_frame(
+    colour: str | Path | None, depth: str | Path | None = None, depth_format: str | None = None
+) -> Frame:
+    """An uploaded colour image (and optional depth image) as a :class:`Frame` (no label);
+    ``depth_format`` names how the depth file stores depth
+    (:data:`geomprompt.depth_formats.FORMATS`; ``None``: as ``predict --depth`` reads it).
 
     Raises:
         InputError: no colour, a file that is not an image, an image under 32 pixels, a colour
@@ -79,7 +83,7 @@ def upload_frame(colour: str | Path | None, depth: str | Path | None = None) -> 
     rgb, notes = _read_colour(Path(colour))
     d = None
     if depth is not None:
-        d = _read_depth(Path(depth), rgb.shape[:2], notes)
+        d = _read_depth(Path(depth), rgb.shape[:2], notes, depth_format)
     digest = hashlib.sha1(rgb.tobytes())
     digest.update(b"" if d is None else d.tobytes())
     return Frame(f"upload:{digest.hexdigest()[:16]}", rgb, d, None, 0, Path(colour).name, notes)
@@ -116,29 +120,34 @@ def _read_colour(path: Path) -> tuple[np.ndarray, list[str]]:
     return rgb, notes
 
 
-def _read_depth(path: Path, hw: tuple[int, int], notes: list[str]) -> np.ndarray:
+def _read_depth(path: Path, hw: tuple[int, int], notes: list[str],
+                depth_format: str | None = None) -> np.ndarray:  # fmt: skip
     """The depth upload as ``(H,W)`` uint8 sized like the colour image (nearest-neighbour).
 
-    Read as ``predict --depth`` reads it (:func:`geomprompt.predict.io.read_depth`): 8-bit as
-    stored, 16-bit as millimetres and float as metres, encoded per image (``minmax8``), which
-    ``notes`` says.
+    Read as ``predict --depth`` reads it (:func:`geomprompt.predict.io.read_depth`): in
+    ``depth_format``, else 8-bit as stored, 16-bit as millimetres and float as metres, encoded
+    per image (``minmax8``), which ``notes`` says, with the warning of depth unlike an indoor
+    sensor's.
     """
     import cv2
 
-    from geomprompt.predict.io import read_depth, read_depth_array
+    from geomprompt.predict.io import metres_and_note, read_depth, read_depth_array
 
     try:
         raw = read_depth_array(path)
-        d = read_depth(path)
+        d = read_depth(path, depth_format=depth_format)
+        if depth_format != "minmax8" and (depth_format or raw.ndim == 2 and raw.dtype.itemsize > 1):
+            note = metres_and_note(raw, path.name, depth_format)[1]
+            notes += [note] if note else []
     except ValueError as err:
-        if "colour" in str(err):
+        if "colour" in str(err) or "format" in str(err):
             raise InputError(f"the depth upload {path.name}: {err}") from None
         raise InputError(
             f"the depth upload {path.name} is not an image: give a grey PNG (8-bit, or 16-bit "
             "millimetres)"
         ) from None
     if raw.ndim == 2 and raw.dtype != np.uint8:
-        unit = "millimetres" if np.issubdtype(raw.dtype, np.integer) else "metres"
+        unit = depth_format or ("millimetres" if np.issubdtype(raw.dtype, np.integer) else "metres")
         notes.append(
             f"the depth upload {path.name} is {raw.dtype} depth: read as {unit} and encoded "
             "per image (near = 0, far = 255), as the segmenter was trained"

@@ -255,7 +255,9 @@ def decode_depth(depth: np.ndarray, what: str = "depth map") -> np.ndarray:
         d = d.astype(np.float32)
         if np.isnan(d).any():
             raise DatasetError(
-                f"{what} carries NaN values; fill them (e.g. with 0 = missing) first"
+                f"{what} carries NaN values: depth in metres with NaN holes goes in as "
+                "Pipeline(...)(rgb, depth_m=metres) (or gp.encode_depth(metres)); depth on the "
+                "8-bit scale: fill the NaN with 0 (= missing) first"
             )
         return np.clip(d, 0.0, 255.0).astype(np.uint8)
     from geomprompt.corruptions.exact import to_uint8_depth

@@ -89,7 +89,7 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     checks.checkpoints_in_use(cfg, "predict")
     recording = _recording_outputs(cfg, jobs)
     _check_depth_files(cfg, jobs)
-    reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)
+    reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale, cfg.depth_format)
     return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
 
 
@@ -102,7 +102,8 @@ def _checkpoint_encoding(cfg: PredictConfig) -> str:
 def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]) -> None:
     """Every depth file of the images and folders is found and decoded now (a folder's every
     file, not its first), so a colour image, a missing file or a damaged one is reported before
-    the models load; ``--route auto`` judges undecodable depth instead of refusing it."""
+    the models load, and every file's range is checked against its unit (warned per file);
+    ``--route auto`` judges undecodable depth instead of refusing it."""
     from geomprompt.predict.io import depth_for, images_in, read_depth
 
     depths = [depth for kind, _, depth in jobs if kind == "image" and depth is not None]
@@ -111,15 +112,21 @@ def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | No
             depths += [depth_for(depth, img.stem) for img in images_in(path)]
     for depth in depths:
         _say_units(depth, cfg)
-        if cfg.route != "auto":
-            read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale)
+        try:
+            read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale, cfg.depth_format)
+        except ValueError:
+            if cfg.route != "auto":
+                raise
 
 
 def _say_units(path: Path, cfg: PredictConfig) -> None:
-    """Once per run: which unit a depth file in sensor units is read in."""
+    """Once per run: which unit depth files in sensor units are read in (without
+    ``--depth-format``)."""
     from geomprompt import checks
     from geomprompt.predict.io import read_depth_array
 
+    if cfg.depth_format is not None:
+        return
     try:
         d = read_depth_array(path)
     except ValueError:
@@ -131,8 +138,8 @@ def _say_units(path: Path, cfg: PredictConfig) -> None:
     checks.warn_once(
         "predict-depth-units",
         f"depth {path} is {8 * d.dtype.itemsize}-bit with values {d.min()}..{d.max()}: read as "
-        f"{unit} (--depth-scale for other units) and encoded "
-        f"{cfg.depth_encoding or _checkpoint_encoding(cfg)} for the segmenter",
+        f"{unit} (--depth-format names a dataset's format, --depth-scale other units) and "
+        f"encoded {cfg.depth_encoding or _checkpoint_encoding(cfg)} for the segmenter",
     )
 
 

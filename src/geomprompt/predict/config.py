@@ -76,6 +76,14 @@ class PredictConfig:
         "metres per stored depth unit, for recordings and 16-bit depth files (none: 16-bit "
         "millimetres, float metres)",
     )
+    depth_format: str | None = option(
+        None,
+        "how --depth files store depth: mm (16-bit millimetres), m (float metres), tum (16-bit, "
+        "5000 per metre), sunrgbd-raw (millimetres, bits rotated right by 3), nyu-raw (Kinect "
+        "disparity PGM), redwood (16-bit millimetres), minmax8 (8-bit, already encoded); none: "
+        "8-bit as stored, 16-bit millimetres, float metres (docs/recordings.md)",
+        choices=("mm", "m", "tum", "sunrgbd-raw", "nyu-raw", "redwood", "minmax8"),
+    )
     depth_encoding: str | None = option(
         None,
         "how metric depth becomes the segmenter's depth (none: what the segmenter checkpoint "
@@ -136,5 +144,10 @@ class PredictConfig:
                         self.recovery_checkpoint is not None)  # fmt: skip
             if self.route == "sensor" and not self.depth and not self._all_recordings():
                 raise ValueError("--route sensor feeds the depth as it is: add --depth")
+        if self.depth_format is not None and self.depth_scale is not None:
+            raise ValueError(
+                f"--depth-format {self.depth_format} fixes the unit of the depth files: drop "
+                "--depth-scale (it is for files and recordings in other units)"
+            )
         if self.router is not None and self.route != "auto":
             raise ValueError("--router is read by --route auto only: add --route auto")

@@ -3,9 +3,10 @@
 Depth files: 8-bit (and grey stored as RGB) are read by the dataset's own reader
 (:func:`geomprompt.data.dataset.load_depth`), so predict feeds the segmenter the 8-bit depth
 evaluation feeds it for the same file; depth in sensor units (16-bit PNGs: millimetres; float
-TIFFs: metres; ``depth_scale`` for other units) is decoded to metres and encoded for the
-segmenter (:mod:`geomprompt.depth_encoding`), not divided by 256. Datasets stored in
-16-bit keep the dataset's rule (docs/recordings.md, "Depth units and encoding").
+TIFFs: metres; ``depth_scale`` for other units; a dataset's own format by name,
+:mod:`geomprompt.depth_formats`) is decoded to metres and encoded for the segmenter
+(:mod:`geomprompt.depth_encoding`), not divided by 256. Datasets stored in 16-bit keep the
+dataset's rule (docs/recordings.md, "Depth units and encoding").
 """
 
 from __future__ import annotations
@@ -19,19 +20,23 @@ __all__ = [
     "IMAGE_EXTS",
     "VIDEO_EXTS",
     "DepthFrames",
+    "Reading",
     "depth_for",
     "images_in",
     "input_jobs",
     "iter_video",
     "check_depth_video",
+    "depth_metres",
+    "metres_and_note",
     "read_depth",
     "read_depth_array",
     "read_depth_input",
+    "read_depth_m",
     "read_image",
     "unique_stem",
 ]
 
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".mpg", ".mpeg", ".m4v"}
 
 
@@ -51,46 +56,139 @@ def _metric_units(d: np.ndarray) -> bool:
     return d.ndim == 2 and (wide or np.issubdtype(d.dtype, np.floating))
 
 
+#: How a depth file is read: ``(encoding, depth scale, depth format)`` (``predict``'s
+#: ``--depth-encoding``, ``--depth-scale``, ``--depth-format``).
+Reading = tuple[str, float | None, str | None]
+
+
+def _in_units(stored: np.ndarray, depth_format: str | None) -> bool:
+    """The file is decoded to metres (a format with units, or no format and sensor units)."""
+    return depth_format != "minmax8" and (depth_format is not None or _metric_units(stored))
+
+
+def depth_metres(
+    stored: np.ndarray,
+    path: str | Path,
+    depth_format: str | None = None,
+    depth_scale: float | None = None,
+) -> np.ndarray:
+    """A depth file's stored array -> ``(H,W)`` float32 metres, NaN holes.
+
+    ``depth_format`` names the file's format (:data:`geomprompt.depth_formats.FORMATS`);
+    ``None``: 16-bit millimetres, floats metres (or ``depth_scale`` metres per unit). Depth
+    unlike an indoor sensor's (most pixels beyond 10 m or below 0.1 m) is warned once per file
+    (:func:`metres_and_note`), naming the formats that fit it. A ``ValueError`` naming
+    ``path`` when the array is not of the format.
+    """
+    from geomprompt.checks import warn_once
+
+    metres, note = metres_and_note(stored, path, depth_format, depth_scale)
+    if note:
+        warn_once(f"depth-range:{path}", note)
+    return metres
+
+
+def metres_and_note(
+    stored: np.ndarray,
+    path: str | Path,
+    depth_format: str | None = None,
+    depth_scale: float | None = None,
+) -> tuple[np.ndarray, str | None]:
+    """:func:`depth_metres` without the warning: the metres and the warning's text (``None``
+    when the depth is plausible)."""
+    from geomprompt.depth_encoding import metric_depth
+    from geomprompt.depth_formats import decode_format, range_note
+
+    if depth_format is not None and depth_scale is not None:
+        raise ValueError(
+            f"depth {path}: --depth-format {depth_format} fixes the unit, so --depth-scale "
+            "cannot apply: give one of them"
+        )
+    try:
+        if depth_format is None:
+            metres = metric_depth(stored, depth_scale)
+            floating = np.issubdtype(np.asarray(stored).dtype, np.floating)
+            read_as = f"{depth_scale} m per unit" if depth_scale else "m" if floating else "mm"
+        else:
+            metres, read_as = decode_format(stored, depth_format), depth_format
+    except ValueError as err:
+        raise ValueError(f"depth {path} {err}" if str(err).startswith(("is ", "has ", "holds "))
+                         else f"depth {path}: {err}") from None  # fmt: skip
+    return metres, range_note(stored, metres, read_as, f"depth {path}")
+
+
+def read_depth_m(
+    path: str | Path, depth_format: str | None = None, depth_scale: float | None = None
+) -> np.ndarray:
+    """A depth file -> ``(H,W)`` float32 metres, NaN holes (:func:`depth_metres`): e.g.
+    ``gp.read_depth_m("0001.png", "tum")``. 8-bit depth holds no metres (a ``ValueError``)."""
+    stored = read_depth_array(path)
+    if depth_format is None and not _metric_units(stored):
+        raise ValueError(
+            f"depth {path} is {stored.dtype} {'x'.join(map(str, stored.shape))}: 8-bit depth is "
+            "already encoded and holds no metres (read it with read_depth)"
+        )
+    return depth_metres(stored, path, depth_format, depth_scale)
+
+
 def read_depth(
-    path: str | Path, encoding: str = "minmax8", depth_scale: float | None = None
+    path: str | Path,
+    encoding: str = "minmax8",
+    depth_scale: float | None = None,
+    depth_format: str | None = None,
 ) -> np.ndarray:
     """A depth image -> the ``(H,W)`` uint8 depth the segmenter is fed.
 
-    8-bit grey as is and grey stored as RGB/RGBA (equal channels) as channel 0, exactly as
-    the dataset reads it for evaluation; a 16-bit image is millimetres and a float image metres
-    (or ``depth_scale`` metres per unit), encoded by ``encoding``
+    ``depth_format`` (:data:`geomprompt.depth_formats.FORMATS`: ``mm``, ``m``, ``tum``,
+    ``sunrgbd-raw``, ``nyu-raw``, ``redwood``, ``minmax8``) names how the file stores depth;
+    ``None``: 8-bit grey as is and grey stored as RGB/RGBA (equal channels) as channel 0,
+    exactly as the dataset reads it for evaluation; a 16-bit image is millimetres and a float
+    image metres (or ``depth_scale`` metres per unit). Depth in units is decoded to metres
+    (:func:`depth_metres`) and encoded by ``encoding``
     (:func:`geomprompt.depth_encoding.encode_depth`: ``minmax8`` = per-image min-max,
-    near = 0, holes 0). A colour image or an unreadable file is a ``ValueError`` naming it.
+    near = 0, holes 0). A colour image, an unreadable file or a file not of the format is a
+    ``ValueError`` naming it.
     """
     from geomprompt.data.dataset import load_depth
 
     stored = read_depth_array(path)
-    if _metric_units(stored):
-        return _encoded(stored, path, encoding, depth_scale)
+    if _in_units(stored, depth_format):
+        return _encoded(stored, path, encoding, depth_scale, depth_format)
+    if depth_format == "minmax8" and _metric_units(stored):
+        raise ValueError(
+            f"depth {path} is {stored.dtype} depth, but minmax8 is 8-bit: name its unit with "
+            "--depth-format (mm, m, tum, sunrgbd-raw, nyu-raw, redwood)"
+        )
     return load_depth(Path(path))
 
 
-def _encoded(
-    stored: np.ndarray, path: str | Path, encoding: str, scale: float | None
-) -> np.ndarray:
-    from geomprompt.depth_encoding import encode_depth, metric_depth
+def _encoded(stored: np.ndarray, path: str | Path, encoding: str, scale: float | None,
+             depth_format: str | None = None) -> np.ndarray:  # fmt: skip
+    from geomprompt.depth_encoding import encode_depth
 
+    metres = depth_metres(stored, path, depth_format, scale)
     try:
-        return encode_depth(metric_depth(stored, scale), encoding)
+        return encode_depth(metres, encoding)
     except ValueError as err:
         raise ValueError(f"depth {path}: {err}") from None
 
 
 def read_depth_input(
-    path: str | Path, raw: bool, encoding: str = "minmax8", depth_scale: float | None = None
+    path: str | Path,
+    raw: bool,
+    encoding: str = "minmax8",
+    depth_scale: float | None = None,
+    depth_format: str | None = None,
 ) -> np.ndarray:
     """What predict passes the pipeline for a depth file: :func:`read_depth`, or with ``raw``
     (``--route``, which judges the depth instead of refusing it) the stored array, where depth
     in sensor units is still encoded (the router judges the encoded map)."""
     if not raw:
-        return read_depth(path, encoding, depth_scale)
+        return read_depth(path, encoding, depth_scale, depth_format)
     stored = read_depth_array(path)
-    return _encoded(stored, path, encoding, depth_scale) if _metric_units(stored) else stored
+    if _in_units(stored, depth_format):
+        return _encoded(stored, path, encoding, depth_scale, depth_format)
+    return stored
 
 
 def read_depth_array(path: str | Path) -> np.ndarray:
@@ -111,11 +209,11 @@ class DepthFrames:
     ``path`` is a folder of depth images, frame ``i`` being the ``i``-th in name order (``None``
     past the last one), or a depth video (channel 0 of its frames; lossless codecs only keep
     the values). Images are read by :func:`read_depth_input` (``raw``: for ``--route``;
-    ``reading``: the encoding and depth scale of depth in sensor units).
+    ``reading``: the encoding, depth scale and depth format of the files).
     """
 
     def __init__(self, path: str | Path, raw: bool = False,
-                 reading: tuple[str, float | None] = ("minmax8", None)) -> None:  # fmt: skip
+                 reading: Reading = ("minmax8", None, None)) -> None:  # fmt: skip
         self.path, self.raw, self.reading = Path(path), raw, reading
         self.files = images_in(self.path) if self.path.is_dir() else None
         self._video: Iterator[tuple[int, np.ndarray]] | None = None

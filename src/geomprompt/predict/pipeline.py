@@ -197,6 +197,7 @@ class Pipeline:
         (nearest-neighbour, with a warning) when its size differs, unless ``strict``."""
         import cv2
 
+        _warn_metres_like(depth)
         d = decode_depth(depth, "depth")
         if d.shape != hw:
             msg = f"depth {d.shape[0]}x{d.shape[1]} differs from the image {hw[0]}x{hw[1]} (HxW)"
@@ -228,6 +229,21 @@ class Pipeline:
                 "a depth map was given but no GeomPrompt-Recovery checkpoint is loaded: pass "
                 "--recovery-checkpoint to repair it, or --trust-depth to use it as it is"
             )
+
+    def _metric_input(self, depth: np.ndarray | None, depth_m: np.ndarray) -> np.ndarray:
+        """``depth_m`` (float metres) encoded for the segmenter; a ``ValueError`` when ``depth``
+        is given too or ``depth_m`` is not float."""
+        from geomprompt.depth_encoding import metric_depth
+
+        if depth is not None:
+            raise ValueError("give depth (as stored, near = 0) or depth_m (metres), not both")
+        d = np.asarray(depth_m)
+        if not np.issubdtype(d.dtype, np.floating):
+            raise ValueError(
+                f"depth_m must be float metres, got {d.dtype}: millimetres go in as "
+                "depth_m=mm / 1000, a depth file through gp.read_depth_m(path, depth_format)"
+            )
+        return self.encode_depth(metric_depth(d, 1.0))
 
     def encode_depth(self, metres: np.ndarray) -> np.ndarray:
         """Metric ``(H,W)`` depth (metres, NaN holes) -> the ``(H,W)`` uint8 depth this
@@ -313,7 +329,12 @@ class Pipeline:
 
     @torch.inference_mode()
     def __call__(
-        self, rgb: np.ndarray, depth: np.ndarray | None = None, sequence: bool = False
+        self,
+        rgb: np.ndarray,
+        depth: np.ndarray | None = None,
+        sequence: bool = False,
+        *,
+        depth_m: np.ndarray | None = None,
     ) -> PipelineResult:
         """Segment one image.
 
@@ -323,12 +344,18 @@ class Pipeline:
                 float on the 8-bit scale, or grey stored as ``(H,W,C)``; decoded by
                 :func:`~geomprompt.data.dataset.decode_depth` and resized to the image with a
                 warning unless ``strict``. Metric depth (a sensor's metres) goes through
-                :meth:`encode_depth` first; files through :func:`geomprompt.read_depth`. With ``route="auto"`` anything may come (NaN,
+                ``depth_m`` (or :meth:`encode_depth`); files through
+                :func:`geomprompt.read_depth`. With ``route="auto"`` anything may come (NaN,
                 all zero, another size, ...): it is judged, never refused.
+            depth_m: instead of ``depth``, metric depth: ``(H,W)`` float metres, holes NaN, 0
+                or inf (e.g. :func:`geomprompt.read_depth_m`), encoded for the segmenter
+                (:meth:`encode_depth`).
             sequence: the frame continues a video (``route="auto"``: hysteresis; call
                 :meth:`reset_sequence` before a new video).
         """
         self._check_rgb(rgb)
+        if depth_m is not None:
+            depth = self._metric_input(depth, depth_m)
         notes: list[str] = []
         h, w = rgb.shape[:2]
         trust, decision = self.trust_depth, None
@@ -360,6 +387,25 @@ class Pipeline:
             warnings=notes,
             route=None if decision is None else decision.route,
             health=None if decision is None else decision.to_dict(),
+        )
+
+
+#: Float depth no larger than this is more likely metres than the 8-bit scale (0..255).
+_METRES_LIKE_MAX = 20.0
+
+
+def _warn_metres_like(depth: np.ndarray) -> None:
+    """A warning for float ``depth`` whose values all lie in 0..20: metres fed as 8-bit depth."""
+    d = np.asarray(depth)
+    if not np.issubdtype(d.dtype, np.floating):
+        return
+    v = d[np.isfinite(d) & (d > 0)]
+    if v.size and float(v.max()) <= _METRES_LIKE_MAX:
+        warnings.warn(
+            f"float depth with values {float(v.min()):.3g}..{float(v.max()):.3g} is read on the "
+            "8-bit scale (0..255), where it is nearly black: for depth in metres pass "
+            "depth_m=... instead of depth=...",
+            stacklevel=4,
         )
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from geomprompt.predict.io import (
     DepthFrames,
+    Reading,
     depth_for,
     images_in,
     iter_video,
@@ -66,8 +67,8 @@ class FrameSource(ABC):
 
     sequence = False
     bar: dict[str, Any] | None = None
-    #: how depth files in sensor units are read: ``(depth encoding, metres per unit or None)``
-    depth_reading: tuple[str, float | None] = ("minmax8", None)
+    #: how depth files are read: ``(depth encoding, metres per unit or None, format or None)``
+    depth_reading: Reading = ("minmax8", None, None)
 
     def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
         self.path, self.depth, self.folder = path, depth, folder
@@ -101,7 +102,7 @@ class FrameSource(ABC):
 
 
 def _still(img: Path, depth: Path | None, stem: str, raw: bool,
-           reading: tuple[str, float | None]) -> Frame:  # fmt: skip
+           reading: Reading) -> Frame:  # fmt: skip
     from geomprompt.predict.io import read_depth_input
 
     rgb = read_image(img)
@@ -179,14 +180,14 @@ def frame_sources(
     every: int,
     max_frames: int | None,
     recording: dict[str, Any] | None = None,
-    depth_reading: tuple[str, float | None] = ("minmax8", None),
+    depth_reading: Reading = ("minmax8", None, None),
 ) -> list[FrameSource]:
     """One source per ``(kind, path, depth)`` job (:func:`geomprompt.predict.io.input_jobs`), with
     output names made unique in job order.
 
     ``recording``: for recordings, ``{"options": RecordingOptions, "file": the --out .mcap or
-    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale)``
-    of depth files in sensor units."""
+    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale,
+    depth format)`` of depth files."""
     from geomprompt.predict.recording_source import RecordingSource
 
     used: set[str] = set()
