@@ -15,6 +15,7 @@ reports    matplotlib                       ``report``, the figures of ``sweep``
 robot      rosbags, mcap                    ROS 1 / ROS 2 bags and MCAP files in ``predict``
 rerun      rerun-sdk                        ``predict --rerun FILE.rrd``
 app        gradio                           ``geomprompt app``, the local web app
+realsense  pyrealsense2                     ``predict realsense`` (a live RealSense camera)
 all        all of the above
 ========== ================================ ===========================================
 """
@@ -40,6 +41,7 @@ EXTRAS: dict[str, str] = {
     "rerun": "rerun",
     "gradio": "app",
     "gradio_client": "app",
+    "pyrealsense2": "realsense",
 }
 
 #: Packages a single option needs beyond its extra (``export --dynamo``).

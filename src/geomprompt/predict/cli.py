@@ -158,7 +158,7 @@ def _recording_outputs(
         )
     if cfg.rerun is not None and n != 1:
         raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
-    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun")
+    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun", "stamps")
     given = [t for t in topics if getattr(cfg, t) is not None]
     if n and cfg.route is None and cfg.prompt_checkpoint is None:
         raise ValueError(
@@ -186,7 +186,8 @@ def _recording_outputs(
                 f"{t} exists: pass --force to replace it, or choose another --out"
             )
     options = RecordingOptions(cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic,
-                               cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames)  # fmt: skip
+                               cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames,
+                               cfg.stamps)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
             "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force}  # fmt: skip
 

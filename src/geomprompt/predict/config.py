@@ -71,6 +71,13 @@ class PredictConfig:
         "recording: seconds a depth stamp may differ from its colour frame's (none: half the "
         "colour period); a frame without depth within it has missing depth",
     )
+    stamps: str | None = option(
+        None,
+        "recording: the frames' times: header (the header stamps), sensor (the camera's own "
+        "timestamps, from librealsense's frame metadata) or receive (when logged); none: sensor "
+        "for librealsense's recordings, else header",
+        choices=("header", "sensor", "receive"),
+    )
     depth_scale: float | None = option(
         None,
         "metres per stored depth unit, for recordings and 16-bit depth files (none: 16-bit "

@@ -33,6 +33,7 @@ def route_record(frame: Any, result: Any, latency_ms: dict[str, float]) -> dict[
     stages = {**latency_ms, **{k: v for k, v in result.timings_ms.items() if k != "total"}}
     return {
         "stamp_ns": frame.stamp_ns,
+        "stamps": frame.stamps,
         "route": result.route or result.depth_source,
         "health": {
             "verdict": health.get("health", {}).get("verdict"),

@@ -101,7 +101,13 @@ class RecordingSource(FrameSource):
             summary = {"input": str(self.path), **pipe.info, "class_names": pipe.class_names,
                        "topics": {"color": self.reader.topics.color.topic,
                                   "depth": getattr(self.reader.topics.depth, "topic", None)},
-                       "max_dt_s": self.reader.max_dt, "depth_encoding": pipe.depth_encoding,
-                       "notes": self.reader.notes, "frames": records}  # fmt: skip
+                       "max_dt_s": self.reader.max_dt, "stamps": self.reader.stamps,
+                       "depth_scale_m": self.reader.depth_scale,
+                       "depth_encoding": pipe.depth_encoding, "notes": self.reader.notes,
+                       "frames": records}  # fmt: skip
+            if self.reader.realsense is not None:
+                rs = self.reader.realsense
+                summary["realsense"] = {"layout": rs.layout, "depth_units_m": rs.depth_units,
+                                        "streams": rs.profiles}  # fmt: skip
             entry["summary"] = str(write_json(self.summary_file, summary))
         return [entry]

@@ -1,5 +1,9 @@
-"""Opening a recording: a ROS 1 ``.bag``, a ROS 2 bag folder (``.db3`` or MCAP storage) or a
-bare ``.mcap`` file, read with ``rosbags`` (the ``[robot]`` extra).
+"""Opening a recording: a ROS 1 ``.bag``, a ROS 2 bag folder (``.db3`` or MCAP storage), a
+bare ``.mcap`` file or a bare rosbag2 ``.db3`` file (as librealsense writes it,
+:mod:`geomprompt.recordings.db3`), read with ``rosbags`` (the ``[robot]`` extra). A ROS 2 bag
+without type definitions is read with ROS 2 Humble's; a ROS 1 ``Image`` longer than its
+definition (librealsense 2.5x adds the depth units) is read by
+:func:`geomprompt.recordings.realsense.ros1_image`.
 
 :func:`open_recording` gives a :class:`Recording`: its topics with types and message counts,
 and :meth:`Recording.messages`, a stream of :class:`RawMessage` in receive order, deserialised
@@ -54,10 +58,28 @@ class RawMessage:
 
 
 def is_recording(path: Path) -> bool:
-    """A ``.bag`` / ``.mcap`` file or a ROS 2 bag folder (one holding ``metadata.yaml``)."""
+    """A ``.bag`` / ``.mcap`` / ``.db3`` file or a ROS 2 bag folder (one holding
+    ``metadata.yaml``)."""
     if path.is_dir():
         return (path / "metadata.yaml").is_file()
-    return path.suffix.lower() in (".bag", ".mcap")
+    return path.suffix.lower() in (".bag", ".mcap", ".db3")
+
+
+def _tolerant(deserialize: Any) -> Any:
+    """``deserialize`` that reads a ROS 1 ``sensor_msgs/Image`` with bytes beyond its
+    definition (librealsense's ``depth_units``) instead of refusing it."""
+
+    def read(raw: Any, msgtype: str) -> Any:
+        try:
+            return deserialize(raw, msgtype)
+        except Exception as err:  # rosbags' deserialisers raise several types
+            if msgtype != "sensor_msgs/msg/Image" or "size mismatch" not in str(err):
+                raise
+            from geomprompt.recordings.realsense import ros1_image
+
+            return ros1_image(raw)
+
+    return read
 
 
 class Recording:
@@ -68,17 +90,28 @@ class Recording:
         self.notes: list[str] = []
         self._reader: Any = None
         self._salvage: Any = None
+        self._db3: Any = None
 
     def __enter__(self) -> Recording:
         from geomprompt.extras import require
 
         require("rosbags", "reading robot recordings")
         from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.typesys import Stores, get_typestore
 
         if not self.path.exists():
             raise RecordingError(f"recording {self.path} does not exist")
+        where = self.path
+        if self.path.suffix.lower() == ".db3" and self.path.is_file():
+            if not (self.path.parent / "metadata.yaml").is_file():
+                from geomprompt.recordings.db3 import Db3
+
+                self._db3 = Db3(self.path)
+                return self
+            where = self.path.parent
         try:
-            self._reader = AnyReader([self.path])
+            humble = get_typestore(Stores.ROS2_HUMBLE)  # for bags without type definitions
+            self._reader = AnyReader([where], default_typestore=humble)
             self._reader.open()
         except (AnyReaderError, OSError, KeyError, ValueError) as err:
             self._reader = None
@@ -93,12 +126,16 @@ class Recording:
     def __exit__(self, *exc: object) -> None:
         if self._reader is not None:
             self._reader.close()
+        if self._db3 is not None:
+            self._db3.close()
 
     @property
     def topics(self) -> list[TopicInfo]:
         """Every topic, with its type and message count."""
         if self._salvage is not None:
             return self._salvage.topics
+        if self._db3 is not None:
+            return self._db3.topics
         counts: dict[tuple[str, str], int] = {}
         for c in self._reader.connections:
             counts[(c.topic, c.msgtype)] = counts.get((c.topic, c.msgtype), 0) + c.msgcount
@@ -108,10 +145,15 @@ class Recording:
         """The messages of ``topics`` in receive order. A damaged part stops the stream at the
         last whole message, with a note in :attr:`notes`."""
         if self._salvage is not None:
-            yield from self._salvage.messages(topics, self.notes)
+            for m in self._salvage.messages(topics, self.notes):
+                m.deserialize = _tolerant(m.deserialize)
+                yield m
+            return
+        if self._db3 is not None:
+            yield from self._db3.messages(topics)
             return
         conns = [c for c in self._reader.connections if c.topic in topics]
-        deserialize = self._reader.deserialize
+        deserialize = _tolerant(self._reader.deserialize)
         done = 0
         try:
             for conn, log_ns, raw in self._reader.messages(connections=conns):
@@ -127,5 +169,6 @@ class Recording:
 
 
 def open_recording(path: str | Path) -> Recording:
-    """``with open_recording(path) as rec: ...``: a ``.bag``, ``.mcap`` or ROS 2 bag folder."""
+    """``with open_recording(path) as rec: ...``: a ``.bag``, ``.mcap``, ``.db3`` or ROS 2 bag
+    folder."""
     return Recording(Path(path))

@@ -11,6 +11,13 @@ by :class:`~geomprompt.recordings.pairing.Pairer`, depth decoded to metres by
 :func:`geomprompt.depth_encoding.metric_depth`. Depth of another size than the colour but
 of the same aspect ratio is resized to it (nearest neighbour, said once in :attr:`notes`);
 another aspect ratio is refused (the depth is not registered to the colour camera).
+
+Stamps (``stamps``): ``header`` (the messages' header stamps), ``sensor`` (the camera's own
+timestamps: for librealsense's rosbag2 layout those of the ``.../image/metadata`` messages, for
+its ROS 1 layout the header stamps, which are the sensor's there) or ``receive`` (the times the
+messages were logged); left out, ``sensor`` for librealsense's recordings and ``header`` for
+others. The depth units of librealsense's recordings are read from the recording
+(:mod:`geomprompt.recordings.realsense`) unless ``depth_scale`` is given.
 """
 
 from __future__ import annotations
@@ -18,6 +25,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -30,6 +38,8 @@ from geomprompt.recordings.topics import Topics, find_topics
 __all__ = ["RecordedFrame", "RecordingOptions", "RecordingReader"]
 
 _ASPECT_TOLERANCE = 0.03
+#: The ways to stamp frames (:class:`RecordingOptions` ``stamps``).
+STAMPS = ("header", "sensor", "receive")
 _PERIOD_SAMPLE = 30
 
 
@@ -44,6 +54,7 @@ class RecordingOptions:
             colour period measured from the stamps).
         depth_scale: metres per stored depth unit (``None``: 16-bit millimetres, float metres).
         every: every N-th colour frame; max_frames: at most this many (``None``: all).
+        stamps: ``header``, ``sensor`` or ``receive`` (``None``: by the layout, see the module).
     """
 
     color_topic: str | None = None
@@ -53,6 +64,7 @@ class RecordingOptions:
     depth_scale: float | None = None
     every: int = 1
     max_frames: int | None = None
+    stamps: str | None = None
 
 
 @dataclass
@@ -61,10 +73,12 @@ class RecordedFrame:
 
     Attributes:
         index: the colour message's index in the recording (0-based).
-        stamp_ns: its stamp; log_ns: its receive time; frame_id: its header frame.
+        stamp_ns: its stamp; log_ns: its receive time; frame_id: its header frame; header:
+            its header at ``stamp_ns`` (what the outputs are stamped with).
         rgb: ``(H, W, 3)`` uint8; depth_m: ``(H, W)`` float32 metres (NaN holes) or ``None``.
         depth_paired: a depth message lay within ``max_dt``; depth_dt_ms: the nearest depth's
-            stamp minus the colour stamp (``None`` without depth messages).
+            stamp minus the colour stamp (``None`` without depth messages); stamps: what
+            ``stamp_ns`` is (``header``, ``sensor`` or ``receive``).
     """
 
     index: int
@@ -76,6 +90,7 @@ class RecordedFrame:
     depth_paired: bool
     depth_dt_ms: float | None
     header: Any = field(default=None, repr=False)
+    stamps: str = "header"
 
     def record(self) -> dict[str, Any]:
         """JSON-ready fields of the frame's record."""
@@ -91,7 +106,11 @@ class RecordingReader:
         notes: what was handled on the way (no depth topic, resized depth, a damaged end),
             each said once; topics: the :class:`Topics` used; camera: the CameraInfo's
             intrinsics (``None`` without one); max_dt: the pairing window in seconds;
-            total: the number of frames the pass yields (from the message counts).
+            total: the number of frames the pass yields (from the message counts);
+            realsense: the facts of a librealsense recording
+            (:class:`~geomprompt.recordings.realsense.StreamFacts`, ``None`` for others);
+            stamps: the stamps used (``header``, ``sensor`` or ``receive``); depth_scale: the
+            metres per depth unit used (``None``: 16-bit millimetres, float metres).
     """
 
     def __init__(self, path: str | Path, options: RecordingOptions | None = None) -> None:
@@ -99,6 +118,9 @@ class RecordingReader:
         self.options = options or RecordingOptions()
         self.notes: list[str] = []
         self.camera: dict[str, Any] | None = None
+        self.realsense: Any = None
+        self.stamps, self.depth_scale = self.options.stamps or "header", self.options.depth_scale
+        self._sensor: dict[tuple[str, int], int] = {}
         self.topics, self.max_dt, self.total = self._inspect()
 
     def _note(self, text: str) -> None:
@@ -111,6 +133,7 @@ class RecordingReader:
         o = self.options
         with open_recording(self.path) as rec:
             topics = find_topics(rec, o.color_topic, o.depth_topic, o.camera_info_topic)
+            self._layout(rec, topics)
             first_depth: RawMessage | None = None
             stamps: list[int] = []
             wanted = [topics.color.topic] + ([topics.depth.topic] if topics.depth else [])
@@ -119,7 +142,7 @@ class RecordingReader:
                     msg = m.decode()
                     if not stamps:
                         first_rgb = decode_colour(msg, m.msgtype)
-                    stamps.append(stamp_ns(msg, m.log_ns))
+                    stamps.append(self._stamp(m, msg))
                 elif first_depth is None:
                     first_depth = m
                 if len(stamps) >= _PERIOD_SAMPLE and (first_depth or not topics.depth):
@@ -139,13 +162,69 @@ class RecordingReader:
         total = -(-topics.color.count // o.every)
         return topics, max_dt, min(total, o.max_frames) if o.max_frames else total
 
+    def _layout(self, rec: Any, topics: Topics) -> None:
+        """Facts of a librealsense recording; the stamps and depth units to use."""
+        from geomprompt.recordings.realsense import layout, stream_facts
+
+        kind = layout(rec.topics)
+        if kind is not None:
+            depth = topics.depth.topic if topics.depth else None
+            self.realsense = stream_facts(rec, kind, depth)
+            units = self.realsense.depth_units
+            if self.depth_scale is None and units and abs(units - 1e-3) > 1e-9:
+                self.depth_scale = units
+                self._note(f"depth units {units:g} m, as the recording says (--depth-scale "
+                           "overrides)")  # fmt: skip
+        if self.options.stamps is None:
+            self.stamps = "sensor" if kind is not None else "header"
+        if self.stamps not in STAMPS:
+            raise RecordingError(f"--stamps {self.stamps!r}: choose one of {', '.join(STAMPS)}")
+        if self.stamps == "sensor":
+            if kind is None:
+                raise RecordingError(
+                    f"{self.path.name} records no sensor timestamps apart from its header "
+                    "stamps (it is not a librealsense recording): use --stamps header or receive"
+                )
+            if kind == "realsense-rosbag2":
+                self._sensor = self._sensor_stamps(rec, topics)
+
+    def _sensor_stamps(self, rec: Any, topics: Topics) -> dict[tuple[str, int], int]:
+        """``(image topic, receive ns) -> sensor ns`` from the rosbag2 layout's metadata."""
+        from geomprompt.recordings.realsense import sensor_stamp_ns
+
+        meta = self.realsense.metadata
+        images = [t.topic for t in (topics.color, topics.depth) if t is not None]
+        of = {meta[i]: i for i in images if i in meta}
+        out: dict[tuple[str, int], int] = {}
+        for m in rec.messages(list(of)):
+            ns = sensor_stamp_ns(m.decode())
+            if ns is not None:
+                out[(of[m.topic], m.log_ns)] = ns
+        if not out:
+            self._note("the recording's metadata holds no sensor timestamps: header stamps used")
+        return out
+
+    def _stamp(self, m: RawMessage, msg: Any) -> int:
+        """The stamp of message ``m`` (decoded: ``msg``) by :attr:`stamps`."""
+        if self.stamps == "receive":
+            return m.log_ns
+        if self._sensor:
+            ns = self._sensor.get((m.topic, m.log_ns))
+            if ns is not None:
+                return ns
+            self._note("some frames have no sensor timestamp in the metadata: header stamp used")
+        return stamp_ns(msg, m.log_ns)
+
     def _metric(self, m: RawMessage) -> np.ndarray:
         from geomprompt.depth_encoding import metric_depth
 
+        msg = m.decode()
+        scale = self.depth_scale
+        frame_units = getattr(msg, "depth_units", None)  # librealsense 2.5x, per frame
+        if self.options.depth_scale is None and frame_units:
+            scale = float(frame_units)
         try:
-            return metric_depth(
-                decode_depth_message(m.decode(), m.msgtype), self.options.depth_scale
-            )
+            return metric_depth(decode_depth_message(msg, m.msgtype), scale)
         except ValueError as err:
             if isinstance(err, RecordingError):
                 raise
@@ -185,11 +264,11 @@ class RecordingReader:
         with open_recording(self.path) as rec:
             for m in rec.messages(wanted):
                 if m.topic != t.color.topic:
-                    pairer.push_depth(stamp_ns(m.decode(), m.log_ns), m)
+                    pairer.push_depth(self._stamp(m, m.decode()), m)
                     continue
                 if index % o.every == 0:
                     msg = m.decode()
-                    s = stamp_ns(msg, m.log_ns)
+                    s = self._stamp(m, msg)
                     if last is not None and s < last:
                         self._note(
                             "colour stamps go backwards in places: frames kept in receive order"
@@ -214,5 +293,7 @@ class RecordingReader:
         rgb = decode_colour(msg, m.msgtype)
         depth = self._fit(self._metric(p.depth), rgb.shape[:2]) if p.depth is not None else None
         dt = None if p.dt_ns is None else p.dt_ns / 1e6
-        return RecordedFrame(index, p.stamp, m.log_ns, str(msg.header.frame_id), rgb, depth,
-                             depth is not None, dt, msg.header)  # fmt: skip
+        stamp = SimpleNamespace(sec=p.stamp // 10**9, nanosec=p.stamp % 10**9)
+        header = SimpleNamespace(stamp=stamp, frame_id=str(msg.header.frame_id))  # at the stamp used
+        return RecordedFrame(index, p.stamp, m.log_ns, header.frame_id, rgb, depth,
+                             depth is not None, dt, header, self.stamps)  # fmt: skip

@@ -4,24 +4,25 @@ A topic named by a flag must exist with an image (or camera-info) type. Left out
 found when exactly one fits: image topics are told apart by their first message's encoding
 (colour: 8-bit colour/grey encodings or JPEG; depth: ``16UC1``, ``mono16``, ``32FC1`` or a
 16-bit PNG), and by name when encodings do not decide (``color``/``rgb`` vs ``depth``; the
-RealSense Viewer layout ``/device_0/sensor_*/Color_0/image/data`` and ``.../Depth_0/image/data``;
-``aligned_depth_to_color`` preferred over the raw depth). Otherwise the error lists the image
-topics with their encodings and message counts.
+librealsense layout ``/device_0/sensor_*/Color_0/image/data[/compressed]`` and
+``.../Depth_0/image/data[/compressedDepth]``; ``aligned_depth_to_color`` preferred over the raw
+depth). Otherwise the error lists the image topics with their encodings and message counts. The
+CameraInfo is the one next to the colour topic (for librealsense's layout: under the colour
+stream, ``.../Color_0/info/camera_info`` or ``.../Color_0/image/camera_info``).
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 
 from geomprompt.recordings.bag import Recording, RecordingError, TopicInfo
 from geomprompt.recordings.decode import DEPTH_ENCODINGS, image_encoding
+from geomprompt.recordings.realsense import IMAGE_TOPIC, stream_prefix
 
 __all__ = ["IMAGE_TYPES", "INFO_TYPE", "Topics", "find_topics"]
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 INFO_TYPE = "sensor_msgs/msg/CameraInfo"
-_REALSENSE = re.compile(r"^/device_\d+/sensor_\d+/(Color|Depth)_\d+/image/data$")
 
 
 @dataclass
@@ -54,9 +55,9 @@ def _is_depth(topic: TopicInfo, enc: str) -> bool | None:
         return True
     if e in ("rgb8", "bgr8", "rgba8", "bgra8", "jpeg", "jpg") or e.startswith(("bgr8;", "rgb8;")):
         return False
-    m = _REALSENSE.match(topic.topic)
+    m = IMAGE_TOPIC.match(topic.topic)
     if m:
-        return m.group(1) == "Depth"
+        return m.group(2) == "Depth"
     name = topic.topic.lower()
     if "depth" in name:
         return True
@@ -125,5 +126,7 @@ def find_topics(
         i = _named(info, topics, (INFO_TYPE,), "--camera-info-topic", listing)
     else:
         near = [t for t in infos if t.topic.rsplit("/", 1)[0] == c.topic.rsplit("/", 1)[0]]
+        stream = stream_prefix(c.topic)
+        near = near or [t for t in infos if stream and t.topic.startswith(stream)]
         i = near[0] if len(near) == 1 else (infos[0] if len(infos) == 1 else None)
     return Topics(c, d, i, enc)
