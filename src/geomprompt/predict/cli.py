@@ -85,7 +85,8 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     check_config(cfg)
     if not _mcap_out(cfg):
         checks.output_folder("--out", cfg.out)
-    jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
+    inputs = list(cfg.inputs) + ([f"camera:{cfg.camera}"] if cfg.camera is not None else [])
+    jobs = list(input_jobs(inputs, cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
     recording = _recording_outputs(cfg, jobs)
     _check_depth_files(cfg, jobs)
@@ -150,7 +151,7 @@ def _recording_outputs(
     outputs without ``--force`` and flags that need a recording."""
     from geomprompt.recordings import RecordingOptions
 
-    n = sum(kind == "recording" for kind, _, _ in jobs)
+    n = sum(kind in ("recording", "realsense", "camera") for kind, _, _ in jobs)
     if _mcap_out(cfg) and (n != 1 or len(jobs) != 1):
         raise ValueError(
             f"--out {cfg.out} is an MCAP file, which holds one recording's results: give one "
@@ -176,8 +177,9 @@ def _recording_outputs(
         from geomprompt.predict.io import unique_stem
 
         for kind, path, _ in jobs:
-            stem = unique_stem(path.stem if path.is_file() else path.name, used)
-            if kind == "recording":
+            name = path.stem if path.is_file() else path.name.replace(":", "")
+            stem = unique_stem(name, used)
+            if kind in ("recording", "realsense", "camera"):
                 targets.append(Path(cfg.out) / stem)
     targets += [Path(cfg.rerun)] if cfg.rerun else []
     for t in targets:
@@ -189,7 +191,8 @@ def _recording_outputs(
                                cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames,
                                cfg.stamps)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
-            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force}  # fmt: skip
+            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force,
+            "realsense_device": cfg.realsense_device}  # fmt: skip
 
 
 def _pipeline(cfg: PredictConfig) -> Any:

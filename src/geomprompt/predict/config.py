@@ -26,9 +26,8 @@ class PredictConfig:
 
     inputs: list[str] = option(
         [],
-        "images, folders of images, video files or robot recordings (.bag, .mcap, ROS 2 bag "
-        "folders) (positional: predict A B ...)",
-        required=True,
+        "images, folders of images, video files or robot recordings (.bag, .mcap, .db3, ROS 2 "
+        "bag folders), or realsense: a live RealSense camera (positional: predict A B ...)",
         positional=True,
         metavar="INPUT",
     )
@@ -39,6 +38,14 @@ class PredictConfig:
     )
     recovery_checkpoint: str | None = recovery_checkpoint_field(
         help="GeomPrompt-Recovery checkpoint: repairs the --depth maps"
+    )
+    camera: int | None = option(
+        None, "an OpenCV camera index: segment its colour frames live, from RGB (GeomPrompt)"
+    )
+    realsense_device: str | None = option(
+        None,
+        "predict realsense: the camera's serial number, or a recording librealsense wrote "
+        "(.bag, .db3) played back through librealsense as a camera (none: the first camera)",
     )
     depth: list[str] | None = option(
         None, "one depth per INPUT: a depth image, or a folder matched by file name"
@@ -126,13 +133,21 @@ class PredictConfig:
         """Every input is a robot recording (which carries its own depth)."""
         from geomprompt.recordings.bag import is_recording
 
-        return bool(self.inputs) and all(is_recording(Path(p)) for p in self.inputs)
+        return bool(self.inputs) and all(
+            p == "realsense" or is_recording(Path(p)) for p in self.inputs
+        )
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
 
+        if not self.inputs and self.camera is None:
+            raise ValueError("give at least one INPUT (or --camera N for a live camera)")
         c.at_least(self, 1, "every", "max_frames")
+        c.at_least(self, 0, "camera")
+        if self.realsense_device is not None and "realsense" not in self.inputs:
+            raise ValueError("--realsense-device is read by predict realsense: add the INPUT "
+                             "realsense")  # fmt: skip
         c.at_least(self, 0, "seed")
         for name in ("max_dt", "depth_scale"):
             value = getattr(self, name)

@@ -280,12 +280,21 @@ def input_jobs(
     inputs: list[str], depths: list[str] | None
 ) -> Iterator[tuple[str, Path, Path | None]]:
     """``(kind, path, depth)`` per input, ``kind`` one of ``image``, ``folder``, ``video``,
-    ``recording`` (:func:`geomprompt.recordings.is_recording`); every path is checked to exist
-    and a depth video to be grey."""
+    ``recording`` (:func:`geomprompt.recordings.is_recording`), or ``realsense`` / ``camera``
+    for the live cameras (``realsense``, ``camera:N``: :mod:`geomprompt.predict.live`); every
+    path is checked to exist and a depth video to be grey."""
     if depths is not None and len(depths) != len(inputs):
         raise ValueError(f"--depth got {len(depths)} paths for {len(inputs)} inputs: give one each")
+    from geomprompt.predict.live import live_name
+
     for i, name in enumerate(inputs):
         path = Path(name)
+        live = live_name(name) if not path.exists() else None
+        if live is not None:
+            if depths and depths[i]:
+                raise ValueError(f"{name} is a live camera: drop --depth for it")
+            yield live, path, None
+            continue
         if not path.exists():
             raise FileNotFoundError(f"input {path} does not exist")
         depth = Path(depths[i]) if depths else None

@@ -200,6 +200,8 @@ def frame_sources(
             target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
             sources.append(RecordingSource(path, target, summary, rec.get("rerun"),
                                            rec.get("options")))  # fmt: skip
+        elif kind in ("realsense", "camera"):
+            sources.append(_live(kind, path, out, used, recording or {}))
         elif kind == "image":
             sources.append(ImageSource(path, depth, out, unique_stem(path.stem, used)))
         elif kind == "folder":
@@ -210,3 +212,19 @@ def frame_sources(
     for source in sources:
         source.depth_reading = depth_reading
     return sources
+
+
+def _live(kind: str, path: Path, out: Path, used: set[str], rec: dict[str, Any]) -> FrameSource:
+    """The source of a live camera (:mod:`geomprompt.predict.live`), started now."""
+    from geomprompt.predict.live import CameraReader, LiveSource, RealSenseReader
+
+    o = rec["options"]
+    name = "realsense" if kind == "realsense" else str(path).replace(":", "")
+    stem = unique_stem(name, used)
+    if kind == "realsense":
+        reader: Any = RealSenseReader(rec.get("realsense_device"), o.every, o.max_frames)
+    else:
+        reader = CameraReader(int(str(path).split(":", 1)[1]), o.every, o.max_frames)
+    file = rec.get("file")
+    target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
+    return LiveSource(name, reader, target, summary, rec.get("rerun"))

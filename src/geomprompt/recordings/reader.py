@@ -294,6 +294,8 @@ class RecordingReader:
         depth = self._fit(self._metric(p.depth), rgb.shape[:2]) if p.depth is not None else None
         dt = None if p.dt_ns is None else p.dt_ns / 1e6
         stamp = SimpleNamespace(sec=p.stamp // 10**9, nanosec=p.stamp % 10**9)
-        header = SimpleNamespace(stamp=stamp, frame_id=str(msg.header.frame_id))  # at the stamp used
+        header = SimpleNamespace(
+            stamp=stamp, frame_id=str(msg.header.frame_id)
+        )  # at the stamp used
         return RecordedFrame(index, p.stamp, m.log_ns, header.frame_id, rgb, depth,
                              depth is not None, dt, header, self.stamps)  # fmt: skip
