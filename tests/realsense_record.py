@@ -19,7 +19,7 @@ T0_MS, PERIOD_MS = 1000.0, 33.3
 def colour(i: int) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB of frame ``i``: three different channels, a gradient in x."""
     c = np.zeros((H, W, 3), np.uint8)
-    c[..., 0] = 10 * i
+    c[..., 0] = (10 * i) % 256
     c[..., 1] = np.arange(W, dtype=np.uint8)[None, :] * 2
     c[..., 2] = 200
     return c
@@ -27,7 +27,7 @@ def colour(i: int) -> np.ndarray:
 
 def depth_m(i: int) -> np.ndarray:
     """``(H, W)`` metres of frame ``i``: 0.8 .. 4 m in y, a hole in the top-left corner."""
-    d = np.linspace(0.8, 4.0, H, dtype=np.float64)[:, None].repeat(W, 1) + 0.05 * i
+    d = np.linspace(0.8, 4.0, H, dtype=np.float64)[:, None].repeat(W, 1) + 0.05 * (i % 20)
     d[:4, :4] = 0.0
     return d
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -64,6 +65,11 @@ def _checkpoints(root: Path) -> Path:
     save_pretrained(tiny_prompt(), root / "prompt", method="geomprompt", **meta)
     save_pretrained(create_model("dformer_tiny", num_classes=4), root / "seg")
     return root
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return _checkpoints(tmp_path_factory.mktemp("rs_ckpt"))
 
 
 def _get(recordings, key):
@@ -129,7 +135,7 @@ def test_db3_with_metadata_without_type_definitions_and_other_stamps(recordings,
     assert [f.stamp_ns for f in receive] == [f.log_ns for f in receive]
 
 
-def test_predict_reads_librealsense_recordings(recordings, tmp_path):
+def test_predict_reads_librealsense_recordings(ckpt, recordings, tmp_path):
     """Labels per colour frame at the sensor's stamps, dropped depth to GeomPrompt, the stamps
     and units in the summary, intrinsics in the .rrd."""
     from rerun.chunk import RrdReader
@@ -138,7 +144,6 @@ def test_predict_reads_librealsense_recordings(recordings, tmp_path):
 
     if not recordings:
         pytest.skip("pyrealsense2 is not installed")
-    ckpt = _checkpoints(tmp_path / "ckpt")
     flags = ["--segmenter", "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"),
              "--prompt-checkpoint", str(ckpt / "prompt"), "--trust-depth", "--device", "cpu"]  # fmt: skip
     inputs = {key: shutil.copy(path, tmp_path / f"rs_{key}{path.suffix}")
@@ -166,3 +171,106 @@ def test_predict_reads_librealsense_recordings(recordings, tmp_path):
     static = " ".join(str(c) for c in RrdReader(rrd).store().stream()
                       if c.is_static and str(c.entity_path) == "/camera")  # fmt: skip
     assert "Pinhole" in static and "31.5" in static and "50" in static
+
+
+# ------------------------------------------------------------------------------ live cameras
+def _played(frames: list[dict], total: int) -> None:
+    """The frames librealsense's playback gave: recorded frames in order with their sensor
+    stamps, none skipped after the first (playback may skip the first ones at start)."""
+    index = [f["frame"] for f in frames]
+    assert index == list(range(index[0], index[0] + len(index))) and index[0] <= 2, index
+    assert index[-1] == total - 1 or len(index) < total - 2
+    for f in frames:
+        assert f["stamp_ns"] == round((rr.T0_MS + f["frame"] * rr.PERIOD_MS) * 1e6)
+        assert f["depth_paired"] == (f["frame"] not in DROPPED)
+        assert f["route"] == ("geomprompt" if f["frame"] in DROPPED else "depth")
+        assert f["stamps"] == "sensor"
+
+
+def test_predict_realsense_through_librealsense_playback(ckpt, recordings, tmp_path):
+    """The same ``rs.pipeline`` code path as a camera: librealsense plays a recording it wrote."""
+    from geomprompt.recordings.bag import open_recording
+
+    path = _get(recordings, "db3")
+    out = tmp_path / "out"
+    argv = ["predict", "realsense", "--realsense-device", str(path), "--segmenter",
+            "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"), "--prompt-checkpoint",
+            str(ckpt / "prompt"), "--trust-depth", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads((out / "realsense.json").read_text())
+    _played(summary["frames"], FRAMES)
+    assert summary["depth_scale_m"] == pytest.approx(UNITS["db3"])
+    with open_recording(out / "realsense") as rec:
+        labels = [m.decode() for m in rec.messages(["/geomprompt/labels"])]
+    assert [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in labels] == [
+        f["stamp_ns"] for f in summary["frames"]
+    ]
+    assert main([*argv[:2], *argv[4:], "--out", str(tmp_path / "x"), "--realsense-device",
+                 str(tmp_path / "none.bag")]) == 2  # fmt: skip
+
+
+def test_predict_realsense_stops_cleanly_on_ctrl_c(ckpt, recordings, tmp_path, monkeypatch):
+    """A real SIGINT to this process while frames stream (sent after the third frame is read):
+    exit 0, the outputs finished with the frames done."""
+    import threading
+
+    from geomprompt.predict.live import RealSenseReader
+    from geomprompt.recordings.bag import open_recording
+
+    path = _get(recordings, "db3")
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only")
+    frames_of = RealSenseReader._frames
+
+    def interrupted(self):
+        for n, item in enumerate(frames_of(self)):
+            yield item
+            if n == 2:
+                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C
+
+    monkeypatch.setattr(RealSenseReader, "_frames", interrupted)
+    out = tmp_path / "out"
+    argv = ["predict", "realsense", "--realsense-device", str(path), "--segmenter",
+            "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"), "--prompt-checkpoint",
+            str(ckpt / "prompt"), "--trust-depth", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    summary = json.loads((out / "realsense.json").read_text())
+    frames = summary["frames"]
+    assert len(frames) == 3 and any("stopped by Ctrl-C" in n for n in summary["notes"])
+    _played(frames, FRAMES)
+    with open_recording(out / "realsense") as rec:  # finished: its index and metadata.yaml
+        assert sum(1 for _ in rec.messages(["/geomprompt/labels"])) == 3
+    assert json.loads((out / "predictions.json").read_text())["outputs"][0]["frames"] == 3
+
+
+def test_predict_camera_colour_only(ckpt, tmp_path, monkeypatch, capsys):
+    """``--camera N``: OpenCV frames, no depth: GeomPrompt on every frame; a missing camera
+    is one line."""
+    import cv2
+
+    frames = [np.full((48, 64, 3), (10 * i, 100, 200), np.uint8) for i in range(3)]
+
+    class FakeCapture:
+        def __init__(self, index):
+            self.index, self.left = index, list(frames)
+
+        def isOpened(self):  # noqa: N802 (OpenCV's name)
+            return self.index == 0
+
+        def read(self):
+            return (True, self.left.pop(0)[..., ::-1].copy()) if self.left else (False, None)
+
+        def release(self):
+            pass
+
+    monkeypatch.setattr(cv2, "VideoCapture", FakeCapture)
+    flags = ["--segmenter", "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"),
+             "--prompt-checkpoint", str(ckpt / "prompt"), "--device", "cpu"]  # fmt: skip
+    assert main(["predict", "--camera", "0", *flags, "--out", str(tmp_path / "o")]) == 0
+    summary = json.loads((tmp_path / "o" / "camera0.json").read_text())
+    assert [(f["frame"], f["depth_paired"], f["route"]) for f in summary["frames"]] == [
+        (i, False, "geomprompt") for i in range(3)
+    ]
+    assert summary["stamps"] == "receive"
+    assert main(["predict", "--camera", "3", *flags, "--out", str(tmp_path / "p")]) == 2
+    assert "OpenCV cannot open camera 3" in capsys.readouterr().err

@@ -31,6 +31,8 @@ __all__ = ["CameraReader", "LiveSource", "RealSenseReader", "live_name"]
 
 #: Milliseconds a frame may take to come before the camera is said to have stopped sending.
 _WAIT_MS = 5000
+#: Milliseconds of one wait for frames (a recording played back ends between two).
+_SLICE_MS = 100
 
 
 def live_name(token: str) -> str | None:
@@ -151,8 +153,9 @@ class RealSenseReader(_LiveReader):
                 "rs-enumerate-devices, or give a recording with --realsense-device FILE.bag"
             ) from None
         dev = profile.get_device()
-        if self.file:
-            dev.as_playback().set_real_time(False)  # every recorded frame, none skipped
+        self.playback = dev.as_playback() if self.file else None
+        if self.playback is not None:
+            self.playback.set_real_time(False)  # every recorded frame, none skipped
         self.align = rs.align(rs.stream.color)
         colour = profile.get_stream(rs.stream.color).as_video_stream_profile()
         self.max_dt = 0.5 / max(colour.fps(), 1)
@@ -171,13 +174,21 @@ class RealSenseReader(_LiveReader):
     def _frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray | None, int, float | None]]:
         from geomprompt.depth_encoding import metric_depth
 
-        last = -1
+        last, waited = -1, 0
         while True:
-            ok, frames = self.pipe.try_wait_for_frames(_WAIT_MS)
+            ok, frames = self.pipe.try_wait_for_frames(_SLICE_MS)
             if not ok:
-                if not self.file:
+                waited += _SLICE_MS
+                ended = self.playback is not None and (
+                    self.playback.current_status() == self.rs.playback_status.stopped
+                )
+                if ended:
+                    return
+                if waited >= _WAIT_MS:
                     self._note(f"the camera sent no frame for {_WAIT_MS / 1000:g} s: stopped")
-                return
+                    return
+                continue
+            waited = 0
             colour = frames.get_color_frame()
             if not colour or colour.get_frame_number() <= last:
                 continue  # no colour, or the colour frame of the previous frameset again
