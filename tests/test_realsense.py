@@ -274,3 +274,21 @@ def test_predict_camera_colour_only(ckpt, tmp_path, monkeypatch, capsys):
     assert summary["stamps"] == "receive"
     assert main(["predict", "--camera", "3", *flags, "--out", str(tmp_path / "p")]) == 2
     assert "OpenCV cannot open camera 3" in capsys.readouterr().err
+
+
+def test_ros1_image_with_librealsense_depth_units_after_data():
+    """The ROS 1 ``Image`` librealsense 2.5x writes: the declared fields, then a float32."""
+    import struct
+
+    from geomprompt.recordings.realsense import ros1_image
+
+    data = np.arange(6, dtype="<u2").tobytes()
+    head = struct.pack("<IIII", 7, 12, 345, 1) + b"1" + struct.pack("<III", 1, 3, 6) + b"mono16"
+    body = head + struct.pack("<BII", 0, 6, len(data)) + data
+    msg = ros1_image(body + struct.pack("<f", 0.0001))
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (12, 345, "1")
+    assert (msg.height, msg.width, msg.encoding, msg.step, msg.data) == (1, 3, "mono16", 6, data)
+    assert msg.depth_units == pytest.approx(0.0001)
+    assert ros1_image(body).depth_units is None  # an Image as declared
+    with pytest.raises(ValueError, match="not a ROS 1 sensor_msgs/Image"):
+        ros1_image(body[:30])
