@@ -175,3 +175,19 @@ def test_predict_folder_depth_format_and_pgm_ppm_inputs(ckpt, tmp_path, capsys):
     assert main([*flags, "--depth-format", "tum", "--depth-scale", "0.001",
                  "--out", str(tmp_path / "c")]) == 2  # fmt: skip
     assert "drop --depth-scale" in capsys.readouterr().err
+
+
+def test_app_upload_reads_the_depth_format_named(tmp_path):
+    from geomprompt.app.inputs import upload_frame
+
+    rgb = np.random.default_rng(0).integers(0, 255, (H * 2, W * 2, 3), dtype=np.uint8)
+    assert cv2.imwrite(str(tmp_path / "c.png"), rgb)
+    metres = np.kron(_metres(), np.ones((2, 2), np.float32))
+    path, _ = _write("sunrgbd-raw", metres, tmp_path)
+    as_mm = upload_frame(tmp_path / "c.png", path)
+    assert any("--depth-format sunrgbd-raw" in n for n in as_mm.notes)  # read as mm: what fits
+    frame = upload_frame(tmp_path / "c.png", path, "sunrgbd-raw")
+    want = gp.encode_depth(read_depth_m(path, "sunrgbd-raw"))
+    np.testing.assert_array_equal(frame.depth, want)
+    assert not np.array_equal(as_mm.depth, want)
+    assert not any("indoor RGB-D sensor" in n for n in frame.notes)

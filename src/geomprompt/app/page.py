@@ -18,6 +18,7 @@ from geomprompt.app.models import ROUTE_PANELS
 from geomprompt.app.player import StreamPlayer
 from geomprompt.app.render import ROUTE_NAMES
 from geomprompt.app.views import DEPTH_PANELS, SOURCES, View, explore_view, stream_view
+from geomprompt.depth_formats import FORMATS as DEPTH_FORMATS
 
 __all__ = ["TICK_SECONDS", "build_page", "theme"]
 
@@ -82,6 +83,8 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
                 colour = gr.File(label="upload colour (PNG/JPEG)", type="filepath")
                 depth = gr.File(label="upload depth (grey PNG, 8-bit or 16-bit mm, optional)",
                                 type="filepath")  # fmt: skip
+                depth_format = gr.Dropdown(["auto", *DEPTH_FORMATS], value="auto",
+                                           label="depth format", elem_id="depth-format")  # fmt: skip
             with gr.Row():
                 corruption = gr.Dropdown(
                     [MISSING, *list_corruptions()], value="hole", label="corruption",
@@ -118,11 +121,12 @@ def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geompromp
                 choice.change,
                 colour.change,
                 depth.change,
+                depth_format.change,
                 corruption.change,
                 severity.change,
             ],  # fmt: skip
             explore,
-            [source, choice, colour, depth, corruption, severity],
+            [source, choice, colour, depth, corruption, severity, depth_format],
             [*depth_images, *seg_images, verdict, latency, status, summary],
             api_name="explore",
             trigger_mode="always_last",  # a change while one computes: run the latest after it

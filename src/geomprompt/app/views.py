@@ -49,9 +49,10 @@ def _failed(message: str, images: tuple[str, ...]) -> View:
     return View(dict.fromkeys(images), {}, f"**{message}**", {"error": message})
 
 
-def _frame(explorer: Explorer, source: str, choice: Any, colour: Any, depth: Any) -> Frame:
+def _frame(explorer: Explorer, source: str, choice: Any, colour: Any, depth: Any,
+           depth_format: str | None = None) -> Frame:  # fmt: skip
     if source == "upload":
-        return upload_frame(colour, depth)
+        return upload_frame(colour, depth, depth_format)
     if source != "test frame":
         raise InputError(f"frame source {source!r}: choose {' or '.join(SOURCES)}")
     return dataset_frame(explorer.models.dataset, choice)
@@ -65,6 +66,7 @@ def explore_view(
     depth: Any,
     corruption: str,
     severity: float,
+    depth_format: str | None = "auto",
     first: bool = False,
 ) -> View:
     """The explorer's panels for one setting: the depth panels (:data:`DEPTH_PANELS`), the
@@ -75,6 +77,8 @@ def explore_view(
         source: ``"test frame"`` (``choice`` names it) or ``"upload"`` (``colour`` and
             optional ``depth`` are the uploaded files' paths).
         corruption, severity: the :class:`~geomprompt.app.explorer.Setting`.
+        depth_format: how the uploaded depth stores depth
+            (:data:`geomprompt.depth_formats.FORMATS`; ``"auto"``: as ``predict`` reads it).
         first: a new setting shows the router's choice alone (its panels; the others
             ``None``), the quickest view; ``summary["complete"]`` says which it is.
     """
@@ -82,7 +86,8 @@ def explore_view(
     panels = (*DEPTH_PANELS, *ROUTE_PANELS)
     try:
         setting = Setting(str(corruption), float(severity or 0))
-        frame = _frame(explorer, source, choice, colour, depth)
+        fmt = None if depth_format in (None, "", "auto") else str(depth_format)
+        frame = _frame(explorer, source, choice, colour, depth, fmt)
         outcome, cached = explorer.outcome(frame, setting, first=first)
     except ValueError as err:  # InputError, a bad setting, a frame the dataset cannot read
         return _failed(str(err), panels)
