@@ -185,7 +185,8 @@ def test_app_upload_reads_the_depth_format_named(tmp_path):
     metres = np.kron(_metres(), np.ones((2, 2), np.float32))
     path, _ = _write("sunrgbd-raw", metres, tmp_path)
     as_mm = upload_frame(tmp_path / "c.png", path)
-    assert any("--depth-format sunrgbd-raw" in n for n in as_mm.notes)  # read as mm: what fits
+    said = [n for n in as_mm.notes if "indoor RGB-D sensor" in n]  # read as mm: what fits
+    assert len(said) == 1 and said[0].endswith("sunrgbd-raw"), as_mm.notes
     frame = upload_frame(tmp_path / "c.png", path, "sunrgbd-raw")
     want = gp.encode_depth(read_depth_m(path, "sunrgbd-raw"))
     np.testing.assert_array_equal(frame.depth, want)
