@@ -192,3 +192,13 @@ def test_app_upload_reads_the_depth_format_named(tmp_path):
     np.testing.assert_array_equal(frame.depth, want)
     assert not np.array_equal(as_mm.depth, want)
     assert not any("indoor RGB-D sensor" in n for n in frame.notes)
+
+
+def test_depth_format_without_depth_files_is_refused(ckpt, tmp_path, capsys):
+    rgb = tmp_path / "c.png"
+    assert cv2.imwrite(str(rgb), np.zeros((H * 2, W * 2, 3), np.uint8))
+    argv = ["predict", str(rgb), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
+            str(ckpt / "seg"), "--prompt-checkpoint", str(ckpt / "prompt"), "--depth-format",
+            "tum", "--out", str(tmp_path / "o")]  # fmt: skip
+    assert main(argv) == 2
+    assert "names how --depth files store depth: add --depth" in capsys.readouterr().err

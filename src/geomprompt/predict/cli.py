@@ -89,6 +89,11 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     jobs = list(input_jobs(inputs, cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
     recording = _recording_outputs(cfg, jobs)
+    if cfg.depth_format is not None and not any(depth for _, _, depth in jobs):
+        raise ValueError(
+            f"--depth-format {cfg.depth_format} names how --depth files store depth: add --depth "
+            "(recordings state their own units; --depth-scale overrides them)"
+        )
     _check_depth_files(cfg, jobs)
     reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale, cfg.depth_format)
     return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
