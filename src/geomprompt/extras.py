@@ -16,7 +16,8 @@ robot      rosbags, mcap                    ROS 1 / ROS 2 bags and MCAP files in
 rerun      rerun-sdk                        ``predict --rerun FILE.rrd``
 app        gradio                           ``geomprompt app``, the local web app
 cluster    submitit                         ``reproduce`` / ``demo --executor slurm``
-all        all of the above
+realsense  pyrealsense2                     ``predict realsense`` (a live RealSense camera)
+all        all of the above but realsense (its wheels are not built for every platform)
 ========== ================================ ===========================================
 """
 
@@ -42,6 +43,7 @@ EXTRAS: dict[str, str] = {
     "gradio": "app",
     "gradio_client": "app",
     "submitit": "cluster",
+    "pyrealsense2": "realsense",
 }
 
 #: Packages a single option needs beyond its extra (``export --dynamo``).

@@ -85,11 +85,17 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     check_config(cfg)
     if not _mcap_out(cfg):
         checks.output_folder("--out", cfg.out)
-    jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
+    inputs = list(cfg.inputs) + ([f"camera:{cfg.camera}"] if cfg.camera is not None else [])
+    jobs = list(input_jobs(inputs, cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
     recording = _recording_outputs(cfg, jobs)
+    if cfg.depth_format is not None and not any(depth for _, _, depth in jobs):
+        raise ValueError(
+            f"--depth-format {cfg.depth_format} names how --depth files store depth: add --depth "
+            "(recordings state their own units; --depth-scale overrides them)"
+        )
     _check_depth_files(cfg, jobs)
-    reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)
+    reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale, cfg.depth_format)
     return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
 
 
@@ -102,7 +108,8 @@ def _checkpoint_encoding(cfg: PredictConfig) -> str:
 def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]) -> None:
     """Every depth file of the images and folders is found and decoded now (a folder's every
     file, not its first), so a colour image, a missing file or a damaged one is reported before
-    the models load; ``--route auto`` judges undecodable depth instead of refusing it."""
+    the models load, and every file's range is checked against its unit (warned per file);
+    ``--route auto`` judges undecodable depth instead of refusing it."""
     from geomprompt.predict.io import depth_for, images_in, read_depth
 
     depths = [depth for kind, _, depth in jobs if kind == "image" and depth is not None]
@@ -111,15 +118,21 @@ def _check_depth_files(cfg: PredictConfig, jobs: list[tuple[str, Path, Path | No
             depths += [depth_for(depth, img.stem) for img in images_in(path)]
     for depth in depths:
         _say_units(depth, cfg)
-        if cfg.route != "auto":
-            read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale)
+        try:
+            read_depth(depth, cfg.depth_encoding or "minmax8", cfg.depth_scale, cfg.depth_format)
+        except ValueError:
+            if cfg.route != "auto":
+                raise
 
 
 def _say_units(path: Path, cfg: PredictConfig) -> None:
-    """Once per run: which unit a depth file in sensor units is read in."""
+    """Once per run: which unit depth files in sensor units are read in (without
+    ``--depth-format``)."""
     from geomprompt import checks
     from geomprompt.predict.io import read_depth_array
 
+    if cfg.depth_format is not None:
+        return
     try:
         d = read_depth_array(path)
     except ValueError:
@@ -131,8 +144,8 @@ def _say_units(path: Path, cfg: PredictConfig) -> None:
     checks.warn_once(
         "predict-depth-units",
         f"depth {path} is {8 * d.dtype.itemsize}-bit with values {d.min()}..{d.max()}: read as "
-        f"{unit} (--depth-scale for other units) and encoded "
-        f"{cfg.depth_encoding or _checkpoint_encoding(cfg)} for the segmenter",
+        f"{unit} (--depth-format names a dataset's format, --depth-scale other units) and "
+        f"encoded {cfg.depth_encoding or _checkpoint_encoding(cfg)} for the segmenter",
     )
 
 
@@ -143,7 +156,7 @@ def _recording_outputs(
     outputs without ``--force`` and flags that need a recording."""
     from geomprompt.recordings import RecordingOptions
 
-    n = sum(kind == "recording" for kind, _, _ in jobs)
+    n = sum(kind in ("recording", "realsense", "camera") for kind, _, _ in jobs)
     if _mcap_out(cfg) and (n != 1 or len(jobs) != 1):
         raise ValueError(
             f"--out {cfg.out} is an MCAP file, which holds one recording's results: give one "
@@ -151,7 +164,7 @@ def _recording_outputs(
         )
     if cfg.rerun is not None and n != 1:
         raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
-    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun")
+    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun", "stamps")
     given = [t for t in topics if getattr(cfg, t) is not None]
     if n and cfg.route is None and cfg.prompt_checkpoint is None:
         raise ValueError(
@@ -169,8 +182,9 @@ def _recording_outputs(
         from geomprompt.predict.io import unique_stem
 
         for kind, path, _ in jobs:
-            stem = unique_stem(path.stem if path.is_file() else path.name, used)
-            if kind == "recording":
+            name = path.stem if path.is_file() else path.name.replace(":", "")
+            stem = unique_stem(name, used)
+            if kind in ("recording", "realsense", "camera"):
                 targets.append(Path(cfg.out) / stem)
     targets += [Path(cfg.rerun)] if cfg.rerun else []
     for t in targets:
@@ -179,9 +193,11 @@ def _recording_outputs(
                 f"{t} exists: pass --force to replace it, or choose another --out"
             )
     options = RecordingOptions(cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic,
-                               cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames)  # fmt: skip
+                               cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames,
+                               cfg.stamps)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
-            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force}  # fmt: skip
+            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force,
+            "realsense_device": cfg.realsense_device}  # fmt: skip
 
 
 def _pipeline(cfg: PredictConfig) -> Any:

@@ -26,9 +26,8 @@ class PredictConfig:
 
     inputs: list[str] = option(
         [],
-        "images, folders of images, video files or robot recordings (.bag, .mcap, ROS 2 bag "
-        "folders) (positional: predict A B ...)",
-        required=True,
+        "images, folders of images, video files or robot recordings (.bag, .mcap, .db3, ROS 2 "
+        "bag folders), or realsense: a live RealSense camera (positional: predict A B ...)",
         positional=True,
         metavar="INPUT",
     )
@@ -39,6 +38,14 @@ class PredictConfig:
     )
     recovery_checkpoint: str | None = recovery_checkpoint_field(
         help="GeomPrompt-Recovery checkpoint: repairs the --depth maps"
+    )
+    camera: int | None = option(
+        None, "an OpenCV camera index: segment its colour frames live, from RGB (GeomPrompt)"
+    )
+    realsense_device: str | None = option(
+        None,
+        "predict realsense: the camera's serial number, or a recording librealsense wrote "
+        "(.bag, .db3) played back through librealsense as a camera (none: the first camera)",
     )
     depth: list[str] | None = option(
         None, "one depth per INPUT: a depth image, or a folder matched by file name"
@@ -71,10 +78,25 @@ class PredictConfig:
         "recording: seconds a depth stamp may differ from its colour frame's (none: half the "
         "colour period); a frame without depth within it has missing depth",
     )
+    stamps: str | None = option(
+        None,
+        "recording: the frames' times: header (the header stamps), sensor (the camera's own "
+        "timestamps, from librealsense's frame metadata) or receive (when logged); none: sensor "
+        "for librealsense's recordings, else header",
+        choices=("header", "sensor", "receive"),
+    )
     depth_scale: float | None = option(
         None,
         "metres per stored depth unit, for recordings and 16-bit depth files (none: 16-bit "
         "millimetres, float metres)",
+    )
+    depth_format: str | None = option(
+        None,
+        "how --depth files store depth: mm (16-bit millimetres), m (float metres), tum (16-bit, "
+        "5000 per metre), sunrgbd-raw (millimetres, bits rotated right by 3), nyu-raw (Kinect "
+        "disparity PGM), redwood (16-bit millimetres), minmax8 (8-bit, already encoded); none: "
+        "8-bit as stored, 16-bit millimetres, float metres (docs/recordings.md)",
+        choices=("mm", "m", "tum", "sunrgbd-raw", "nyu-raw", "redwood", "minmax8"),
     )
     depth_encoding: str | None = option(
         None,
@@ -111,13 +133,21 @@ class PredictConfig:
         """Every input is a robot recording (which carries its own depth)."""
         from geomprompt.recordings.bag import is_recording
 
-        return bool(self.inputs) and all(is_recording(Path(p)) for p in self.inputs)
+        return bool(self.inputs) and all(
+            p == "realsense" or is_recording(Path(p)) for p in self.inputs
+        )
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
 
+        if not self.inputs and self.camera is None:
+            raise ValueError("give at least one INPUT (or --camera N for a live camera)")
         c.at_least(self, 1, "every", "max_frames")
+        c.at_least(self, 0, "camera")
+        if self.realsense_device is not None and "realsense" not in self.inputs:
+            raise ValueError("--realsense-device is read by predict realsense: add the INPUT "
+                             "realsense")  # fmt: skip
         c.at_least(self, 0, "seed")
         for name in ("max_dt", "depth_scale"):
             value = getattr(self, name)
@@ -136,5 +166,10 @@ class PredictConfig:
                         self.recovery_checkpoint is not None)  # fmt: skip
             if self.route == "sensor" and not self.depth and not self._all_recordings():
                 raise ValueError("--route sensor feeds the depth as it is: add --depth")
+        if self.depth_format is not None and self.depth_scale is not None:
+            raise ValueError(
+                f"--depth-format {self.depth_format} fixes the unit of the depth files: drop "
+                "--depth-scale (it is for files and recordings in other units)"
+            )
         if self.router is not None and self.route != "auto":
             raise ValueError("--router is read by --route auto only: add --route auto")

@@ -19,6 +19,7 @@ import numpy as np
 
 from geomprompt.predict.io import (
     DepthFrames,
+    Reading,
     depth_for,
     images_in,
     iter_video,
@@ -66,8 +67,8 @@ class FrameSource(ABC):
 
     sequence = False
     bar: dict[str, Any] | None = None
-    #: how depth files in sensor units are read: ``(depth encoding, metres per unit or None)``
-    depth_reading: tuple[str, float | None] = ("minmax8", None)
+    #: how depth files are read: ``(depth encoding, metres per unit or None, format or None)``
+    depth_reading: Reading = ("minmax8", None, None)
 
     def __init__(self, path: Path, depth: Path | None, folder: Path) -> None:
         self.path, self.depth, self.folder = path, depth, folder
@@ -101,7 +102,7 @@ class FrameSource(ABC):
 
 
 def _still(img: Path, depth: Path | None, stem: str, raw: bool,
-           reading: tuple[str, float | None]) -> Frame:  # fmt: skip
+           reading: Reading) -> Frame:  # fmt: skip
     from geomprompt.predict.io import read_depth_input
 
     rgb = read_image(img)
@@ -179,14 +180,14 @@ def frame_sources(
     every: int,
     max_frames: int | None,
     recording: dict[str, Any] | None = None,
-    depth_reading: tuple[str, float | None] = ("minmax8", None),
+    depth_reading: Reading = ("minmax8", None, None),
 ) -> list[FrameSource]:
     """One source per ``(kind, path, depth)`` job (:func:`geomprompt.predict.io.input_jobs`), with
     output names made unique in job order.
 
     ``recording``: for recordings, ``{"options": RecordingOptions, "file": the --out .mcap or
-    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale)``
-    of depth files in sensor units."""
+    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale,
+    depth format)`` of depth files."""
     from geomprompt.predict.recording_source import RecordingSource
 
     used: set[str] = set()
@@ -199,6 +200,8 @@ def frame_sources(
             target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
             sources.append(RecordingSource(path, target, summary, rec.get("rerun"),
                                            rec.get("options")))  # fmt: skip
+        elif kind in ("realsense", "camera"):
+            sources.append(_live(kind, path, out, used, recording or {}))
         elif kind == "image":
             sources.append(ImageSource(path, depth, out, unique_stem(path.stem, used)))
         elif kind == "folder":
@@ -209,3 +212,19 @@ def frame_sources(
     for source in sources:
         source.depth_reading = depth_reading
     return sources
+
+
+def _live(kind: str, path: Path, out: Path, used: set[str], rec: dict[str, Any]) -> FrameSource:
+    """The source of a live camera (:mod:`geomprompt.predict.live`), started now."""
+    from geomprompt.predict.live import CameraReader, LiveSource, RealSenseReader
+
+    o = rec["options"]
+    name = "realsense" if kind == "realsense" else str(path).replace(":", "")
+    stem = unique_stem(name, used)
+    if kind == "realsense":
+        reader: Any = RealSenseReader(rec.get("realsense_device"), o.every, o.max_frames)
+    else:
+        reader = CameraReader(int(str(path).split(":", 1)[1]), o.every, o.max_frames)
+    file = rec.get("file")
+    target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
+    return LiveSource(name, reader, target, summary, rec.get("rerun"))
