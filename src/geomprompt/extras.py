@@ -17,7 +17,7 @@ rerun      rerun-sdk                        ``predict --rerun FILE.rrd``
 app        gradio                           ``geomprompt app``, the local web app
 cluster    submitit                         ``reproduce`` / ``demo --executor slurm``
 realsense  pyrealsense2                     ``predict realsense`` (a live RealSense camera)
-all        all of the above but realsense (its wheels are not built for every platform)
+all        all of the above but realsense
 ========== ================================ ===========================================
 """
 
