@@ -257,7 +257,8 @@ w = RecordingWriter(sys.argv[1], ["a", "b"])
 for i in range(1000):
     hdr = NS(stamp=NS(sec=1, nanosec=i), frame_id="cam")
     f = NS(log_ns=10**9 + i, header=hdr)
-    w.write(f, np.full((48, 64), i % 2, np.uint8), np.zeros((48, 64, 3), np.uint8), {"route": "x"})
+    w.write(f, np.full((48, 64), i % 2, np.uint8), np.zeros((48, 64, 3), np.uint8),
+            np.zeros((48, 20, 3), np.uint8), {"route": "x"})
     print(i, flush=True)
     time.sleep(0.05)
 """

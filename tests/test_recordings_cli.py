@@ -96,6 +96,25 @@ def test_recordings_in_labels_and_routes_out(world, outputs):
     assert all(np.array_equal(x, y) for x, y in zip(a, b))  # the two formats, the same frames
 
 
+def test_overlay_lays_over_the_camera_it_was_made_from(world, outputs):
+    """The overlay has the colour image's size and frame_id, each pixel the blend of that
+    camera pixel and its label's colour; the legend is an image of its own (empty frame_id)."""
+    from geomprompt.predict.overlay import palette
+    from geomprompt.recordings import RecordingReader
+
+    rgbs = [f.rgb for f in RecordingReader(world["mcap"])]
+    topics = outputs["mcap"]
+    colours = palette(4).astype(np.float32)
+    for rgb, lab, ov, leg in zip(rgbs, topics["/geomprompt/labels"], topics["/geomprompt/overlay"],
+                                 topics["/geomprompt/legend"], strict=True):  # fmt: skip
+        assert (ov.height, ov.width, ov.step) == (*rgb.shape[:2], 3 * rgb.shape[1])
+        assert ov.header.frame_id == lab.header.frame_id == "camera_color_optical_frame"
+        labels = np.frombuffer(lab.data, np.uint8).reshape(lab.height, lab.width)
+        expect = (rgb.astype(np.float32) * 0.5 + colours[labels] * 0.5).astype(np.uint8)
+        np.testing.assert_array_equal(np.frombuffer(ov.data, np.uint8).reshape(rgb.shape), expect)
+        assert leg.header.frame_id == "" and _stamp(leg) == _stamp(ov) and leg.encoding == "rgb8"
+
+
 def test_millimetre_bag_agrees_with_the_8_bit_dataset_depth(world, outputs):
     """The same frames through the pipeline as a stream (the same routing hysteresis), with
     the dataset's 8-bit depth PNGs read by ``read_depth`` and no depth where it was dropped."""

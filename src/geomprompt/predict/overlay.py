@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["colour_overlay", "palette"]
+__all__ = ["blend", "colour_overlay", "legend", "palette"]
 
 
 def palette(k: int) -> np.ndarray:
@@ -20,24 +20,29 @@ def colour_overlay(
     rgb: np.ndarray, labels: np.ndarray, class_names: list[str], alpha: float = 0.5
 ) -> np.ndarray:
     """The image blended with class colours, plus a legend of the classes present (most
-    pixels first) on a panel at the right: ``(H,W,3) -> (H,W+panel,3)`` uint8 RGB."""
-    colours = palette(len(class_names))
-    blend = (rgb.astype(np.float32) * (1 - alpha) + colours[labels] * alpha).astype(np.uint8)
-    return np.concatenate([blend, _legend(labels, class_names, colours, rgb.shape[0])], axis=1)
+    pixels first) on a panel at the right: ``(H,W,3) -> (H,W+170,3)`` uint8 RGB."""
+    panel = legend(labels, class_names, rgb.shape[0])
+    return np.concatenate([blend(rgb, labels, len(class_names), alpha), panel], axis=1)
 
 
-def _legend(
-    labels: np.ndarray, class_names: list[str], colours: np.ndarray, height: int
-) -> np.ndarray:
-    """``(height,170,3)`` uint8 white panel: a swatch, the name and the pixel share of each
-    class present, most pixels first, as many as fit."""
+def blend(rgb: np.ndarray, labels: np.ndarray, k: int, alpha: float = 0.5) -> np.ndarray:
+    """``(H,W,3)`` uint8 RGB and ``(H,W)`` class indices < ``k`` -> ``(H,W,3)`` uint8, the
+    image blended with the :func:`palette` colour of each pixel's class, pixel for pixel."""
+    colours = palette(k)
+    return (rgb.astype(np.float32) * (1 - alpha) + colours[labels] * alpha).astype(np.uint8)
+
+
+def legend(labels: np.ndarray, class_names: list[str], height: int, width: int = 170) -> np.ndarray:
+    """``(height,width,3)`` uint8 white panel: a swatch, the name and the pixel share of each
+    class present in ``labels`` ``(H,W)``, most pixels first, as many as fit."""
     import cv2
 
+    colours = palette(len(class_names))
     counts = np.bincount(labels.ravel(), minlength=len(class_names))
     present = [k for k in np.argsort(-counts) if counts[k] > 0]
     row = 18
     rows = max(1, min(len(present), (height - 4) // row))
-    panel = np.full((height, 170, 3), 255, np.uint8)
+    panel = np.full((height, width, 3), 255, np.uint8)
     for i, k in enumerate(present[:rows]):
         y = 4 + i * row
         panel[y : y + 12, 6:22] = colours[k]

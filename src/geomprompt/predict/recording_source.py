@@ -54,7 +54,7 @@ class RecordingSource(FrameSource):
         """Segment every frame, writing the outputs as it goes; the frames' records."""
         from geomprompt.predict.overlay import palette
         from geomprompt.predict.recording import run_recording
-        from geomprompt.predict.saving import overlay_of
+        from geomprompt.predict.saving import overlay_and_legend
         from geomprompt.recordings import RecordingWriter, RerunWriter
 
         for note in self.reader.notes:
@@ -71,7 +71,7 @@ class RecordingSource(FrameSource):
         records: list[dict[str, Any]] = []
         try:
             for frame, result, record in run_recording(pipe, self.reader):
-                writer.write(frame, result.labels, overlay_of(result, frame.rgb), record)
+                writer.write(frame, result.labels, *overlay_and_legend(result, frame.rgb), record)
                 if rerun is not None:
                     rerun.write(frame, result, record)
                 records.append({**frame.record(), **record, **result.summary()})

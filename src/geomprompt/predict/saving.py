@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from geomprompt.predict.overlay import colour_overlay
+from geomprompt.predict.overlay import blend, colour_overlay, legend
 from geomprompt.predict.result import PipelineResult
 
-__all__ = ["overlay_of", "save_result"]
+__all__ = ["overlay_and_legend", "overlay_of", "save_result"]
 
 
 def save_result(
@@ -73,3 +73,20 @@ def overlay_of(result: PipelineResult, rgb: np.ndarray) -> np.ndarray:
 
         overlay = route_banner(overlay, result.route, (result.health or {}).get("health"))
     return overlay
+
+
+#: The width of :func:`overlay_and_legend`'s legend: the route banner's longest line fits.
+LEGEND_WIDTH = 380
+
+
+def overlay_and_legend(result: PipelineResult, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The overlay as a camera image and its legend apart, for recordings whose viewers lay
+    the overlay over the camera: ``(H,W,3)`` the blend, pixel for pixel over ``rgb``, and
+    ``(H',LEGEND_WIDTH,3)`` the classes present (with the route banner on top when routed:
+    ``H' = H + 28``), both uint8 RGB."""
+    panel = legend(result.labels, result.class_names, rgb.shape[0], LEGEND_WIDTH)
+    if result.route is not None:
+        from geomprompt.routing.overlay import route_banner
+
+        panel = route_banner(panel, result.route, (result.health or {}).get("health"))
+    return blend(rgb, result.labels, len(result.class_names)), panel
