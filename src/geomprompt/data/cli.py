@@ -41,6 +41,13 @@ class SynthConfig:
     )
     frames: int = option(60, "frames per sequence (with --sequences)")
     fps: float = option(10.0, "frame rate of the sequences' time stamps (with --sequences)")
+    bag_layout: str = option(
+        "ros",
+        "the topics of each sequence's ROS 1 recordings/<name>.bag (with --sequences): ros "
+        "(/camera/color/image_raw, ...) or realsense (the layout librealsense records and plays "
+        "back: rs.pipeline, RealSense Viewer)",
+        choices=("ros", "realsense"),
+    )
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
@@ -107,14 +114,15 @@ def _check_memory(cfg: SynthConfig) -> None:
         )
 
 
-def _write_recordings(root: Path) -> None:
-    """Each sequence also as a ROS 1 bag and a ROS 2 MCAP under ``root/recordings`` (needs the
-    [robot] extra; without it the folder is written and a line says how to get the bags)."""
+def _write_recordings(root: Path, layout: str) -> None:
+    """Each sequence also as a ROS 1 bag (topics in ``layout``) and a ROS 2 MCAP under
+    ``root/recordings`` (needs the [robot] extra; without it the folder is written and a line
+    says how to get the bags)."""
     from geomprompt.extras import MissingExtraError
     from geomprompt.recordings.export import write_sequence_recordings
 
     try:
-        write_sequence_recordings(root)
+        write_sequence_recordings(root, layout=layout)
     except MissingExtraError as err:
         print(f"note: the sequences were not written as ROS bags: {err}", file=sys.stderr)
 
@@ -132,7 +140,7 @@ def synth(cfg: SynthConfig) -> Path:
 
         prepare_sequences_dir(cfg.out, cfg.force)
         out = generate_sequences(cfg.out, cfg.sequence_options(), workers=cfg.jobs)
-        _write_recordings(out)
+        _write_recordings(out, cfg.bag_layout)
         write_config(cfg, out / "config.yaml")
         return out
     prepare_dataset_dir(cfg.out, cfg.force)
