@@ -5,54 +5,16 @@ segmentation ``predict --realsense-bag`` writes."""
 
 from __future__ import annotations
 
-import time
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
 from geomprompt.recordings.export import DEPTH_OFFSET_NS, write_sequence_recordings
+from realsense_playback import play
 from test_recordings_fixtures import PERIOD, T0, write_sequence_folder
 
 rs = pytest.importorskip("pyrealsense2")
 DROPPED = (2, 3)
-
-
-def play(path: Path) -> dict:
-    """Every frame librealsense's playback gives through ``rs.pipeline``: ``{"streams":
-    {(type, index): profile}, "frames": {(type, index, frame number): (timestamp ms, data,
-    depth units)}, "sensors": names}``."""
-    cfg = rs.config()
-    cfg.enable_device_from_file(str(path), repeat_playback=False)
-    pipe = rs.pipeline()
-    profile = pipe.start(cfg)
-    device = profile.get_device()
-    device.as_playback().set_real_time(False)
-    got: dict = {"frames": {}, "sensors": [s.get_info(rs.camera_info.name) for s in device.query_sensors()]}  # fmt: skip
-    got["streams"] = {}
-    for s in profile.get_streams():  # plain values: the profiles end with the pipeline
-        v = s.as_video_stream_profile()
-        i = v.get_intrinsics()
-        got["streams"][(s.stream_type(), s.stream_index())] = {
-            "format": s.format(), "size": (v.width(), v.height()), "fps": s.fps(),
-            "pinhole": (i.fx, i.fy, i.ppx, i.ppy)}  # fmt: skip
-    try:
-        playback, deadline = device.as_playback(), time.monotonic() + 30
-        while time.monotonic() < deadline:
-            ok, frames = pipe.try_wait_for_frames(200)
-            if not ok:
-                if playback.current_status() == rs.playback_status.stopped:
-                    break  # the end of the file
-                continue
-            for f in frames:
-                p = f.get_profile()
-                units = f.as_depth_frame().get_units() if f.is_depth_frame() else None
-                key = (p.stream_type(), p.stream_index(), f.get_frame_number())
-                got["frames"][key] = (f.get_timestamp(), np.asanyarray(f.get_data()).copy(), units)
-    finally:
-        pipe.stop()
-    return got
 
 
 @pytest.fixture(scope="module")

@@ -69,7 +69,8 @@ def outputs(world):
         argv = ["predict", str(world[key]), *_flags(world["ckpt"]), "--route", "auto",
                 "--out", str(out)]  # fmt: skip
         if key == "mcap":
-            argv += ["--rerun", str(world["root"] / "out.rrd")]
+            argv += ["--rerun", str(world["root"] / "out.rrd"),
+                     "--realsense-bag", str(world["root"] / "out_rs.bag")]  # fmt: skip
         assert main(argv) == 0
         got[key] = _read_out(out)
     return got
@@ -113,6 +114,38 @@ def test_overlay_lays_over_the_camera_it_was_made_from(world, outputs):
         expect = (rgb.astype(np.float32) * 0.5 + colours[labels] * 0.5).astype(np.uint8)
         np.testing.assert_array_equal(np.frombuffer(ov.data, np.uint8).reshape(rgb.shape), expect)
         assert leg.header.frame_id == "" and _stamp(leg) == _stamp(ov) and leg.encoding == "rgb8"
+
+
+def test_realsense_bag_of_the_results_played_by_librealsense(world, outputs):
+    """``--realsense-bag``: librealsense's playback gives the recording's colour, its paired
+    depth (1 mm units; none where it was dropped) and the overlay, frame for frame, stamped as
+    the input."""
+    pytest.importorskip("pyrealsense2")
+    import pyrealsense2 as rs
+
+    from geomprompt.recordings import RecordingReader
+    from realsense_playback import play
+
+    got = play(world["root"] / "out_rs.bag", [("color", 0), ("color", 1)])
+    got["frames"].update(play(world["root"] / "out_rs.bag", [("depth", 0)])["frames"])
+    assert got["sensors"] == ["Stereo Module", "RGB Camera", "Segmentation"]
+    assert got["streams"][(rs.stream.color, 1)]["size"] == (64, 48)
+    assert got["streams"][(rs.stream.color, 0)]["pinhole"] == (60.0, 60.0, 32.0, 24.0)
+    assert got["streams"][(rs.stream.color, 0)]["fps"] == 10
+    frames, overlays = got["frames"], outputs["mcap"]["/geomprompt/overlay"]
+    for i, (f, ov) in enumerate(zip(RecordingReader(world["mcap"]), overlays, strict=True)):
+        ms, rgb, _ = frames[(rs.stream.color, 0, i)]
+        assert ms == pytest.approx(f.stamp_ns / 1e6, abs=1e-3)
+        np.testing.assert_array_equal(rgb, f.rgb)
+        _, overlay, _ = frames[(rs.stream.color, 1, i)]
+        np.testing.assert_array_equal(overlay.reshape(-1), np.frombuffer(ov.data, np.uint8))
+        if i in DROPPED:
+            assert (rs.stream.depth, 0, i) not in frames
+            continue
+        ms, mm, units = frames[(rs.stream.depth, 0, i)]
+        assert ms == pytest.approx(f.stamp_ns / 1e6 + f.depth_dt_ms, abs=1e-3)
+        np.testing.assert_array_equal(mm, np.round(np.nan_to_num(f.depth_m) * 1000))
+        assert units == pytest.approx(0.001)
 
 
 def test_millimetre_bag_agrees_with_the_8_bit_dataset_depth(world, outputs):

@@ -151,7 +151,10 @@ def _recording_outputs(
         )
     if cfg.rerun is not None and n != 1:
         raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
-    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun")
+    if cfg.realsense_bag is not None and n != 1:
+        raise ValueError(f"--realsense-bag {cfg.realsense_bag} writes one recording's results: "
+                         "give one recording")  # fmt: skip
+    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun", "realsense_bag")
     given = [t for t in topics if getattr(cfg, t) is not None]
     if n and cfg.route is None and cfg.prompt_checkpoint is None:
         raise ValueError(
@@ -173,6 +176,7 @@ def _recording_outputs(
             if kind == "recording":
                 targets.append(Path(cfg.out) / stem)
     targets += [Path(cfg.rerun)] if cfg.rerun else []
+    targets += [Path(cfg.realsense_bag)] if cfg.realsense_bag else []
     for t in targets:
         if t.exists() and not cfg.force:
             raise FileExistsError(
@@ -181,7 +185,8 @@ def _recording_outputs(
     options = RecordingOptions(cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic,
                                cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
-            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force}  # fmt: skip
+            "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force,
+            "realsense": Path(cfg.realsense_bag) if cfg.realsense_bag else None}  # fmt: skip
 
 
 def _pipeline(cfg: PredictConfig) -> Any:

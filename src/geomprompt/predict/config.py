@@ -83,6 +83,12 @@ class PredictConfig:
         choices=("minmax8",),
     )
     rerun: str | None = option(None, "recording: also write a Rerun recording FILE.rrd")
+    realsense_bag: str | None = option(
+        None,
+        "recording: also write FILE.bag in the RealSense layout (the colour, the paired depth "
+        "and the overlay as streams), which librealsense plays back (rs.pipeline, RealSense "
+        "Viewer)",
+    )
     force: bool = option(False, "replace an existing output recording (--out .mcap, --rerun)")
     every: int = option(1, "video: process every N-th frame")
     max_frames: int | None = option(None, "video: stop after N frames (none: all)")
@@ -127,6 +133,10 @@ class PredictConfig:
                 )
         if self.rerun is not None and not str(self.rerun).endswith(".rrd"):
             raise ValueError(f"--rerun {self.rerun}: give a file name ending in .rrd")
+        if self.realsense_bag is not None and not str(self.realsense_bag).endswith(".bag"):
+            raise ValueError(
+                f"--realsense-bag {self.realsense_bag}: give a file name ending in .bag"
+            )
         if self.prompt_graph is not None and self.backend == "torch":
             raise ValueError("--prompt-graph needs --backend onnxruntime or openvino")
         if self.route is not None:

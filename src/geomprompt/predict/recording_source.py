@@ -25,16 +25,17 @@ __all__ = ["RecordingSource"]
 class RecordingSource(FrameSource):
     """One recording. ``target``: the output ``.mcap`` file or ROS 2 bag folder; ``summary``:
     the ``<stem>.json`` of the frames' records (``None``: none); ``rerun``: a ``.rrd`` or
-    ``None``."""
+    ``None``; ``realsense``: a RealSense ``.bag`` of the frames and overlays, or ``None``."""
 
     sequence = True
 
     def __init__(self, path: Path, target: Path, summary: Path | None, rerun: Path | None,
-                 options: Any) -> None:  # fmt: skip
+                 options: Any, realsense: Path | None = None) -> None:  # fmt: skip
         from geomprompt.recordings import RecordingReader
 
         super().__init__(path, None, target)
         self.target, self.summary_file, self.rerun = target, summary, rerun
+        self.realsense = realsense
         self.reader = RecordingReader(path, options)
         self.bar = {"desc": path.name, "unit": "frame", "file": sys.stderr,
                     "total": self.reader.total}  # fmt: skip
@@ -60,20 +61,29 @@ class RecordingSource(FrameSource):
         for note in self.reader.notes:
             print(f"{self.path.name}: {note}", file=sys.stderr)
         seen = len(self.reader.notes)
-        for old in (self.target, self.rerun):  # existing ones were allowed by --force
+        for old in (self.target, self.rerun, self.realsense):  # allowed by --force
             if old is not None and old.exists():
                 shutil.rmtree(old) if old.is_dir() else old.unlink()
         writer = RecordingWriter(self.target, pipe.class_names)
-        rerun = None
+        rerun = realsense = None
         if self.rerun is not None:
             colours = palette(len(pipe.class_names))
             rerun = RerunWriter(self.rerun, pipe.class_names, colours, self.reader.camera)
+        if self.realsense is not None:
+            from geomprompt.recordings.realsense_out import SegmentationBag
+
+            realsense = SegmentationBag(self.realsense, self.reader.camera,
+                                        self.reader.topics.depth is not None,
+                                        f"geomprompt {self.path.name}")  # fmt: skip
         records: list[dict[str, Any]] = []
         try:
             for frame, result, record in run_recording(pipe, self.reader):
-                writer.write(frame, result.labels, *overlay_and_legend(result, frame.rgb), record)
+                overlay, legend = overlay_and_legend(result, frame.rgb)
+                writer.write(frame, result.labels, overlay, legend, record)
                 if rerun is not None:
                     rerun.write(frame, result, record)
+                if realsense is not None:
+                    realsense.write(frame, overlay)
                 records.append({**frame.record(), **record, **result.summary()})
                 if bar is not None:
                     bar.update(1)
@@ -81,6 +91,8 @@ class RecordingSource(FrameSource):
             writer.close()
             if rerun is not None:
                 rerun.close()
+            if realsense is not None:
+                realsense.close()
             self.frames_written = writer.frames
         for note in self.reader.notes[seen:]:
             if "damaged" in note or "ends inside" in note or "no readable index" in note:
@@ -97,6 +109,8 @@ class RecordingSource(FrameSource):
                                  "frames": len(records)}  # fmt: skip
         if self.rerun is not None:
             entry["rerun"] = str(self.rerun)
+        if self.realsense is not None:
+            entry["realsense_bag"] = str(self.realsense)
         if self.summary_file is not None:
             summary = {"input": str(self.path), **pipe.info, "class_names": pipe.class_names,
                        "topics": {"color": self.reader.topics.color.topic,

@@ -185,7 +185,7 @@ def frame_sources(
     output names made unique in job order.
 
     ``recording``: for recordings, ``{"options": RecordingOptions, "file": the --out .mcap or
-    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale)``
+    None, "rerun": the --rerun .rrd or None, "realsense": the --realsense-bag .bag or None}``; ``depth_reading``: ``(encoding, depth scale)``
     of depth files in sensor units."""
     from geomprompt.predict.recording_source import RecordingSource
 
@@ -198,7 +198,7 @@ def frame_sources(
             file = rec.get("file")
             target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
             sources.append(RecordingSource(path, target, summary, rec.get("rerun"),
-                                           rec.get("options")))  # fmt: skip
+                                           rec.get("options"), rec.get("realsense")))  # fmt: skip
         elif kind == "image":
             sources.append(ImageSource(path, depth, out, unique_stem(path.stem, used)))
         elif kind == "folder":

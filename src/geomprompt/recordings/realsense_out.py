@@ -30,7 +30,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FILE_VERSION", "LEAD_NS", "RealSenseBagWriter", "Stream", "stream_topic"]
+__all__ = [
+    "FILE_VERSION",
+    "LEAD_NS",
+    "RealSenseBagWriter",
+    "SegmentationBag",
+    "Stream",
+    "metres_to_mm",
+    "stream_topic",
+]
 
 FILE_VERSION = 4
 #: The bag time of the first frame: earlier stamps (up to this much) keep their order.
@@ -181,3 +189,77 @@ class RealSenseBagWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def metres_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    """``(H, W)`` float metres (NaN / inf holes) -> ``(H, W)`` uint16 millimetres, 0 = hole."""
+    mm = np.round(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
+    return np.clip(mm, 0, 65535).astype(np.uint16)
+
+
+class SegmentationBag:
+    """A recording's frames and their segmentation as a RealSense bag: ``Color_0`` the colour
+    (``RGB Camera``), ``Depth_0`` the paired depth in 1 mm units (``Stereo Module``; none for a
+    frame without paired depth, stamped at the depth's own stamp) and ``Color_1`` the overlay
+    (a ``Segmentation`` sensor), each with the colour frame's index as frame number.
+
+    The bag is opened at the second frame: the streams' frame rate is that of the first two
+    colour stamps (1 for a recording of one frame). ``camera``: the colour CameraInfo's
+    ``{"fx", "fy", "cx", "cy"}`` (``None``: a pinhole of zeros, unknown); ``with_depth``: the
+    recording has a depth topic.
+    """
+
+    def __init__(self, path: str | Path, camera: dict[str, Any] | None, with_depth: bool,
+                 device: str) -> None:  # fmt: skip
+        self.path, self.camera, self.with_depth, self.device = (
+            Path(path),
+            camera,
+            with_depth,
+            device,
+        )
+        self._bag: RealSenseBagWriter | None = None
+        self._first: tuple[Any, np.ndarray] | None = None
+        self.frames = 0
+
+    def _open(self, h: int, w: int, fps: int) -> RealSenseBagWriter:
+        c = self.camera or {}
+        pinhole = tuple(float(c.get(k, 0.0)) for k in ("fx", "fy", "cx", "cy"))
+        streams = {"color": Stream("Color", 0, 1, w, h, fps, pinhole),
+                   "overlay": Stream("Color", 1, 2, w, h, fps, pinhole)}  # fmt: skip
+        if self.with_depth:
+            streams["depth"] = Stream("Depth", 0, 0, w, h, fps, pinhole)
+        sensors = ["Stereo Module", "RGB Camera", "Segmentation"]
+        return RealSenseBagWriter(self.path, self.device, sensors, streams, 0.001)
+
+    def _put(self, frame: Any, overlay: np.ndarray) -> None:
+        assert self._bag is not None
+        self._bag.write("color", frame.stamp_ns, frame.index, frame.rgb)
+        self._bag.write("overlay", frame.stamp_ns, frame.index, overlay)
+        if frame.depth_m is not None and self.with_depth:
+            dt = round((frame.depth_dt_ms or 0.0) * 1e6)
+            self._bag.write("depth", frame.stamp_ns + dt, frame.index, metres_to_mm(frame.depth_m))
+        self.frames += 1
+
+    def write(self, frame: Any, overlay: np.ndarray) -> None:
+        """One frame: a :class:`~geomprompt.recordings.reader.RecordedFrame` and its overlay
+        ``(H, W, 3)`` uint8 RGB of the colour image's size."""
+        if self.frames == 0 and self._first is None:
+            self._first = (frame, overlay)
+            return
+        if self._bag is None:
+            first = self._first[0]
+            period = max(1, int(frame.stamp_ns) - int(first.stamp_ns))
+            self._bag = self._open(*first.rgb.shape[:2], max(1, round(1e9 / period)))
+            self._put(*self._first)
+            self._first = None
+        self._put(frame, overlay)
+
+    def close(self) -> None:
+        """Write what is held and finish the bag (a bag with no frame is not written)."""
+        if self._first is not None:
+            self._bag = self._open(*self._first[0].rgb.shape[:2], 1)
+            self._put(*self._first)
+            self._first = None
+        if self._bag is not None:
+            self._bag.close()
+            self._bag = None
