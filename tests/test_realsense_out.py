@@ -5,6 +5,8 @@ segmentation ``predict --realsense-bag`` writes."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -13,7 +15,6 @@ from geomprompt.recordings.export import DEPTH_OFFSET_NS, write_sequence_recordi
 from realsense_playback import play
 from test_recordings_fixtures import PERIOD, T0, write_sequence_folder
 
-rs = pytest.importorskip("pyrealsense2")
 DROPPED = (2, 3)
 
 
@@ -25,6 +26,7 @@ def sequence(tmp_path_factory):
 
 
 def test_librealsense_plays_a_sequence_bag_frame_for_frame(sequence):
+    rs = pytest.importorskip("pyrealsense2")
     root, bag = sequence
     got = play(bag)
     assert got["sensors"] == ["Stereo Module", "RGB Camera"]
@@ -64,3 +66,16 @@ def test_the_package_reads_its_realsense_bag_as_the_ros_one(sequence):
         np.testing.assert_array_equal(x.rgb, y.rgb)
         if y.depth_m is not None:
             np.testing.assert_array_equal(x.depth_m, y.depth_m)
+
+
+def test_realsense_bag_flag_is_checked_before_work():
+    from geomprompt.predict.config import PredictConfig
+
+    cfg = PredictConfig(inputs=["run.bag"], segmenter="dformer_tiny", segmenter_checkpoint="s",
+                        out="o", realsense_bag="seg.mcap")  # fmt: skip
+    with pytest.raises(
+        ValueError, match="--realsense-bag seg.mcap: give a file name ending in .bag"
+    ):
+        cfg.check()
+    with pytest.raises(ValueError, match="layout 'rs': expected 'ros' or 'realsense'"):
+        write_sequence_recordings(Path("unused"), layout="rs")
