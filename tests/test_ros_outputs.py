@@ -105,7 +105,8 @@ def check_rosbag2_metadata(info: dict) -> None:
     ``::decode``), rosbag2_storage/src/rosbag2_storage/qos.cpp (``to_rclcpp_qos_vector``,
     ``convert<rclcpp::QoS>::decode``) and rosbag2_storage/src/rosbag2_storage/metadata_io.cpp
     (``read_metadata``: the ``rosbag2_bagfile_information`` key); humble's yaml.hpp reads the
-    same fields up to its version 5, ``offered_qos_profiles`` as a string."""
+    same fields up to its version 5, ``offered_qos_profiles`` as a string that
+    rosbag2_transport/src/rosbag2_transport/qos.cpp decodes with the policies as integers."""
     version = info["version"]
     assert _is_int(version) and 1 <= version <= 9, version
     for key, (since, kind) in _BAG.items():
