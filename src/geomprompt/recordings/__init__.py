@@ -6,6 +6,8 @@
 * :class:`RecordingWriter`: labels, overlay and route per frame as a ROS 2 MCAP (:mod:`.writer`);
 * :class:`RerunWriter`: the same as a Rerun ``.rrd`` (:mod:`.rerun_out`);
 * :func:`write_sequence_recordings`: a sequence folder as ROS 1 / ROS 2 bags (:mod:`.export`).
+* RealSense-layout ROS 1 bags that librealsense plays back (:mod:`.realsense_out`); the rosbag2
+  bag information of the ROS 2 outputs (:mod:`.rosbag2_info`).
 
 See docs/recordings.md.
 """
