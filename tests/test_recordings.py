@@ -285,7 +285,8 @@ w = RecordingWriter(sys.argv[1], [str(k) for k in range(7)])
 for i in range(1000):
     hdr = NS(stamp=NS(sec=1, nanosec=i), frame_id="cam")
     f = NS(log_ns=10**9 + i, header=hdr)
-    w.write(f, np.full((48, 64), i % 7, np.uint8), np.full((48, 64, 3), i, np.uint8), {"n": i})
+    w.write(f, np.full((48, 64), i % 7, np.uint8), np.full((48, 64, 3), i, np.uint8),
+            np.zeros((48, 20, 3), np.uint8), {"n": i})
     print(i, flush=True)
     time.sleep(0.05)
 """

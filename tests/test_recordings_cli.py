@@ -107,7 +107,8 @@ def outputs(world):
         argv = ["predict", str(world[key]), *_flags(world["ckpt"]), "--route", "auto",
                 "--out", str(out)]  # fmt: skip
         if key == "mcap":
-            argv += ["--rerun", str(world["root"] / "out.rrd")]
+            argv += ["--rerun", str(world["root"] / "out.rrd"),
+                     "--realsense-bag", str(world["root"] / "out_rs.bag")]  # fmt: skip
         assert main(argv) == 0
         got[key] = _read_out(out)
     return got
@@ -140,6 +141,57 @@ def test_recordings_in_labels_and_routes_out(world, outputs):
     a = [np.frombuffer(m.data, np.uint8) for m in outputs["bag"]["/geomprompt/labels"]]
     b = [np.frombuffer(m.data, np.uint8) for m in outputs["mcap"]["/geomprompt/labels"]]
     assert all(np.array_equal(x, y) for x, y in zip(a, b))  # the two formats, the same frames
+
+
+def test_overlay_lays_over_the_camera_it_was_made_from(world, outputs):
+    """The overlay has the colour image's size and frame_id, each pixel the blend of that
+    camera pixel and its label's colour; the legend is an image of its own (empty frame_id)."""
+    from geomprompt.predict.overlay import palette
+    from geomprompt.recordings import RecordingReader
+
+    rgbs = [f.rgb for f in RecordingReader(world["mcap"])]
+    topics = outputs["mcap"]
+    colours = palette(4).astype(np.float32)
+    for rgb, lab, ov, leg in zip(rgbs, topics["/geomprompt/labels"], topics["/geomprompt/overlay"],
+                                 topics["/geomprompt/legend"], strict=True):  # fmt: skip
+        assert (ov.height, ov.width, ov.step) == (*rgb.shape[:2], 3 * rgb.shape[1])
+        assert ov.header.frame_id == lab.header.frame_id == "camera_color_optical_frame"
+        labels = np.frombuffer(lab.data, np.uint8).reshape(lab.height, lab.width)
+        expect = (rgb.astype(np.float32) * 0.5 + colours[labels] * 0.5).astype(np.uint8)
+        np.testing.assert_array_equal(np.frombuffer(ov.data, np.uint8).reshape(rgb.shape), expect)
+        assert leg.header.frame_id == "" and _stamp(leg) == _stamp(ov) and leg.encoding == "rgb8"
+
+
+def test_realsense_bag_of_the_results_played_by_librealsense(world, outputs):
+    """``--realsense-bag``: librealsense's playback gives the recording's colour, its paired
+    depth (1 mm units; none where it was dropped) and the overlay, frame for frame, stamped as
+    the input."""
+    pytest.importorskip("pyrealsense2")
+    import pyrealsense2 as rs
+
+    from geomprompt.recordings import RecordingReader
+    from realsense_playback import play
+
+    got = play(world["root"] / "out_rs.bag", [("color", 0), ("color", 1)])
+    got["frames"].update(play(world["root"] / "out_rs.bag", [("depth", 0)])["frames"])
+    assert got["sensors"] == ["Stereo Module", "RGB Camera", "Segmentation"]
+    assert got["streams"][(rs.stream.color, 1)]["size"] == (64, 48)
+    assert got["streams"][(rs.stream.color, 0)]["pinhole"] == (60.0, 60.0, 32.0, 24.0)
+    assert got["streams"][(rs.stream.color, 0)]["fps"] == 10
+    frames, overlays = got["frames"], outputs["mcap"]["/geomprompt/overlay"]
+    for i, (f, ov) in enumerate(zip(RecordingReader(world["mcap"]), overlays, strict=True)):
+        ms, rgb, _ = frames[(rs.stream.color, 0, i)]
+        assert ms == pytest.approx(f.stamp_ns / 1e6, abs=1e-3)
+        np.testing.assert_array_equal(rgb, f.rgb)
+        _, overlay, _ = frames[(rs.stream.color, 1, i)]
+        np.testing.assert_array_equal(overlay.reshape(-1), np.frombuffer(ov.data, np.uint8))
+        if i in DROPPED:
+            assert (rs.stream.depth, 0, i) not in frames
+            continue
+        ms, mm, units = frames[(rs.stream.depth, 0, i)]
+        assert ms == pytest.approx(f.stamp_ns / 1e6 + f.depth_dt_ms, abs=1e-3)
+        np.testing.assert_array_equal(mm, np.round(np.nan_to_num(f.depth_m) * 1000))
+        assert units == pytest.approx(0.001)
 
 
 def test_millimetre_bag_agrees_with_the_8_bit_dataset_depth(world, outputs):

@@ -164,7 +164,11 @@ def _recording_outputs(
         )
     if cfg.rerun is not None and n != 1:
         raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
-    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun", "stamps")
+    if cfg.realsense_bag is not None and n != 1:
+        raise ValueError(f"--realsense-bag {cfg.realsense_bag} writes one recording's results: "
+                         "give one recording")  # fmt: skip
+    topics = ("color_topic", "depth_topic", "camera_info_topic", "max_dt", "rerun", "stamps",
+              "realsense_bag")  # fmt: skip
     given = [t for t in topics if getattr(cfg, t) is not None]
     if n and cfg.route is None and cfg.prompt_checkpoint is None:
         raise ValueError(
@@ -187,6 +191,7 @@ def _recording_outputs(
             if kind in ("recording", "realsense", "camera"):
                 targets.append(Path(cfg.out) / stem)
     targets += [Path(cfg.rerun)] if cfg.rerun else []
+    targets += [Path(cfg.realsense_bag)] if cfg.realsense_bag else []
     for t in targets:
         if t.exists() and not cfg.force:
             raise FileExistsError(
@@ -197,7 +202,8 @@ def _recording_outputs(
                                cfg.stamps)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,
             "rerun": Path(cfg.rerun) if cfg.rerun else None, "force": cfg.force,
-            "realsense_device": cfg.realsense_device}  # fmt: skip
+            "realsense_device": cfg.realsense_device,
+            "realsense": Path(cfg.realsense_bag) if cfg.realsense_bag else None}  # fmt: skip
 
 
 def _pipeline(cfg: PredictConfig) -> Any:

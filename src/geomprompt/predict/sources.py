@@ -186,8 +186,8 @@ def frame_sources(
     output names made unique in job order.
 
     ``recording``: for recordings, ``{"options": RecordingOptions, "file": the --out .mcap or
-    None, "rerun": the --rerun .rrd or None}``; ``depth_reading``: ``(encoding, depth scale,
-    depth format)`` of depth files."""
+    None, "rerun": the --rerun .rrd or None, "realsense": the --realsense-bag .bag or None}``;
+    ``depth_reading``: ``(encoding, depth scale, depth format)`` of depth files."""
     from geomprompt.predict.recording_source import RecordingSource
 
     used: set[str] = set()
@@ -199,7 +199,7 @@ def frame_sources(
             file = rec.get("file")
             target, summary = (file, None) if file else (out / stem, out / f"{stem}.json")
             sources.append(RecordingSource(path, target, summary, rec.get("rerun"),
-                                           rec.get("options")))  # fmt: skip
+                                           rec.get("options"), rec.get("realsense")))  # fmt: skip
         elif kind in ("realsense", "camera"):
             sources.append(_live(kind, path, out, used, recording or {}))
         elif kind == "image":
