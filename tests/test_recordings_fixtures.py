@@ -79,7 +79,7 @@ def write_recording(path: Path, streams: dict[str, list[tuple[int, dict]]]) -> P
         conns = {
             k: writer.add_connection(k, "sensor_msgs/msg/Image", typestore=ts) for k in streams
         }
-        items = sorted((s, k, f) for k, v in streams.items() for s, f in v)
+        items = sorted(((s, k, f) for k, v in streams.items() for s, f in v), key=lambda x: x[:2])
         for stamp, topic, fields in items:
             sec, nsec = divmod(stamp, 1_000_000_000)
             hdr = {"stamp": t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),

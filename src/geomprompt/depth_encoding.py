@@ -24,6 +24,7 @@ __all__ = [
     "DEFAULT_ENCODING",
     "ENCODINGS",
     "check_encoding",
+    "check_not_negative",
     "encode_depth",
     "hole_fraction",
     "metric_depth",
@@ -75,8 +76,24 @@ def metric_depth(stored: np.ndarray, scale: float | None = None) -> np.ndarray:
     if not scale > 0:
         raise ValueError(f"--depth-scale must be > 0 metres per unit, got {scale}")
     metres = d.astype(np.float32) * np.float32(scale) if scale != 1.0 else d.astype(np.float32)
+    check_not_negative(metres)
     metres[~np.isfinite(metres) | (metres <= 0)] = np.nan
     return metres
+
+
+def check_not_negative(depth: np.ndarray) -> None:
+    """A ``ValueError`` when every valid value of ``depth`` (finite, non-zero) is negative: a
+    map of negated distances (e.g. camera z pointing backwards), which would read as all holes."""
+    d = np.asarray(depth)
+    if d.dtype.kind not in "fi" or d.size == 0:
+        return
+    valid = d[np.isfinite(d) & (d != 0)]
+    if valid.size and valid.max() < 0:
+        raise ValueError(
+            f"depth holds only negative values ({valid.min():g}..{valid.max():g}): depth must be "
+            "positive distances in front of the camera (0 or NaN for holes); negate the map "
+            "if it stores -z"
+        )
 
 
 def hole_fraction(metres: np.ndarray) -> float:
@@ -103,6 +120,19 @@ def minmax8(depth: np.ndarray) -> np.ndarray:
 
 def encode_depth(metres: np.ndarray, encoding: str = DEFAULT_ENCODING) -> np.ndarray:
     """Metric ``(H, W)`` depth (NaN holes) -> the ``(H, W)`` uint8 input of a checkpoint
-    trained on ``encoding`` (:data:`ENCODINGS`)."""
+    trained on ``encoding`` (:data:`ENCODINGS`).
+
+    Raises:
+        ValueError: not an ``(H, W)`` (or ``(H, W, 1)``) map, or only negative values.
+    """
     check_encoding(encoding)
-    return minmax8(metres)
+    d = np.asarray(metres)
+    if d.ndim == 3 and d.shape[2] == 1:
+        d = d[..., 0]
+    if d.ndim != 2:
+        raise ValueError(
+            f"encode_depth takes one (H, W) map of metres, got shape {d.shape}: pass one "
+            "channel (a colour picture of depth is no metric depth)"
+        )
+    check_not_negative(d)
+    return minmax8(d)

@@ -83,6 +83,7 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     from geomprompt.predict.sources import frame_sources
 
     check_config(cfg)
+    _check_out_suffix(cfg)
     if not _mcap_out(cfg):
         checks.output_folder("--out", cfg.out)
     jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
@@ -91,6 +92,22 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     _check_depth_files(cfg, jobs)
     reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)
     return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
+
+
+#: Output file names predict does not write (it would make a folder of that name).
+_NOT_WRITTEN = {".db3": "a ROS 2 bag folder is written for --out FOLDER (MCAP storage), or one "
+                "file with --out FILE.mcap", ".rrd": "a Rerun recording is written with --rerun "
+                "FILE.rrd next to --out", ".bag": "ROS 2 output is written: --out FILE.mcap, or "
+                "--out FOLDER for a ROS 2 bag folder per recording"}  # fmt: skip
+
+
+def _check_out_suffix(cfg: PredictConfig) -> None:
+    """A ``ValueError`` for an ``--out`` named like a file predict does not write."""
+    suffix = Path(str(cfg.out)).suffix.lower()
+    if suffix in _NOT_WRITTEN and not Path(str(cfg.out)).is_dir():
+        raise ValueError(
+            f"--out {cfg.out}: predict does not write {suffix} files: {_NOT_WRITTEN[suffix]}"
+        )
 
 
 def _checkpoint_encoding(cfg: PredictConfig) -> str:

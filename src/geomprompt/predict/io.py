@@ -204,6 +204,7 @@ def input_jobs(
                 )
         elif path.is_dir():
             kind = "folder"
+            _check_not_a_bag_without_metadata(path)
         elif path.suffix.lower() in VIDEO_EXTS:
             kind = "video"
             if depth is not None and not depth.is_dir() and depth.suffix.lower() not in VIDEO_EXTS:
@@ -218,6 +219,19 @@ def input_jobs(
         if kind == "folder" and depth is not None and not depth.is_dir():
             raise ValueError(f"{path} is a folder, so its --depth {depth} must be a folder too")
         yield kind, path, depth
+
+
+def _check_not_a_bag_without_metadata(folder: Path) -> None:
+    """A ``ValueError`` when ``folder`` holds ROS 2 storage files (``.db3``, ``.mcap``) but no
+    ``metadata.yaml``: a bag folder that lost it, not a folder of images."""
+    stored = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in (".db3", ".mcap"))
+    if stored:
+        first = folder / stored[0]
+        raise ValueError(
+            f"{folder} holds {', '.join(stored)} but no metadata.yaml, so it is not a readable "
+            f"ROS 2 bag folder: rebuild the metadata with `ros2 bag reindex {folder}`, or give "
+            f"the file itself{f' ({first})' if first.suffix.lower() == '.mcap' else ''} as INPUT"
+        )
 
 
 def check_depth_video(path: Path) -> None:

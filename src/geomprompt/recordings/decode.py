@@ -1,7 +1,8 @@
 """Decoding ``sensor_msgs/Image``, ``sensor_msgs/CompressedImage`` and
 ``sensor_msgs/CameraInfo`` messages into arrays.
 
-``Image`` encodings: colour ``rgb8``, ``bgr8``, ``rgba8``, ``bgra8``, ``mono8``; depth ``16UC1``
+``Image`` encodings: colour ``rgb8``, ``bgr8``, ``rgba8``, ``bgra8``, ``mono8`` and the 8-bit
+Bayer mosaics ``bayer_rggb8`` / ``bggr8`` / ``gbrg8`` / ``grbg8`` (demosaiced by OpenCV); depth ``16UC1``
 / ``mono16`` (millimetres unless ``--depth-scale``) and ``32FC1`` (metres). Rows are read with
 the message's ``step`` (row padding skipped) and ``is_bigendian``. ``CompressedImage``: JPEG or
 PNG through OpenCV (colour), 16-bit PNG and ``compressedDepth`` PNG (depth).
@@ -16,9 +17,11 @@ import numpy as np
 from geomprompt.recordings.bag import RecordingError
 
 __all__ = [
+    "BAYER_ENCODINGS",
     "COLOUR_ENCODINGS",
     "DEPTH_ENCODINGS",
     "camera_of",
+    "colour_encodings",
     "decode_colour",
     "decode_depth_message",
     "image_encoding",
@@ -30,12 +33,23 @@ COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {
     "rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4),
     "mono8": ("u1", 1),
 }  # fmt: skip
+#: Bayer mosaics (8-bit) -> the OpenCV demosaicing code giving RGB. OpenCV names a pattern by
+#: the second row's second and third pixels, so ROS ``bayer_rggb8`` is OpenCV's ``BayerBG``.
+BAYER_ENCODINGS: dict[str, str] = {
+    "bayer_rggb8": "COLOR_BayerBG2RGB", "bayer_bggr8": "COLOR_BayerRG2RGB",
+    "bayer_gbrg8": "COLOR_BayerGR2RGB", "bayer_grbg8": "COLOR_BayerGB2RGB",
+}  # fmt: skip
 #: ``encoding -> (dtype, channels)`` of the depth images read.
 DEPTH_ENCODINGS: dict[str, tuple[str, int]] = {
     "16uc1": ("u2", 1), "mono16": ("u2", 1), "32fc1": ("f4", 1),
 }  # fmt: skip
 
 _SHOWN = {"16uc1": "16UC1", "32fc1": "32FC1"}
+
+
+def colour_encodings() -> list[str]:
+    """The names of the ``Image`` colour encodings read, as ROS spells them."""
+    return [*COLOUR_ENCODINGS, *BAYER_ENCODINGS]
 
 
 def stamp_ns(msg: Any, log_ns: int) -> int:
@@ -57,6 +71,7 @@ def _raw_array(msg: Any, table: dict[str, tuple[str, int]], what: str) -> np.nda
     enc = str(msg.encoding).lower()
     if enc not in table:
         names = ", ".join(_SHOWN.get(k, k) for k in table)
+        names += ", " + ", ".join(BAYER_ENCODINGS) if table is COLOUR_ENCODINGS else ""
         raise RecordingError(
             f"{what} encoding {msg.encoding!r} is not supported: supported are {names}"
         )
@@ -96,8 +111,11 @@ def decode_colour(msg: Any, msgtype: str) -> np.ndarray:
     if msgtype.endswith("CompressedImage"):
         bgr = _decompress(msg, cv2.IMREAD_COLOR)
         return np.ascontiguousarray(bgr[..., ::-1])
-    a = _raw_array(msg, COLOUR_ENCODINGS, "colour")
     enc = str(msg.encoding).lower()
+    if enc in BAYER_ENCODINGS:
+        mosaic = _raw_array(msg, {enc: ("u1", 1)}, "colour")[..., 0]
+        return cv2.cvtColor(mosaic, getattr(cv2, BAYER_ENCODINGS[enc]))
+    a = _raw_array(msg, COLOUR_ENCODINGS, "colour")
     if a.shape[2] == 1:
         return np.repeat(a, 3, axis=2)
     rgb = a[..., :3]

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Pairer", "Paired", "default_max_dt"]
+__all__ = ["MAX_DT_LIMIT", "Pairer", "Paired", "check_max_dt", "default_max_dt"]
 
 
 @dataclass
@@ -34,6 +34,23 @@ class Paired:
     stamp: int
     depth: Any | None
     dt_ns: int | None
+
+
+#: The widest pairing window taken, in seconds: a depth message further than this from its
+#: colour frame shows another moment of the scene, whatever the frame rate.
+MAX_DT_LIMIT = 1.0
+
+
+def check_max_dt(max_dt: float) -> float:
+    """``max_dt`` (seconds) when in ``(0, MAX_DT_LIMIT]``, else a ``ValueError`` naming
+    ``--max-dt``."""
+    if not 0 < max_dt <= MAX_DT_LIMIT:
+        raise ValueError(
+            f"--max-dt {max_dt:g}: expected seconds in (0, {MAX_DT_LIMIT:g}]; a depth message "
+            "further from its colour frame shows another moment of the scene (leave --max-dt "
+            "out for half the colour period)"
+        )
+    return max_dt
 
 
 def default_max_dt(colour_stamps: list[int]) -> float:

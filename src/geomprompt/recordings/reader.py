@@ -24,7 +24,7 @@ import numpy as np
 
 from geomprompt.recordings.bag import RawMessage, RecordingError, open_recording
 from geomprompt.recordings.decode import camera_of, decode_colour, decode_depth_message, stamp_ns
-from geomprompt.recordings.pairing import Pairer, default_max_dt
+from geomprompt.recordings.pairing import MAX_DT_LIMIT, Pairer, check_max_dt, default_max_dt
 from geomprompt.recordings.topics import Topics, find_topics
 
 __all__ = ["RecordedFrame", "RecordingOptions", "RecordingReader"]
@@ -113,6 +113,8 @@ class RecordingReader:
             topics = find_topics(rec, o.color_topic, o.depth_topic, o.camera_info_topic)
             first_depth: RawMessage | None = None
             stamps: list[int] = []
+            depth_stamps: list[int] = []
+            after = 0  # colour frames received after the first depth message
             wanted = [topics.color.topic] + ([topics.depth.topic] if topics.depth else [])
             for m in rec.messages(wanted):
                 if m.topic == topics.color.topic:
@@ -120,9 +122,11 @@ class RecordingReader:
                     if not stamps:
                         first_rgb = decode_colour(msg, m.msgtype)
                     stamps.append(stamp_ns(msg, m.log_ns))
-                elif first_depth is None:
-                    first_depth = m
-                if len(stamps) >= _PERIOD_SAMPLE and (first_depth or not topics.depth):
+                    after += first_depth is not None
+                else:
+                    first_depth = first_depth or m
+                    depth_stamps.append(stamp_ns(m.decode(), m.log_ns))
+                if len(stamps) >= _PERIOD_SAMPLE and (after >= _PERIOD_SAMPLE or not topics.depth):
                     break
             if not stamps:
                 raise RecordingError(f"{self.path}: the colour topic {topics.color.topic} is empty")
@@ -135,9 +139,54 @@ class RecordingReader:
             self._note("the recording has no depth topic: every frame is segmented from RGB")
         if depth0 is not None:
             self._fit(depth0, first_rgb.shape[:2])
-        max_dt = o.max_dt if o.max_dt is not None else default_max_dt(stamps)
+        max_dt = check_max_dt(o.max_dt) if o.max_dt is not None else default_max_dt(stamps)
+        self._check_stamps(stamps, depth_stamps, max_dt, topics)
         total = -(-topics.color.count // o.every)
         return topics, max_dt, min(total, o.max_frames) if o.max_frames else total
+
+    def _check_stamps(self, colour: list[int], depth: list[int], max_dt: float,
+                      topics: Topics) -> None:  # fmt: skip
+        """Stamps that would pair wrongly, from the first messages: every colour frame on one
+        stamp, or no depth message near any colour frame (clocks apart), refused; repeated
+        colour stamps and a window wider than the colour period, said once."""
+        c = topics.color.topic
+        if len(colour) > 1 and len(set(colour)) == 1 and topics.depth is not None:
+            raise RecordingError(
+                f"{self.path}: the first {len(colour)} colour frames of {c} all have the stamp "
+                f"{colour[0]} ns, so depth cannot be paired to them by time; the driver wrote no "
+                "real stamps: record again with stamps set"
+            )
+        repeated = len(colour) - len(set(colour))
+        if repeated:
+            self._note(
+                f"{repeated} of the first {len(colour)} colour frames of {c} repeat an earlier "
+                "frame's stamp: frames on one stamp are paired with the same depth message"
+            )
+        period = default_max_dt(colour) * 2
+        if self.options.max_dt is not None and len(set(colour)) > 1 and max_dt > period:
+            self._note(
+                f"--max-dt {max_dt:g} s is wider than the colour period ({period:.3g} s): a frame "
+                "whose depth was dropped takes a neighbouring frame's depth"
+            )
+        if not depth or not colour:
+            return
+        dts = np.asarray(depth, np.int64)[None, :] - np.asarray(colour, np.int64)[:, None]
+        dt = dts[np.arange(len(colour)), np.abs(dts).argmin(axis=1)] / 1e9  # nearest, per frame
+        closest = float(dt[np.abs(dt).argmin()])
+        if abs(closest) <= max_dt:
+            return
+        where = (
+            f"none of the first {len(colour)} colour frames of {c} has a depth message of "
+            f"{topics.depth.topic} within --max-dt {max_dt:.3g} s: the closest depth stamp lies "
+            f"{closest:+.3f} s from a colour stamp"
+        )
+        if abs(closest) > MAX_DT_LIMIT:
+            raise RecordingError(
+                f"{self.path}: {where}, so no frame would get depth; the two streams are not "
+                "stamped on one clock: fix the stamps of the recording, or name another depth "
+                "topic with --depth-topic"
+            )
+        self._note(f"{where}: such frames have missing depth (a wider --max-dt pairs them)")
 
     def _metric(self, m: RawMessage) -> np.ndarray:
         from geomprompt.depth_encoding import metric_depth
@@ -193,6 +242,11 @@ class RecordingReader:
                     if last is not None and s < last:
                         self._note(
                             "colour stamps go backwards in places: frames kept in receive order"
+                        )
+                    elif s == last:
+                        self._note(
+                            "colour frames repeat the previous frame's stamp in places: frames "
+                            "on one stamp are paired with the same depth message"
                         )
                     last = s
                     for p in pairer.push_colour(s, (index, m, msg)):

@@ -15,7 +15,11 @@ import re
 from dataclasses import dataclass
 
 from geomprompt.recordings.bag import Recording, RecordingError, TopicInfo
-from geomprompt.recordings.decode import DEPTH_ENCODINGS, image_encoding
+from geomprompt.recordings.decode import (
+    DEPTH_ENCODINGS,
+    colour_encodings,
+    image_encoding,
+)
 
 __all__ = ["IMAGE_TYPES", "INFO_TYPE", "Topics", "find_topics"]
 
@@ -52,7 +56,9 @@ def _is_depth(topic: TopicInfo, enc: str) -> bool | None:
     e = enc.lower()
     if e in DEPTH_ENCODINGS or "compresseddepth" in e:
         return True
-    if e in ("rgb8", "bgr8", "rgba8", "bgra8", "jpeg", "jpg") or e.startswith(("bgr8;", "rgb8;")):
+    if e in ("rgb8", "bgr8", "rgba8", "bgra8", "jpeg", "jpg") or e.startswith(
+        ("bgr8;", "rgb8;", "bayer_")
+    ):
         return False
     m = _REALSENSE.match(topic.topic)
     if m:
@@ -69,6 +75,27 @@ def _listing(images: list[TopicInfo], enc: dict[str, str]) -> str:
     return "its image topics: " + "; ".join(
         f"{t.topic} ({enc.get(t.topic, '?')}, {t.count} messages)" for t in images
     )
+
+
+def _info_listing(infos: list[TopicInfo]) -> str:
+    if not infos:
+        return "it has no sensor_msgs/CameraInfo topic (leave --camera-info-topic out)"
+    return "its CameraInfo topics: " + "; ".join(f"{t.topic} ({t.count} messages)" for t in infos)
+
+
+def _no_colour(images: list[TopicInfo], enc: dict[str, str], listing: str) -> str:
+    """The error when no topic is found as colour: image topics of an encoding that cannot be
+    read are named as such (naming them with --color-topic would not help)."""
+    known = {*colour_encodings(), *DEPTH_ENCODINGS, "jpeg", "jpg", "png", "?"}
+    odd = [t for t in images if enc[t.topic].lower().split(";")[0].strip() not in known
+           and "compressed" not in enc[t.topic].lower()]  # fmt: skip
+    if odd:
+        names = ", ".join(f"{t.topic} ({enc[t.topic]})" for t in odd)
+        return (
+            f"no colour image topic found: {names} is in an encoding that is not supported for "
+            f"colour (supported: {', '.join(colour_encodings())}); {listing}"
+        )
+    return f"no colour image topic found: name it with --color-topic; {listing}"
 
 
 def _named(name: str, topics: list[TopicInfo], types: tuple[str, ...], flag: str,
@@ -101,6 +128,11 @@ def find_topics(
     False (``--no-depth``-like callers) skips the depth search."""
     topics = rec.topics
     images = [t for t in topics if t.msgtype in IMAGE_TYPES]
+    if not images and rec.notes:  # a cut or damaged file: nothing whole before the damage
+        raise RecordingError(
+            f"{rec.path} is cut short or damaged ({rec.notes[0]}): no whole image message lies "
+            "before the damage; record it again or give a complete copy"
+        )
     enc = _first_encodings(rec, images)
     listing = _listing(images, enc)
     kinds = {t.topic: _is_depth(t, enc[t.topic]) for t in images}
@@ -110,19 +142,22 @@ def find_topics(
         found = _pick([t for t in images if kinds[t.topic] is False], "colour", "--color-topic",
                       listing)  # fmt: skip
         if found is None:
-            raise RecordingError(
-                f"no colour image topic found: name it with --color-topic; {listing}"
-            )
+            raise RecordingError(_no_colour(images, enc, listing))
         c = found
     d: TopicInfo | None = None
     if depth is not None:
         d = _named(depth, topics, IMAGE_TYPES, "--depth-topic", listing)
+        if d.topic == c.topic:
+            raise RecordingError(
+                f"--depth-topic {depth} is also the colour topic: name the depth image topic "
+                f"with --depth-topic (and the colour one with --color-topic); {listing}"
+            )
     elif use_depth:
         d = _pick([t for t in images if kinds[t.topic] and t.topic != c.topic], "depth",
                   "--depth-topic", listing)  # fmt: skip
     infos = [t for t in topics if t.msgtype == INFO_TYPE]
     if info is not None:
-        i = _named(info, topics, (INFO_TYPE,), "--camera-info-topic", listing)
+        i = _named(info, topics, (INFO_TYPE,), "--camera-info-topic", _info_listing(infos))
     else:
         near = [t for t in infos if t.topic.rsplit("/", 1)[0] == c.topic.rsplit("/", 1)[0]]
         i = near[0] if len(near) == 1 else (infos[0] if len(infos) == 1 else None)
