@@ -41,9 +41,10 @@ def test_all_cases_present():
 
 @pytest.mark.parametrize("case", CASES, ids=[c["key"] for c in CASES])
 def test_bit_exact_with_authors(case):
-    out = corrupt(
-        INPUT, case["corruption"], case["severity"], np.random.default_rng(case["rng_seed"])
-    )
+    # the authors' code clamps the severity (their cases at 1.3 and -0.2); corrupt() refuses a
+    # value outside [0, 1], so the clamped one is given
+    severity = min(max(case["severity"], 0.0), 1.0)
+    out = corrupt(INPUT, case["corruption"], severity, np.random.default_rng(case["rng_seed"]))
     assert out.dtype == np.uint8 and out.shape == INPUT.shape
     np.testing.assert_array_equal(out, REF[case["key"]])
     assert (out != INPUT).mean() == pytest.approx(case["changed_fraction"], abs=1e-12)
@@ -70,12 +71,16 @@ def test_list_and_parameter_formulas():
     assert [band_count(s) for s in (0, 0.5, 1)] == [4, 14, 24]
 
 
-def test_severity_is_clamped():
-    for name in CORRUPTIONS:
-        hi = corrupt(INPUT, name, 1.0, np.random.default_rng(5))
-        np.testing.assert_array_equal(corrupt(INPUT, name, 7.5, np.random.default_rng(5)), hi)
-        lo = corrupt(INPUT, name, 0.0, np.random.default_rng(5))
-        np.testing.assert_array_equal(corrupt(INPUT, name, -3.0, np.random.default_rng(5)), lo)
+def test_severity_outside_0_1_is_refused_by_both_paths():
+    # one rule with the flags (--severity 2 is refused): sabotage, corrupt() clamping again
+    # (min/max instead of the refusal) passed 2 through to the strongest corruption
+    for bad in (2.0, -0.1, 1.0001):
+        with pytest.raises(ValueError, match=f"severity {bad:g} is outside \\[0, 1\\]"):
+            corrupt(INPUT, "hole", bad, np.random.default_rng(5))
+        with pytest.raises(ValueError, match=f"severity {bad:g} is outside \\[0, 1\\]"):
+            corrupt_batch(torch.from_numpy(INPUT)[None, None], "hole", [bad])
+    for edge in (0.0, 1.0):
+        assert corrupt(INPUT, "hole", edge, np.random.default_rng(5)).shape == INPUT.shape
 
 
 def test_input_errors_are_actionable():
@@ -120,7 +125,7 @@ def test_to_uint8_depth():
 @given(
     depth=arrays(np.uint8, st.tuples(st.integers(1, 20), st.integers(1, 20))),
     name=st.sampled_from(CORRUPTIONS),
-    severity=st.floats(-2.0, 3.0, allow_nan=False),
+    severity=st.floats(0.0, 1.0, allow_nan=False),
     seed=st.integers(0, 2**32 - 1),
 )
 def test_output_is_uint8_of_the_input_shape(depth, name, severity, seed):
@@ -178,7 +183,7 @@ def test_damage_grows_substantially_from_mild_to_severe(name):
 # --------------------------------------------------------------------------- batched path
 @pytest.mark.parametrize("name", ["quantize", "blur"])
 def test_batched_deterministic_equals_exact(name):
-    severities = [0.0, 0.1, 0.25, 0.3, 0.5, 0.7, 0.9, 1.0, 1.3, -0.2]
+    severities = [0.0, 0.1, 0.25, 0.3, 0.5, 0.7, 0.9, 1.0]
     x = torch.from_numpy(INPUT)[None, None].repeat(len(severities), 1, 1, 1)
     out = corrupt_batch(x, name, severities)
     for i, s in enumerate(severities):

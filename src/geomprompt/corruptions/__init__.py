@@ -16,7 +16,7 @@ Example:
 from geomprompt.corruptions.batched import corrupt_batch
 from geomprompt.corruptions.exact import (
     CORRUPTIONS,
-    clamp_severity,
+    check_severity,
     corrupt,
     list_corruptions,
     to_uint8_depth,
@@ -28,7 +28,7 @@ __all__ = [
     "EVAL_SEED",
     "CorruptionSampler",
     "CorruptionSpec",
-    "clamp_severity",
+    "check_severity",
     "corrupt",
     "corrupt_batch",
     "eval_rng",

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from geomprompt.corruptions.exact import CORRUPTIONS, check_name
+from geomprompt.corruptions.exact import CORRUPTIONS, check_name, check_severity
 
 __all__ = ["corrupt_batch"]
 
@@ -183,8 +183,10 @@ def _severities(severities: Tensor | Sequence[float] | float, batch: int, device
     if s.numel() != batch:
         raise ValueError(f"got {s.numel()} severities for a batch of {batch}")
     if torch.isnan(s).any():
-        raise ValueError("a severity is NaN; pass numbers in [0, 1] (values outside are clamped)")
-    return s.clamp(0.0, 1.0)
+        raise ValueError("a severity is NaN; pass numbers in [0, 1]")
+    if s.numel() and not bool(((s >= 0) & (s <= 1)).all()):
+        check_severity(float(s[(s < 0) | (s > 1)][0]))  # the one rule of corrupt()
+    return s
 
 
 def corrupt_batch(

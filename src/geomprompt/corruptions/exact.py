@@ -3,7 +3,8 @@
 Reimplements the seven depth corruptions of "GeomPrompt" (paper, sections 4.1 and 4.4) as
 released in the authors' repository kja7/geomprompt (MIT licence); see docs/corruptions.md.
 
-Every corruption takes a single-channel uint8 depth ``(H,W)``, clamps the severity to [0, 1],
+Every corruption takes a single-channel uint8 depth ``(H,W)`` and a severity in [0, 1] (others
+are refused, as by the command-line flags),
 computes in float32, clips to [0, 255] and casts to uint8 (truncation, like ``astype``). The
 order of the draws from ``rng`` is part of the definition. The parameter formulas
 (:func:`quantize_bins`, :func:`hole_count`, ...) are shared with the batched torch path.
@@ -22,7 +23,7 @@ __all__ = [
     "blur_kernel",
     "check_depth",
     "check_name",
-    "clamp_severity",
+    "check_severity",
     "corrupt",
     "dropout_probability",
     "hole_count",
@@ -50,15 +51,21 @@ def list_corruptions() -> list[str]:
     return list(CORRUPTIONS)
 
 
-def clamp_severity(severity: float) -> float:
-    """Severity as a float clamped to [0, 1]; NaN raises ``ValueError``."""
+def check_severity(severity: float) -> float:
+    """Severity as a float in [0, 1]; anything else (NaN, 2, -0.1) raises ``ValueError``, the
+    rule of the command-line flags too."""
     try:
         s = float(severity)
     except (TypeError, ValueError) as err:
         raise ValueError(f"severity must be a real number in [0, 1], got {severity!r}") from err
     if math.isnan(s):
-        raise ValueError("severity is NaN; pass a number in [0, 1] (values outside are clamped)")
-    return min(max(s, 0.0), 1.0)
+        raise ValueError("severity is NaN; pass a number in [0, 1]")
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(
+            f"severity {s:g} is outside [0, 1]: the corruptions are defined from 0 (none) to 1 "
+            "(the strongest); pass a number in [0, 1]"
+        )
+    return s
 
 
 # ----------------------------------------------------------------- parameter formulas
@@ -99,7 +106,7 @@ def band_count(s: float) -> int:
 
 
 # ----------------------------------------------------------------- the corruptions
-# Each takes the float32 depth (H,W), the clamped severity and the rng; returns float32 (H,W).
+# Each takes the float32 depth (H,W), the checked severity and the rng; returns float32 (H,W).
 def _quantize(d: np.ndarray, s: float, rng: np.random.Generator) -> np.ndarray:
     levels = quantize_bins(s) - 1
     return np.round(d / 255.0 * levels) / float(levels) * 255.0
@@ -210,7 +217,7 @@ def corrupt(
     Args:
         depth_u8: depth ``(H,W)``, uint8, 0..255 (near = 0).
         name: one of :func:`list_corruptions`.
-        severity: strength; values outside [0, 1] are clamped.
+        severity: strength in [0, 1] (others raise ``ValueError``).
         seed: an integer (``numpy.random.default_rng(seed)``) or the generator the random
             corruptions draw from, in a fixed order (evaluation uses :func:`eval_rng`).
 
@@ -219,7 +226,7 @@ def corrupt(
     """
     check_depth(depth_u8)
     check_name(name)
-    s = clamp_severity(severity)
+    s = check_severity(severity)
     if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
         rng = np.random.default_rng(int(seed))
     elif isinstance(seed, np.random.Generator):
