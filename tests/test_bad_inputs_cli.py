@@ -178,6 +178,8 @@ CASES = [
     ("train-scales-tiny", SEG + " --scales 0.1,1 --out {new}", "--scales 0.1 makes the 32x48 images 3x5"),
     ("seg-val-split-missing", SEG + " --val-split nosuch.txt --out {new}", "given to --split (--val-split of training)"),
     ("export-calibration-file", EXPORT + " --format openvino --quantize int8 --calibration-data {file} --out {new}.xml", "--calibration-data {file}: dataset folder {file} is a file"),
+    # a router fitted on a stream of one condition (here one frame) cannot route by health
+    ("fit-router-one-frame", "fit-router --data {d} --segmenter dformer_tiny --segmenter-checkpoint {S} --prompt-checkpoint {prompt} --recovery-checkpoint {recovery} --val-split test --max-images 1 --out {new}", "has 1 frame(s), all of depth condition scale_shift: a router fitted on it cannot tell when to leave the sensor depth"),
 ]  # fmt: skip
 
 

@@ -181,7 +181,8 @@ def fit_policy(
                 continue
             rest = _total(cms[~mine], _routes_for(kinds[~mine], sev[~mine], thresholds))
             s_k, c_k = sev[mine], cms[mine]
-            for pair in pairs:
+            # missing depth (effective severity 1) is never sent to the sensor route
+            for pair in pairs if kind != "missing" else [p for p in pairs if p[0] <= 1.0]:
                 r = np.where(s_k < pair[0], 0, np.where(s_k < pair[1], 1, 2))
                 score = miou_of(rest + _total(c_k, r))
                 if score > best + 1e-9:

@@ -144,19 +144,22 @@ class Router:
             sequence: the frame continues a video: apply the hysteresis.
 
         A fixed route is taken whenever it is ``available``, even without usable depth (the
-        sensor / Recovery routes then get what missing depth is, as on the validation stream).
+        Recovery route then gets what missing depth is, as on the validation stream); depth
+        judged missing never goes to the sensor route while another route is available.
         """
         health, u8 = self.health(depth, hw)
         usable = tuple(r for r in available if r == "geomprompt" or u8 is not None)
         if not usable:
             usable = available
         options = available if self.fixed in available else usable
+        if health.kind == "missing" and set(options) - {"sensor"}:
+            options = tuple(r for r in options if r != "sensor")
         wanted, expected = self.policy.route(health.kind, health.severity, options)
         route = wanted
         if sequence:
             decisive = health.estimator == "input" and health.verdict == "missing"
             route = self.smoother.update(wanted, decisive)
-            if route not in usable:
+            if route not in usable or route not in options:
                 route = wanted
         return RouteDecision(route, health, expected, wanted, u8)
 

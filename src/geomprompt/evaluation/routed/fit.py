@@ -160,6 +160,28 @@ def choose_router(frames: Any, estimators: dict[str, Any]) -> tuple[Any, dict[st
     }
 
 
+def check_validation_stream(conditions: list[Any], where: str) -> None:
+    """A ``ValueError`` when every frame of the validation stream has one depth condition (the
+    fit could not tell when to leave the sensor depth); a warning when it holds no clean or no
+    missing depth (that part of the policy keeps its default)."""
+    from geomprompt import checks
+
+    kinds = [c.kind for c in conditions]
+    more = "add frames: --passes N, more validation images (--max-images, --val-split), or a smaller --burst"
+    if len(set(kinds)) < 2:
+        raise ValueError(
+            f"the validation stream ({where}) has {len(kinds)} frame(s), all of depth condition "
+            f"{kinds[0]}: a router fitted on it cannot tell when to leave the sensor depth; {more}"
+        )
+    absent = [k for k in ("clean", "missing") if k not in kinds]
+    if absent:
+        checks.warn_once(
+            "fit-router-conditions",
+            f"the validation stream ({where}, {len(kinds)} frames) holds no {' and no '.join(absent)} "
+            f"depth: the router keeps the default routes for it; {more}",
+        )
+
+
 def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     """Fit a router as ``cfg`` says; writes ``OUT/router.json``, ``OUT/fit.json`` and
     ``OUT/config.yaml``; returns what ``fit.json`` holds."""
@@ -168,13 +190,14 @@ def fit_router(cfg: FitRouterConfig) -> dict[str, Any]:
     from geomprompt.utils import write_json
 
     start = start_command(cfg, "fit-router")
-    mods = load_routing(cfg)
-    estimators, head_training = _estimators(cfg)
     dataset, images, where = validation_images(cfg)
     if cfg.max_images is not None:
         images = images[: cfg.max_images]
     images = images * cfg.passes
     conditions = draw_conditions(len(images), cfg.seed, cfg.burst)
+    check_validation_stream(conditions, where)  # before the modules load and the head trains
+    mods = load_routing(cfg)
+    estimators, head_training = _estimators(cfg)
     frames = stream_of(cfg, mods, dataset, images, conditions)
     router, scores = choose_router(frames, estimators)
     fit = {
