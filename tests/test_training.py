@@ -112,6 +112,9 @@ def test_training_changes_only_prompt_and_follows_schedules(data, seg_ckpt, tmp_
     assert (run / "config.yaml").is_file() and (run / "best" / "config.json").is_file()
     meta = json.loads((run / "best" / "config.json").read_text())
     assert meta["segmenter"] == "dformer_tiny" and meta["method"] == "geomprompt"
+    from geomprompt.models.fingerprint import weights_fingerprint
+
+    assert meta["segmenter_weights"] == weights_fingerprint(seg_ckpt)  # compared at load
     # The prompt module's weights moved.
     init = create_model("geomprompt_vits16", encoder="vit_tiny_patch16_224", image_size=64)
     trained = load_file(str(run / "last" / "model.safetensors"))

@@ -267,6 +267,9 @@ def checkpoints_in_use(cfg: Any, command: str) -> None:
     for name in CHECKPOINT_FIELDS:
         if hasattr(cfg, name):
             checkpoint_kind(cfg, name, command)
+    from geomprompt.models.fingerprint import check_segmenter_weights
+
+    check_segmenter_weights(cfg)
 
 
 def checkpoint_kind(cfg: Any, name: str, command: str) -> None:

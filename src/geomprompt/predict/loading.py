@@ -34,6 +34,13 @@ def load_modules(
             f"--segmenter-checkpoint {segmenter_checkpoint} does not exist (an official "
             "DFormer/GeminiFusion file, one of our checkpoints, or a run folder)"
         )
+    from types import SimpleNamespace
+
+    from geomprompt.models.fingerprint import check_segmenter_weights
+
+    check_segmenter_weights(SimpleNamespace(segmenter_checkpoint=segmenter_checkpoint,
+                                            prompt_checkpoint=prompt_checkpoint,
+                                            recovery_checkpoint=recovery_checkpoint))  # fmt: skip
     loaded = {}
     for method, path in (("geomprompt", prompt_checkpoint), ("recovery", recovery_checkpoint)):
         if path is not None:

@@ -352,6 +352,7 @@ class PromptTask(Task):
 
     def build(self, cfg: PromptTrainConfig, device, info):
         from geomprompt.models import create_model
+        from geomprompt.models.fingerprint import weights_fingerprint
         from geomprompt.models.official import load_segmenter_model
         from geomprompt.models.segmenter import FrozenSegmenter
 
@@ -363,6 +364,7 @@ class PromptTask(Task):
         train, val = split_train_val(cfg)
         self.num_classes, self.class_names = train.num_classes, train.classes
         seg = load_segmenter_model(cfg.segmenter, cfg.segmenter_checkpoint)
+        self.segmenter_weights = weights_fingerprint(cfg.segmenter_checkpoint)
         if seg.num_classes != self.num_classes:
             raise ValueError(
                 f"{cfg.segmenter_checkpoint} predicts {seg.num_classes} classes but {cfg.data} "
@@ -428,6 +430,7 @@ class PromptTask(Task):
             "method": cfg.method,
             "segmenter": cfg.segmenter,
             "segmenter_checkpoint": str(cfg.segmenter_checkpoint),
+            "segmenter_weights": self.segmenter_weights,
             "class_names": list(self.class_names),
         }
 
