@@ -183,6 +183,11 @@ CASES = [
     ("predict-colour-depth", PREDICT + " --depth {colour} --trust-depth", "is a colour image whose channels differ"),
     ("predict-every", PREDICT + " --every 0", "--every 0: expected a value >= 1"),
     ("predict-out-file", PREDICT.replace("{new}", "{file}"), "--out {file} is a file"),
+    # silent before: a setting the method ignores; torch's weights_only advice on a bad file
+    ("train-p-clean-geomprompt", TRAIN + " --method geomprompt --p-clean 0.5", "--p-clean 0.5 sets how Recovery's training depth is corrupted; --method geomprompt trains on RGB alone and never reads it"),
+    ("train-severity-geomprompt", TRAIN + " --severity-max 0.5", "--severity-max 0.5 sets how Recovery's training depth"),
+    ("predict-seg-garbage", PREDICT.replace("{seg}", "{garbage_pth}"), "cannot read {garbage_pth} as a PyTorch checkpoint (it is not a file written by torch.save, or it is damaged)"),
+    ("predict-seg-pickled", PREDICT.replace("{seg}", "{module_pth}"), "(it pickles Python objects, e.g. a whole model, not only tensors)"),
 ]  # fmt: skip
 
 EVAL_GP = EVAL + " --depth-source geomprompt --out {new}"

@@ -44,10 +44,20 @@ def load_segmenter(
         ``seg(rgb, depth=d)`` with ImageNet-normalised RGB ``(B,3,H,W)`` and depth ``(B,1,H,W)``
         on the 0..255 scale gives logits ``(B,K,H,W)``.
     """
-    from geomprompt.models.io import segmenter_name
+    from geomprompt.models.io import CheckpointError, segmenter_name
     from geomprompt.models.official import load_segmenter_model
     from geomprompt.models.segmenter import FrozenSegmenter
 
+    if name is not None and checkpoint is None and ("/" in name or Path(name).suffix):
+        raise ValueError(
+            f"load_segmenter({name!r}): the first argument is the segmenter's registered name; "
+            f"pass a file as checkpoint={name!r} (with the name first for an official file)"
+        )
+    if checkpoint is not None and not Path(checkpoint).exists():
+        raise CheckpointError(
+            f"checkpoint {checkpoint} does not exist: expected an official .pth / .pth.tar "
+            "file, one of our checkpoint folders or a train-segmenter run folder"
+        )
     model = load_segmenter_model(segmenter_name(name, checkpoint), checkpoint, **kwargs)
     return FrozenSegmenter(model, freeze=freeze).eval()
 

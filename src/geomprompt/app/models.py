@@ -49,6 +49,12 @@ def demo_sources(demo: str | Path, segmenter: str | None = None) -> DemoSources:
             f"--demo {root} is not a folder; run `geomprompt demo --out {root}`"
         )
     if not results.is_file():
+        started = any((root / m).exists() for m in ("jobs", "runs", "data/config.yaml"))
+        if not started:  # not a demo folder at all: `demo --out` there would be refused
+            raise ValueError(
+                f"--demo {root} holds no demo (no results.json, runs/ or jobs/): pass the folder "
+                "a `geomprompt demo --out FOLDER` run wrote, or run one into a new folder"
+            )
         raise ValueError(
             f"--demo {root} is not a finished demo (no results.json): run `geomprompt demo "
             f"--out {root}` again to finish it (it resumes)"

@@ -173,6 +173,17 @@ def official_filenames(family: str, dataset: str = "sunrgbd") -> dict[str, str]:
     }
 
 
+def torch_load_failure(err: BaseException) -> str:
+    """Why ``torch.load(..., weights_only=True)`` refused a file, in one short clause (not
+    torch's advice to load it with ``weights_only=False``, which runs the code a file holds)."""
+    text = str(err).strip()
+    if "Unsupported global" in text or "This file can still be loaded" in text:
+        return "it pickles Python objects, e.g. a whole model, not only tensors"
+    if "Weights only load failed" in text or "UnpicklingError" in type(err).__name__:
+        return "it is not a file written by torch.save, or it is damaged"
+    return (text.splitlines() or [type(err).__name__])[0][:160]
+
+
 def read_official_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     """Read an official file and return its state dict, unwrapped and without ``module.``."""
     path = Path(path)
@@ -182,8 +193,9 @@ def read_official_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, pickle with code, not a torch file...
         raise CheckpointError(
-            f"cannot read {path} as a PyTorch checkpoint ({type(err).__name__}: {err}). Is the "
-            "download complete? Official files are .pth / .pth.tar saved by torch.save."
+            f"cannot read {path} as a PyTorch checkpoint ({torch_load_failure(err)}): expected "
+            "an official .pth / .pth.tar state dict saved by torch.save (is the download "
+            "complete?), or one of our checkpoint folders"
         ) from None
     for key in _WRAPPERS:
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):

@@ -7,6 +7,7 @@ our own checkpoints can rebuild it (see :mod:`geomprompt.models.io`).
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from typing import Any
 
@@ -53,6 +54,12 @@ def create_model(name: str, pretrained: bool = False, **kwargs: Any) -> nn.Modul
         hint = f" Did you mean {', '.join(close)}?" if close else ""
         raise ValueError(
             f"unknown model {name!r}.{hint} Registered models: {', '.join(sorted(_MODELS))}"
+        )
+    classes = kwargs.get("num_classes", 1)
+    if isinstance(classes, bool) or not isinstance(classes, numbers.Integral) or classes < 1:
+        raise ValueError(
+            f"create_model({name!r}, num_classes={classes!r}): expected a whole number of "
+            "classes >= 1, the classes the segmenter labels (e.g. 37 for SUN RGB-D)"
         )
     model = _MODELS[name](pretrained=pretrained, **kwargs)
     model.model_name = name

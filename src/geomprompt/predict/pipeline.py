@@ -52,6 +52,25 @@ __all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_resu
 MIN_SIDE = 32
 
 
+#: The farthest a depth sensor measures, in metres: float depth whose valid values all stay
+#: below this, with fractions, is read as metres rather than the 8-bit scale (0..255).
+_METRES_AT_MOST = 20.0
+
+
+def _check_not_metres(depth: Any) -> None:
+    """A ``ValueError`` for float depth that reads as metres (fractional values, none above
+    :data:`_METRES_AT_MOST`): ``Pipeline(rgb, depth)`` takes the 8-bit scale."""
+    if depth is None or not isinstance(depth, np.ndarray) or depth.dtype.kind != "f":
+        return
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size and valid.max() <= _METRES_AT_MOST and (valid != np.round(valid)).any():
+        raise ValueError(
+            f"depth is float with values {valid.min():.3g}..{valid.max():.3g}, which reads as "
+            "metres, but a pipeline takes depth on the 8-bit scale (0..255, near = 0): pass "
+            "pipe.encode_depth(metres) for metric depth (or scale it to 0..255 first)"
+        )
+
+
 class Pipeline:
     """Frozen segmenter + prompt modules behind ``pipeline(rgb, depth=None)``.
 
@@ -329,6 +348,7 @@ class Pipeline:
                 :meth:`reset_sequence` before a new video).
         """
         self._check_rgb(rgb)
+        _check_not_metres(depth)
         notes: list[str] = []
         h, w = rgb.shape[:2]
         trust, decision = self.trust_depth, None

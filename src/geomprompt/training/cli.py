@@ -144,6 +144,26 @@ def _check_encoder(cfg: PromptTrainConfig) -> None:
         )
     if cfg.encoder_weights:
         _check_encoder_weights(cfg.encoder_weights, cfg.encoder, cfg.image_size)
+    elif cfg.pretrained_encoder:
+        _check_cached_encoder(cfg.encoder)
+
+
+def _check_cached_encoder(encoder: str) -> None:
+    """``--pretrained-encoder`` without ``--encoder-weights``: the timm weights of ``encoder``
+    are in the local cache, else a ``ValueError`` naming the flags (nothing is downloaded)."""
+    import timm
+
+    from geomprompt.models.geomprompt import _cached_timm_weights
+
+    if _cached_timm_weights(encoder) is None:
+        pcfg = timm.models.get_pretrained_cfg(encoder)
+        repo = getattr(pcfg, "hf_hub_id", None) or f"timm/{encoder}"
+        raise ValueError(
+            f"--pretrained-encoder: no local timm weights for --encoder {encoder}, and nothing "
+            f"is downloaded: put them in the Hugging Face cache (`huggingface-cli download {repo}` "
+            "on a machine with network, then copy ~/.cache/huggingface), or pass "
+            "--encoder-weights FILE (a timm state dict), or drop --pretrained-encoder"
+        )
 
 
 def _check_encoder_weights(path: str, encoder: str, image_size: int) -> None:
@@ -162,11 +182,9 @@ def _check_encoder_weights(path: str, encoder: str, image_size: int) -> None:
         else:
             state = torch.load(file, map_location="cpu", weights_only=True)
     except Exception as err:  # damaged file, pickled objects, not a torch file ...
-        text = str(err).strip()
-        if "Weights only load failed" in text:  # torch.load(weights_only=True) refused it
-            reason = "it pickles Python objects, e.g. a whole model, not only tensors"
-        else:
-            reason = (text.splitlines() or [type(err).__name__])[0][:160]
+        from geomprompt.models.official import torch_load_failure
+
+        reason = torch_load_failure(err)
         raise ValueError(
             f"--encoder-weights {file} cannot be read as a state dict ({reason}); expected "
             f"{expected}, saved with torch.save(model.state_dict()) or safetensors"

@@ -133,6 +133,7 @@ class PromptTrainConfig(TrainConfig):
                 f"--keep-weight {self.keep_weight} weighs Recovery's correction of clean depth; "
                 "it needs --method recovery (GeomPrompt has no depth to keep)"
             )
+        _check_recovery_only(self)
         c.at_least(self, 1, "input_scale")
         c.at_least(self, 16, "image_size")
         c.in_range(self, 0, 1, "p_clean", "severity_min", "severity_max")
@@ -223,6 +224,24 @@ ABLATION_SETTINGS: dict[str, dict[str, Any]] = {
     "no_regularisers": {"tv_weight": 0.0, "l1_weight": 0.0},
     "frozen_vit": {"freeze_encoder": True},
 }
+
+
+def _check_recovery_only(cfg: PromptTrainConfig) -> None:
+    """A setting of Recovery's corruption sampling given away from its default (a flag or a
+    ``--config`` key) with ``--method geomprompt``, which trains on RGB alone and would ignore
+    it, is an error."""
+    from geomprompt.config import flag, given
+
+    if cfg.method == "recovery":
+        return
+    defaults = {f.name: f.default for f in dataclasses.fields(cfg)}
+    for name in ("p_clean", "severity_min", "severity_max"):
+        if name in given(cfg) and getattr(cfg, name) != defaults[name]:
+            raise ValueError(
+                f"{flag(name)} {getattr(cfg, name)} sets how Recovery's training depth is "
+                f"corrupted; --method {cfg.method} trains on RGB alone and never reads it: add "
+                "--method recovery, or drop the flag"
+            )
 
 
 def _check_ablation(cfg: PromptTrainConfig) -> None:
