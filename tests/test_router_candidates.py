@@ -145,9 +145,15 @@ def test_a_fixed_choice_routes_every_depth_to_its_route():
     for route in ("sensor", "recovery", "geomprompt"):
         router = Router.default()
         router.fixed = route
-        assert [router.decide(d, HW).route for d in depths] == [route] * 4, route
+        # missing depth (all zero, none) never goes to the sensor: the fitted policy's route
+        want = [route if route != "sensor" or i in (0, 2) else "geomprompt" for i in range(4)]
+        assert [router.decide(d, HW).route for d in depths] == want, route
         video = [router.decide(d, HW, sequence=True).route for d in depths * 2]
-        assert video == [route] * 8, route
+        if route != "sensor":
+            assert video == want * 2, route
+        else:  # back from GeomPrompt to the sensor after the hysteresis, never on missing depth
+            assert video[0] == "sensor" and set(video) == {"sensor", "geomprompt"}, video
+            assert all(video[i] == "geomprompt" for i in (1, 3, 5, 7)), video
     # a fixed route whose module is not loaded: the fitted policy picks among the others
     router = Router.default()
     router.fixed = "recovery"
