@@ -47,6 +47,7 @@ def test_load_segmenter_and_prompt_read_what_the_files_say(tmp_path):
     rec = gp.load_prompt(ckpt / "rec")
     assert isinstance(rec, gp.PromptCheckpoint) and rec.method == "recovery"
     assert rec.segmenter == "dformer_tiny" and rec.flag == "--recovery-checkpoint"
+    (tmp_path / "official.pth").write_bytes(b"")  # an official file records no model name
     with pytest.raises(ValueError, match="name the segmenter"):
         gp.load_segmenter(checkpoint=tmp_path / "official.pth")
     with pytest.raises(ValueError, match="not a GeomPrompt-Recovery"):

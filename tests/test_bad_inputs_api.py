@@ -134,16 +134,15 @@ def test_prompt_with_other_segmenter_weights_of_the_same_name_is_refused(
     with pytest.raises(ValueError, match="holds other weights") as err:
         Pipeline.from_checkpoints(segmenter_checkpoint=other, **kw)
     assert f"was trained against the segmenter weights {seg}" in str(err.value)
-    image = tmp_path / "photo.png"
-    from PIL import Image
-
-    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(image)
-    argv = ["predict", str(image), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
-            str(other), "--prompt-checkpoint", str(prompt), "--out", str(tmp_path / "o")]  # fmt: skip
+    # a command refuses it before loading anything (eval loads the modules its own way)
+    data = write_tiny_dataset(tmp_path / "d", n_train=1, n_test=1, size=(32, 32))
+    argv = ["eval", "--data", str(data), "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
+            str(other), "--depth-source", "geomprompt", "--prompt-checkpoint", str(prompt),
+            "--protocol", "single", "--workers", "0", "--out", str(tmp_path / "r.json")]  # fmt: skip
     assert main(argv) == 2
     line = capsys.readouterr().err.splitlines()[0]
-    assert line.startswith(f"geomprompt predict: error: --prompt-checkpoint {prompt} was trained")
-    assert not (tmp_path / "o").exists()
+    assert line.startswith(f"geomprompt eval: error: --prompt-checkpoint {prompt} was trained")
+    assert not (tmp_path / "r.json").exists()
 
 
 # ------------------------------------------------------------------------------ texts
