@@ -68,8 +68,8 @@ class PredictConfig:
     )
     max_dt: float | None = option(
         None,
-        "recording: seconds a depth stamp may differ from its colour frame's (none: half the "
-        "colour period); a frame without depth within it has missing depth",
+        "recording: seconds a depth stamp may differ from its colour frame's, at most 1 (none: "
+        "half the colour period); a frame without depth within it has missing depth",
     )
     depth_scale: float | None = option(
         None,
