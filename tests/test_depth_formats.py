@@ -142,8 +142,10 @@ def test_pipeline_takes_metres_and_the_nan_error_points_there(ckpt):
         pipe(rgb, metres)
     fed = pipe(rgb, depth_m=metres).prompt
     np.testing.assert_array_equal(fed, gp.encode_depth(metres))
-    with pytest.warns(UserWarning, match="pass depth_m="):
+    with pytest.raises(ValueError, match="pass metric depth as pipe"):
         pipe(rgb, np.nan_to_num(metres))  # metres with holes filled, on the 8-bit scale
+    with pytest.warns(UserWarning, match="pass depth_m="):
+        pipe(rgb, np.round(np.nan_to_num(metres)))  # whole metres: nearly black on that scale
     with pytest.raises(ValueError, match="depth_m must be float metres"):
         pipe(rgb, depth_m=np.nan_to_num(metres * 1000).astype(np.uint16))
 

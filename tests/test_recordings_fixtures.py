@@ -95,8 +95,8 @@ def write_recording(path: Path, streams: dict[str, list[tuple]], frame_id: str =
              for k, v in streams.items()}  # fmt: skip
     with writer:
         conns = {k: writer.add_connection(k, kinds[k], typestore=ts) for k in streams}
-        items = sorted((x[2] if len(x) > 2 else x[0], x[0], k, x[1])
-                       for k, v in streams.items() for x in v)  # fmt: skip
+        items = sorted(((x[2] if len(x) > 2 else x[0], x[0], k, x[1])
+                        for k, v in streams.items() for x in v), key=lambda x: x[:3])  # fmt: skip
         for receive, stamp, topic, fields in items:
             sec, nsec = divmod(stamp, 1_000_000_000)
             hdr = {"stamp": t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),

@@ -52,6 +52,34 @@ __all__ = ["Pipeline", "PipelineResult", "colour_overlay", "palette", "save_resu
 MIN_SIDE = 32
 
 
+#: The farthest a depth sensor measures, in metres: float depth whose valid values all stay
+#: below this, with fractions, is read as metres rather than the 8-bit scale (0..255).
+_METRES_AT_MOST = 20.0
+
+
+def _check_not_metres(depth: Any) -> None:
+    """Float depth that reads as metres (no value above :data:`_METRES_AT_MOST`): a
+    ``ValueError`` when some values are fractional, a warning when all are whole numbers;
+    ``Pipeline(rgb, depth)`` takes the 8-bit scale, metres go in as ``depth_m``."""
+    if depth is None or not isinstance(depth, np.ndarray) or depth.dtype.kind != "f":
+        return
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if not valid.size or valid.max() > _METRES_AT_MOST:
+        return
+    seen = f"depth is float with values {valid.min():.3g}..{valid.max():.3g}"
+    if (valid != np.round(valid)).any():
+        raise ValueError(
+            f"{seen}, which reads as metres, but depth= is on the 8-bit scale (0..255, near = 0): "
+            "pass metric depth as pipe(rgb, depth_m=metres), or pipe.encode_depth(metres) as "
+            "depth="
+        )
+    warnings.warn(
+        f"{seen}, read on the 8-bit scale (0..255), where it is nearly black: for depth in "
+        "metres pass depth_m=... instead of depth=...",
+        stacklevel=3,
+    )
+
+
 class Pipeline:
     """Frozen segmenter + prompt modules behind ``pipeline(rgb, depth=None)``.
 
@@ -197,7 +225,6 @@ class Pipeline:
         (nearest-neighbour, with a warning) when its size differs, unless ``strict``."""
         import cv2
 
-        _warn_metres_like(depth)
         d = decode_depth(depth, "depth")
         if d.shape != hw:
             msg = f"depth {d.shape[0]}x{d.shape[1]} differs from the image {hw[0]}x{hw[1]} (HxW)"
@@ -354,6 +381,7 @@ class Pipeline:
                 :meth:`reset_sequence` before a new video).
         """
         self._check_rgb(rgb)
+        _check_not_metres(depth)
         if depth_m is not None:
             depth = self._metric_input(depth, depth_m)
         notes: list[str] = []
@@ -391,24 +419,6 @@ class Pipeline:
 
 
 #: Float depth no larger than this is more likely metres than the 8-bit scale (0..255).
-_METRES_LIKE_MAX = 20.0
-
-
-def _warn_metres_like(depth: np.ndarray) -> None:
-    """A warning for float ``depth`` whose values all lie in 0..20: metres fed as 8-bit depth."""
-    d = np.asarray(depth)
-    if not np.issubdtype(d.dtype, np.floating):
-        return
-    v = d[np.isfinite(d) & (d > 0)]
-    if v.size and float(v.max()) <= _METRES_LIKE_MAX:
-        warnings.warn(
-            f"float depth with values {float(v.min()):.3g}..{float(v.max()):.3g} is read on the "
-            "8-bit scale (0..255), where it is nearly black: for depth in metres pass "
-            "depth_m=... instead of depth=...",
-            stacklevel=4,
-        )
-
-
 def _class_names(given: list[str] | None, k: int) -> list[str]:
     """``given``, or the default names of a ``k``-class segmenter; generic names (with a
     warning) when ``given`` does not have ``k`` of them."""

@@ -154,19 +154,22 @@ class Router:
             sequence: the frame continues a video: apply the hysteresis.
 
         A fixed route is taken whenever it is ``available``, even without usable depth (the
-        sensor / Recovery routes then get what missing depth is, as on the validation stream).
+        Recovery route then gets what missing depth is, as on the validation stream); depth
+        judged missing never goes to the sensor route while another route is available.
         """
         health, u8 = self.health(depth, hw)
         usable = tuple(r for r in available if r == "geomprompt" or u8 is not None)
         if not usable:
             usable = available
         options = available if self.fixed in available else usable
+        if health.kind == "missing" and set(options) - {"sensor"}:
+            options = tuple(r for r in options if r != "sensor")
         choice = self.policy.choose(health.kind, health.severity, options)
         wanted, route, why = choice.route, choice.route, choice.reason
         if sequence:
             decisive = health.estimator == "input" and health.verdict == "missing"
             route = self.smoother.update(wanted, decisive)
-            if route not in usable:
+            if route not in usable or route not in options:
                 route = wanted
             if route != wanted:
                 why = f"{route}: kept by the hysteresis (the policy asks for {why})"
