@@ -15,6 +15,15 @@ IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 DEPTH_MEAN: float = 0.48
 DEPTH_STD: float = 0.28
 
+#: Longest image side segmented: the app resizes larger uploads to it, the Pipeline refuses
+#: them (docs/deployment.md).
+MAX_SIDE: int = 4096
+#: Pixels above which the Pipeline warns that an image is large (its time and memory).
+LARGE_PIXELS: int = 1024 * 1024
+#: Memory a forward pass holds per input pixel, for the warning on large images (measured for
+#: dformer_base in fp32 on a CPU: 2.3 GB at 2048x2048).
+BYTES_PER_PIXEL: int = 550
+
 #: Label value that every loss and metric ignores.
 IGNORE_INDEX: int = 255
 

@@ -18,7 +18,7 @@ from typing import Any
 from geomprompt.app.config import LOCAL_HOST, AppConfig
 from geomprompt.config import add_config_arguments, config_from_args
 
-__all__ = ["COMMANDS", "free_port", "host_warning", "serve"]
+__all__ = ["COMMANDS", "check_address", "free_port", "host_warning", "serve"]
 
 
 def free_port(host: str = LOCAL_HOST) -> int:
@@ -26,6 +26,39 @@ def free_port(host: str = LOCAL_HOST) -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def check_address(host: str, port: int) -> None:
+    """``host`` names this machine and ``port`` is free on it (``0``: any free port), said as
+    one ``ValueError`` before anything loads: an unknown name, an address of another machine,
+    a port in use or one that needs other rights."""
+    import errno
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError):
+        raise ValueError(
+            f"--host {host}: no such host name or address; use {LOCAL_HOST} (this machine "
+            "only), 0.0.0.0 (every network of this machine) or one of its addresses"
+        ) from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        try:
+            s.bind(address)
+        except OSError as err:
+            if err.errno == errno.EADDRINUSE:
+                raise ValueError(
+                    f"--port {port} on {host} is in use (another program serves there): choose "
+                    "another --port, or --port 0 for a free one"
+                ) from None
+            if err.errno == errno.EADDRNOTAVAIL:
+                raise ValueError(
+                    f"--host {host} is not an address of this machine, so the app cannot serve "
+                    f"there: use {LOCAL_HOST}, 0.0.0.0 or one of this machine's addresses"
+                ) from None
+            raise ValueError(
+                f"--host {host} --port {port}: cannot serve there ({err.strerror})"
+            ) from None
 
 
 def host_warning(host: str) -> str | None:
@@ -54,6 +87,7 @@ def serve(cfg: AppConfig, block: bool = True) -> tuple[Any, str]:
     from geomprompt.extras import require
 
     check_config(cfg)
+    check_address(cfg.host, cfg.port)
     if cfg.demo is not None:
         demo_sources(cfg.demo, cfg.demo_segmenter)  # an unfinished demo: one line, before loading
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")

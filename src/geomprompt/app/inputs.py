@@ -18,8 +18,7 @@ import numpy as np
 
 __all__ = ["MAX_SIDE", "Frame", "InputError", "dataset_frame", "frame_index", "upload_frame"]
 
-#: Longest image side the app segments; larger uploads are resized to it.
-MAX_SIDE = 4096
+from geomprompt.constants import MAX_SIDE  # larger uploads are resized to it
 
 
 class InputError(ValueError):

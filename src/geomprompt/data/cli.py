@@ -107,6 +107,44 @@ def _check_memory(cfg: SynthConfig) -> None:
         )
 
 
+#: Bytes written per pixel of one image (measured at 96x128: about 1 for a dataset, 11 for a
+#: sequence frame with its ROS 1 and ROS 2 recordings), with room to spare.
+_DISK_BYTES_PER_PIXEL = {"images": 2, "sequences": 14}
+#: Memory held per sequence frame: every frame's record is kept until ``sequences.json``.
+_BYTES_PER_FRAME = 2048
+
+
+def _check_size(cfg: SynthConfig) -> None:
+    """What ``cfg`` writes fits the free disk at ``--out`` (and the sequences' frame records
+    the memory): else an error with the estimate, before anything is written."""
+    import shutil
+
+    from geomprompt.utils import parse_hw
+
+    h, w = parse_hw(cfg.size)
+    seqs = cfg.sequences is not None
+    images = int(cfg.sequences or 0) * cfg.frames if seqs else cfg.train + cfg.test
+    need = images * h * w * _DISK_BYTES_PER_PIXEL["sequences" if seqs else "images"]
+    where = next(p for p in (Path(cfg.out).absolute(), *Path(cfg.out).absolute().parents)
+                 if p.exists())  # fmt: skip
+    free = shutil.disk_usage(where).free
+    what = (f"--sequences {cfg.sequences} --frames {cfg.frames}" if seqs else
+            f"--train {cfg.train} --test {cfg.test}")  # fmt: skip
+    if need > free:
+        raise ValueError(
+            f"{what} at --size {cfg.size}: {images} images need about {need / 2**30:.3g} GiB "
+            f"of disk, but {where} has {free / 2**30:.3g} GiB free: ask for fewer or smaller "
+            "images, or another --out"
+        )
+    memory = images * _BYTES_PER_FRAME if seqs else 0
+    if memory > _available_memory():
+        raise ValueError(
+            f"{what}: the records of the {images} frames (sequences.json) need about "
+            f"{memory / 2**30:.3g} GiB of memory, but {_available_memory() / 2**30:.3g} GiB are "
+            "available: ask for fewer sequences or frames"
+        )
+
+
 def _write_recordings(root: Path) -> None:
     """Each sequence also as a ROS 1 bag and a ROS 2 MCAP under ``root/recordings`` (needs the
     [robot] extra; without it the folder is written and a line says how to get the bags)."""
@@ -127,6 +165,7 @@ def synth(cfg: SynthConfig) -> Path:
 
     own_output(cfg)  # what the command line checked, for library calls too
     _check_memory(cfg)
+    _check_size(cfg)
     if cfg.sequences is not None:
         from geomprompt.data.synth.sequences import generate_sequences, prepare_sequences_dir
 

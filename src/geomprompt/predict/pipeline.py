@@ -190,6 +190,7 @@ class Pipeline:
                 f"image {rgb.shape[0]}x{rgb.shape[1]} (HxW) is too small: both sides must be at "
                 f"least {MIN_SIDE} pixels for the segmenters; upscale it first"
             )
+        _check_large(rgb.shape[0], rgb.shape[1])
 
     def _depth_u8(self, depth: np.ndarray, hw: tuple[int, int], notes: list[str]) -> np.ndarray:
         """Any depth array -> ``(H,W)`` uint8 sized like the image: decoded as the dataset
@@ -360,6 +361,29 @@ class Pipeline:
             warnings=notes,
             route=None if decision is None else decision.route,
             health=None if decision is None else decision.to_dict(),
+        )
+
+
+def _check_large(h: int, w: int) -> None:
+    """An image over :data:`~geomprompt.constants.MAX_SIDE` on a side is refused; one over
+    :data:`~geomprompt.constants.LARGE_PIXELS` is segmented at full size with a warning (once
+    per size) that says the memory it takes and how to make it smaller."""
+    from geomprompt import checks
+    from geomprompt.constants import BYTES_PER_PIXEL, LARGE_PIXELS, MAX_SIDE
+
+    gib = h * w * BYTES_PER_PIXEL / 2**30
+    if max(h, w) > MAX_SIDE:
+        raise ValueError(
+            f"image {h}x{w} (HxW) is over {MAX_SIDE} pixels on a side (about {gib:.0f} GiB to "
+            "segment at full size): downscale it first, e.g. to 480x640, the size the "
+            "segmenters are trained at"
+        )
+    if h * w > LARGE_PIXELS:
+        checks.warn_once(
+            f"pipeline-large-{h}x{w}",
+            f"image {h}x{w} (HxW) is segmented at full size: about {gib:.1f} GiB of memory and "
+            "much longer than a 480x640 frame; downscale it first for speed (e.g. "
+            "cv2.resize(rgb, (640, 480)))",
         )
 
 

@@ -118,7 +118,7 @@ class RecordingReader:
                 if m.topic == topics.color.topic:
                     msg = m.decode()
                     if not stamps:
-                        first_rgb = decode_colour(msg, m.msgtype)
+                        first_rgb = _pixels(decode_colour(msg, m.msgtype), m, msg, "colour")
                     stamps.append(stamp_ns(msg, m.log_ns))
                 elif first_depth is None:
                     first_depth = m
@@ -143,9 +143,9 @@ class RecordingReader:
         from geomprompt.depth_encoding import metric_depth
 
         try:
-            return metric_depth(
-                decode_depth_message(m.decode(), m.msgtype), self.options.depth_scale
-            )
+            msg = m.decode()
+            stored = _pixels(decode_depth_message(msg, m.msgtype), m, msg, "depth")
+            return metric_depth(stored, self.options.depth_scale)
         except ValueError as err:
             if isinstance(err, RecordingError):
                 raise
@@ -211,8 +211,20 @@ class RecordingReader:
 
     def _frame(self, p: Any) -> RecordedFrame:
         index, m, msg = p.colour
-        rgb = decode_colour(msg, m.msgtype)
+        rgb = _pixels(decode_colour(msg, m.msgtype), m, msg, "colour")
         depth = self._fit(self._metric(p.depth), rgb.shape[:2]) if p.depth is not None else None
         dt = None if p.dt_ns is None else p.dt_ns / 1e6
         return RecordedFrame(index, p.stamp, m.log_ns, str(msg.header.frame_id), rgb, depth,
                              depth is not None, dt, msg.header)  # fmt: skip
+
+
+def _pixels(image: np.ndarray, m: RawMessage, msg: Any, what: str) -> np.ndarray:
+    """``image`` (decoded from the message ``m``), or a :class:`RecordingError` naming the
+    topic and the stamp when it has no pixels (a 0x0 image)."""
+    if image.size:
+        return image
+    h, w = image.shape[:2]
+    raise RecordingError(
+        f"{what} topic {m.topic}: the message stamped {stamp_ns(msg, m.log_ns)} ns is a {h}x{w} "
+        "image (no pixels); cut the recording before it, or name another topic"
+    )
