@@ -154,7 +154,7 @@ CASES = [
     ("seg-out-dataset-force", SEG + " --out {d} --force", "--out {d} is a dataset folder"),
     ("synth-out-run", "synth --out {S} --train 1 --test 1", "--out {S} is a training run folder"),
     ("synth-out-run-force", "synth --out {S} --train 1 --test 1 --force", "--out {S} is a training run folder"),
-    ("eval-out-existing", GT + " --out {result}", "--out {result} already holds a result: pass --force"),
+    ("eval-out-existing", GT + " --out {result}", "{result} exists and would be replaced: pass --force"),
     # options the chosen source or ablation does not take
     ("eval-gt-severity", GT + " --severity 0.3 --out {new}", "--severity applies to the broken and recovery sources only, not gt"),
     ("eval-gt-recovery", GT + " --recovery-checkpoint {recovery} --out {new}", "--recovery-checkpoint is only used by the geomprompt / recovery sources, not gt"),

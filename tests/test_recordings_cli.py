@@ -187,7 +187,7 @@ def test_output_exists_refused_without_force(world, tmp_path, capsys):
     out.write_bytes(b"mine")
     argv = ["predict", str(world["mcap"]), *_flags(world["ckpt"]), "--max-frames", "1",
             "--route", "auto", "--out", str(out)]  # fmt: skip
-    _bad(capsys, argv, f"{out} exists: pass --force")
+    _bad(capsys, argv, f"{out} exists and would be replaced: pass --force")
     assert out.read_bytes() == b"mine"
     assert main([*argv, "--force"]) == 0
     assert len(_read_out(out)["/geomprompt/labels"]) == 1

@@ -24,6 +24,7 @@ _COMMAND_MODULES = (
     "geomprompt.benchmark.cli",
     "geomprompt.export.cli",
     "geomprompt.predict.cli",
+    "geomprompt.recordings.cli",
     "geomprompt.reproduce.cli",
     "geomprompt.demo.cli",
     "geomprompt.app.cli",

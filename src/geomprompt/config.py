@@ -43,6 +43,7 @@ __all__ = [
     "option",
     "own_output",
     "out_field",
+    "force_field",
     "precision_field",
     "prompt_checkpoint_field",
     "recovery_checkpoint_field",
@@ -96,6 +97,11 @@ def data_field(required: bool = True, help: str = "", **kw: Any) -> Any:
 def out_field(help: str, required: bool = True, **kw: Any) -> Any:
     """``--out``: the file or folder a command writes."""
     return option(None, help, required=required, **kw)
+
+
+def force_field(help: str = "replace the files an earlier run left at --out", **kw: Any) -> Any:
+    """``--force``: replace what exists at ``--out`` (never an input; docs/outputs.md)."""
+    return option(False, help, **kw)
 
 
 def device_field(**kw: Any) -> Any:
@@ -399,9 +405,14 @@ def command_of(cls: type) -> str:
     return found.group(1) if found else cls.__name__
 
 
+def dump_header(command: str) -> str:
+    """The first line of the ``config.yaml`` of ``command`` (:func:`dump_yaml`)."""
+    return _HEADER.format(command=command)
+
+
 def dump_yaml(cfg: Any) -> str:
     """``cfg`` as YAML text, headed by a comment naming its command (:func:`written_by`)."""
-    header = _HEADER.format(command=command_of(type(cfg)))
+    header = dump_header(command_of(type(cfg)))
     return header + yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
 
 
@@ -453,8 +464,9 @@ def own_output(cfg: Any) -> None:
     """``cfg.out`` (when ``cfg`` has one) can be written and is this command's to write: its
     name fits the file system, the nearest existing folder above it is writable, and it holds
     no other command's results (a dataset, a training run, a ``config.yaml`` written by
-    another command); else a ``ValueError`` naming ``--out``. The same output of the same
-    command is left to the command (``--resume``, ``--force``)."""
+    another command); else a ``ValueError`` naming ``--out``. Then the rules of
+    :func:`geomprompt.outputs.check_outputs`: no output over or inside an input or a training
+    run, no existing file replaced without ``--force``."""
     out = getattr(cfg, "out", None)
     if not out:
         return
@@ -476,6 +488,9 @@ def own_output(cfg: Any) -> None:
             f"--out {p} holds the results of {whose} ({config}), which `geomprompt {command}` "
             "would overwrite: choose a new --out (nothing there was changed)"
         )
+    from geomprompt.outputs import check_outputs
+
+    check_outputs(cfg, command)
 
 
 def writable(flag_name: str, path: str | os.PathLike) -> None:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from geomprompt.benchmark import DEFAULT_MODELS
 from geomprompt.config import (
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -30,6 +31,7 @@ class BenchConfig:
     out: str | None = out_field(
         "JSON report to write (the Markdown table and config.yaml go beside it)"
     )
+    force: bool = force_field("replace a report already at --out (and its .md, .config.yaml)")
     device: str = device_field()
     precision: str = precision_field()
     size: str = option("480x640", "camera frame HxW")

@@ -22,6 +22,7 @@ from geomprompt.config import (
     config_from_args,
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     seed_field,
@@ -39,6 +40,10 @@ class DemoConfig:
 
     out: str | None = out_field(
         "output folder (data/, runs/, results/, sweeps/, figures/, report.md, results.json)"
+    )
+    force: bool = force_field(
+        "write into an --out that holds files no earlier demo wrote (a demo's own folder is "
+        "continued without it)"
     )
     quick: bool = option(False, "the five-minute plan (fewer images and epochs)")
     seed: int = seed_field("seed of the generated data and of every training")
@@ -73,7 +78,8 @@ def _run(args: argparse.Namespace) -> int:
     check_demo_inputs(cfg.out, cfg.data)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     write_config(cfg, Path(cfg.out) / "config.yaml")
-    run_demo(**{**dataclasses.asdict(cfg), "segmenters": tuple(cfg.segmenters)})
+    options = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "force"}
+    run_demo(**{**options, "segmenters": tuple(cfg.segmenters)})
     return 0
 
 

@@ -53,11 +53,9 @@ def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     from geomprompt.evaluation.evaluate import evaluate, write_result
 
     checks.output_file("--out", cfg.out, "result.json")
-    if Path(cfg.out).is_file() and not cfg.force:
-        raise FileExistsError(
-            f"--out {cfg.out} already holds a result: pass --force to replace it (and its "
-            ".config.yaml), or choose another --out"
-        )
+    from geomprompt.outputs import claim
+
+    claim([Path(cfg.out)], cfg.force)  # the console script checked its .config.yaml too
     if cfg.depth_source in DEPTH_SOURCES:  # auto checks its own flags
         check_source_arguments(
             cfg.depth_source,

@@ -14,6 +14,7 @@ from typing import Any
 from geomprompt.config import (
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -94,7 +95,7 @@ class EvalConfig(EvalOptions):
     out: str | None = out_field(
         "result JSON to write (the resolved config goes beside it as .config.yaml)"
     )
-    force: bool = option(False, "replace a result already at --out")
+    force: bool = force_field("replace a result already at --out (and its .config.yaml)")
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -122,6 +123,9 @@ class SweepConfig(EvalOptions):
     resume: bool = option(True, "reuse cells already computed with the same settings")
     figure: bool = option(True, "draw robustness.png")
     out: str | None = out_field("output folder (cells/, sweep.json, sweep.csv, robustness.png)")
+    force: bool = force_field(
+        "with --no-resume: replace the results an earlier sweep left at --out"
+    )
 
     def check(self) -> None:
         from geomprompt import checks as c

@@ -40,32 +40,33 @@ def run_predict(cfg: PredictConfig) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
     from geomprompt.config import write_config
+    from geomprompt.outputs import removed_on_failure
     from geomprompt.recordings.bag import RecordingError
     from geomprompt.utils import write_json
 
-    sources = _check_inputs(cfg)
+    sources, outputs = _check_inputs(cfg)
     pipe = _pipeline(cfg)
     out = Path(cfg.out)
     folder = not _mcap_out(cfg)
-    if folder:
-        write_config(cfg, out / "config.yaml")
     done: list[dict[str, Any]] = []
     damaged: list[str] = []
-    for source in sources:
-        if source.sequence:
-            pipe.reset_sequence()
-        bar = tqdm(**source.bar) if source.bar is not None else None
-        try:
-            records = source.run(pipe, raw=cfg.route is not None, bar=bar)  # routing judges depth
-        finally:
-            if bar is not None:
-                bar.close()
-        done += source.finish(records, pipe)
-        if getattr(source, "damage", None):
-            damaged.append(f"{source.damage}; {source.target} holds the {len(records)} frames "
-                           "read before it")  # fmt: skip
-    if folder:
-        write_json(out / "predictions.json", {"outputs": done})
+    with removed_on_failure(outputs, keep=(KeyboardInterrupt,)):  # Ctrl-C: valid outputs kept
+        for source in sources:
+            if source.sequence:
+                pipe.reset_sequence()
+            bar = tqdm(**source.bar) if source.bar is not None else None
+            try:  # with routing, raw depth goes in: the router judges it
+                records = source.run(pipe, raw=cfg.route is not None, bar=bar)
+            finally:
+                if bar is not None:
+                    bar.close()
+            done += source.finish(records, pipe)
+            if getattr(source, "damage", None):
+                damaged.append(f"{source.damage}; {source.target} holds the {len(records)} "
+                               "frames read before it")  # fmt: skip
+        if folder:
+            write_json(out / "predictions.json", {"outputs": done})
+            write_config(cfg, out / "config.yaml")
     if damaged:
         raise RecordingError("; ".join(damaged))
     return done
@@ -75,8 +76,8 @@ def _mcap_out(cfg: PredictConfig) -> bool:
     return str(cfg.out).lower().endswith(".mcap")
 
 
-def _check_inputs(cfg: PredictConfig) -> list[Any]:
-    """The checks before any model loads; the frame source of every input."""
+def _check_inputs(cfg: PredictConfig) -> tuple[list[Any], list[Path]]:
+    """The checks before any model loads; the frame source of every input and the outputs."""
     from geomprompt import checks
     from geomprompt.config import check_config
     from geomprompt.predict.io import input_jobs
@@ -88,9 +89,16 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
     jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
     recording = _recording_outputs(cfg, jobs)
+    from geomprompt.predict.outputs import claim_predict
+
+    rerun = Path(cfg.rerun) if cfg.rerun else None
+    outputs = claim_predict(Path(cfg.out), jobs, _mcap_out(cfg), rerun, cfg.force, cfg.resume)
     _check_depth_files(cfg, jobs)
     reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)
-    return frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
+    sources = frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
+    for source in sources:
+        source.resume = cfg.resume
+    return sources, outputs
 
 
 def _checkpoint_encoding(cfg: PredictConfig) -> str:
@@ -139,8 +147,8 @@ def _say_units(path: Path, cfg: PredictConfig) -> None:
 def _recording_outputs(
     cfg: PredictConfig, jobs: list[tuple[str, Path, Path | None]]
 ) -> dict[str, Any] | None:
-    """The outputs and reading options of the recordings among ``jobs``; refuses existing
-    outputs without ``--force`` and flags that need a recording."""
+    """The outputs and reading options of the recordings among ``jobs``; refuses flags that
+    need a recording."""
     from geomprompt.recordings import RecordingOptions
 
     n = sum(kind == "recording" for kind, _, _ in jobs)
@@ -163,21 +171,6 @@ def _recording_outputs(
             raise ValueError(f"--{given[0].replace('_', '-')} is read for recordings only "
                              "(.bag, .mcap, ROS 2 bag folders)")  # fmt: skip
         return None
-    targets = [Path(cfg.out)] if _mcap_out(cfg) else []
-    if not _mcap_out(cfg):
-        used: set[str] = set()
-        from geomprompt.predict.io import unique_stem
-
-        for kind, path, _ in jobs:
-            stem = unique_stem(path.stem if path.is_file() else path.name, used)
-            if kind == "recording":
-                targets.append(Path(cfg.out) / stem)
-    targets += [Path(cfg.rerun)] if cfg.rerun else []
-    for t in targets:
-        if t.exists() and not cfg.force:
-            raise FileExistsError(
-                f"{t} exists: pass --force to replace it, or choose another --out"
-            )
     options = RecordingOptions(cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic,
                                cfg.max_dt, cfg.depth_scale, cfg.every, cfg.max_frames)  # fmt: skip
     return {"options": options, "file": Path(cfg.out) if _mcap_out(cfg) else None,

@@ -83,7 +83,14 @@ class PredictConfig:
         choices=("minmax8",),
     )
     rerun: str | None = option(None, "recording: also write a Rerun recording FILE.rrd")
-    force: bool = option(False, "replace an existing output recording (--out .mcap, --rerun)")
+    force: bool = option(
+        False, "replace the outputs an earlier run left at --out and --rerun (never an input)"
+    )
+    resume: bool = option(
+        False,
+        "recording: continue a run that was killed, from the last frame its output holds "
+        "(the same INPUT, --out and settings)",
+    )
     every: int = option(1, "video: process every N-th frame")
     max_frames: int | None = option(None, "video: stop after N frames (none: all)")
     device: str = device_field()

@@ -28,6 +28,7 @@ class RecordingSource(FrameSource):
     ``None``."""
 
     sequence = True
+    resume = False  # set by predict --resume: continue the killed run's output
 
     def __init__(self, path: Path, target: Path, summary: Path | None, rerun: Path | None,
                  options: Any) -> None:  # fmt: skip
@@ -60,17 +61,27 @@ class RecordingSource(FrameSource):
         for note in self.reader.notes:
             print(f"{self.path.name}: {note}", file=sys.stderr)
         seen = len(self.reader.notes)
+        killed = self._set_aside() if self.resume else None
         for old in (self.target, self.rerun):  # existing ones were allowed by --force
             if old is not None and old.exists():
                 shutil.rmtree(old) if old.is_dir() else old.unlink()
         writer = RecordingWriter(self.target, pipe.class_names)
+        records: list[dict[str, Any]] = []
+        frames: Any = self.reader
+        if killed is not None:
+            records, frames = self._replay(writer, killed)
+            if bar is not None:
+                bar.update(len(records))
         rerun = None
         if self.rerun is not None:
             colours = palette(len(pipe.class_names))
-            rerun = RerunWriter(self.rerun, pipe.class_names, colours, self.reader.camera)
-        records: list[dict[str, Any]] = []
+            try:
+                rerun = RerunWriter(self.rerun, pipe.class_names, colours, self.reader.camera)
+            except BaseException:  # no frame written: leave nothing that blocks the rerun
+                writer.discard()
+                raise
         try:
-            for frame, result, record in run_recording(pipe, self.reader):
+            for frame, result, record in run_recording(pipe, frames):
                 writer.write(frame, result.labels, overlay_of(result, frame.rgb), record)
                 if rerun is not None:
                     rerun.write(frame, result, record)
@@ -88,6 +99,50 @@ class RecordingSource(FrameSource):
             else:
                 print(f"{self.path.name}: {note}", file=sys.stderr)
         return records
+
+    def _set_aside(self) -> Path:
+        """``--resume``: the killed run's output, moved to a hidden name beside it (its frames
+        are replayed into a new output, then it is deleted)."""
+        aside = self.target.with_name(f".{self.target.name}.killed")
+        if aside.exists():  # a resume that was itself killed while replaying: the older copy
+            return aside
+        self.target.rename(aside)
+        return aside
+
+    def _replay(self, writer: Any, killed: Path) -> tuple[list[dict[str, Any]], Iterator[Any]]:
+        """Write the frames the killed run finished (read back from ``killed``) to ``writer``;
+        their records and the reader's frames after them."""
+        import json
+
+        from geomprompt.recordings.bag import RecordingError
+        from geomprompt.recordings.recover import finished_frames
+        from geomprompt.recordings.writer import TOPICS
+
+        file = killed if killed.is_file() else killed / f"{self.target.name}.mcap"
+        messages, stamps = finished_frames(file, TOPICS)
+        records = []
+        for topic, log_ns, data in messages:
+            writer.replay(topic, log_ns, data)
+            if topic == TOPICS["route"]:
+                text = writer.ts.deserialize_cdr(data, "std_msgs/msg/String").data
+                records.append({**json.loads(text), "resumed": True})
+        shutil.rmtree(killed) if killed.is_dir() else killed.unlink()
+        print(f"{self.path.name}: --resume: {len(stamps)} frames kept from the killed run",
+              file=sys.stderr)  # fmt: skip
+
+        def rest() -> Iterator[Any]:
+            frames = iter(self.reader)
+            for i, stamp in enumerate(stamps):
+                frame = next(frames, None)
+                if frame is None or frame.log_ns != stamp:
+                    raise RecordingError(
+                        f"--resume: frame {i} of {self.target} does not match frame {i} of "
+                        f"{self.path} read with these settings: it was made from another "
+                        "recording or settings; pass --force to start over"
+                    )
+            yield from frames
+
+        return records, rest()
 
     def finish(self, records: list[dict[str, Any]], pipe: Any) -> list[dict[str, Any]]:
         """Write ``<stem>.json`` (when asked for); one entry naming the outputs."""

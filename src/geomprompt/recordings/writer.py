@@ -108,6 +108,20 @@ class RecordingWriter:
         self._mcap.flush()
         self.frames += 1
 
+    def replay(self, topic: str, log_ns: int, data: bytes) -> None:
+        """One message of an earlier output (``predict --resume``), as it was written; a route
+        message ends a frame."""
+        key = next(k for k, t in TOPICS.items() if t == topic)
+        self._put(key, log_ns, data)
+        self.frames += key == "route"
+
+    def discard(self) -> None:
+        """Close and delete what was written (the file, a bag folder made for it)."""
+        import shutil
+
+        self._stream.close()
+        shutil.rmtree(self.folder) if self.folder is not None else self.file.unlink()
+
     def close(self) -> None:
         """Finish the MCAP file (its summary and index) and a bag folder's ``metadata.yaml``."""
         if self._stream.closed:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from geomprompt.config import (
     add_config_arguments,
     config_from_args,
+    force_field,
     option,
     out_field,
     segmenter_field,
@@ -24,6 +25,7 @@ class ReportConfig:
         [], "result JSONs (eval / sweep) or folders of them", positional=True, metavar="RESULT"
     )
     out: str | None = out_field("folder for tables.md, tables.tex, figures and config.yaml")
+    force: bool = force_field()
     metric: str = option(
         "miou",
         "miou: mean over all classes (DFormer); miou_present: over present classes (authors)",

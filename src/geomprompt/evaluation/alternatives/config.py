@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from geomprompt.config import (
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -75,6 +76,7 @@ class AlternativesConfig:
     precision: str = precision_field()
     progress: bool = option(True, "progress bars")
     out: str | None = out_field("output folder (alternatives.json, alternatives.md, config.yaml)")
+    force: bool = force_field()
 
     def check(self) -> None:
         from geomprompt import checks as c

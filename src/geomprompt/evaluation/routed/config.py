@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from geomprompt.config import (
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -78,6 +79,7 @@ class FitRouterConfig(RoutingOptions):
     head_per_map: int = option(18, "labelled conditions per map for the head")
     head_steps: int = option(800, "optimizer steps of the health head")
     out: str | None = out_field("output folder (router.json, fit.json, config.yaml)")
+    force: bool = force_field()
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -112,6 +114,7 @@ class StreamEvalConfig(RoutingOptions):
     latency_size: str = option("480x640", "frame size (HxW) of the latency measurement")
     figure: bool = option(True, "draw stream.png (per-frame route and mIoU; not with --sequences)")
     out: str | None = out_field("output folder (stream.json, stream.md, stream.png, config.yaml)")
+    force: bool = force_field()
 
     def check(self) -> None:
         from geomprompt import checks as c
