@@ -169,7 +169,7 @@ CASES = [
     ("bench-runs", BENCH.replace("--runs 1", "--runs 0") + " --out {new}", "--runs 0: expected a value >= 1"),
     # export
     ("export-opset", EXPORT + " --opset 3 --out {new}", "--opset 3: expected 14.."),
-    ("export-overwrite", EXPORT + " --out {onnx}", "already exists: pass --force"),
+    ("export-overwrite", EXPORT + " --out {onnx}", "exists and would be replaced: pass --force"),
     ("export-out-dir", EXPORT + " --out {folder}", "--out {folder} is a folder"),
     # report
     ("report-nothing", "report {unrelated} {broken_json} --out {new}", "none of the 2 JSON file(s)"),

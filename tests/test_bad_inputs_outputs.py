@@ -132,7 +132,7 @@ def test_bench_refuses_an_earlier_report_and_its_table(world, tmp_path, capsys):
     _refused(capsys, ["bench", "--out", str(out)], f"{out.with_suffix('.md')} exists")
 
 
-def test_demo_continues_only_its_own_folder(tmp_path, capsys):
+def test_demo_and_reproduce_continue_only_their_own_folder(tmp_path, capsys):
     from geomprompt.config import dump_header
     from geomprompt.demo.cli import DemoConfig
     from geomprompt.outputs import check_outputs
@@ -144,6 +144,11 @@ def test_demo_continues_only_its_own_folder(tmp_path, capsys):
     check_outputs(DemoConfig(out=str(out), force=True), "demo")  # --force: written into
     (out / "config.yaml").write_text(dump_header("demo") + "quick: true\n")
     check_outputs(DemoConfig(out=str(out)), "demo")  # an earlier demo's folder: continued
+    plan = tmp_path / "paper"
+    plan.mkdir()
+    (plan / "notes.txt").write_text("mine\n")
+    argv = ["reproduce", "--data", str(tmp_path / "data"), "--out", str(plan)]
+    _refused(capsys, argv, "holds files no earlier `geomprompt reproduce` wrote (notes.txt)")
 
 
 def test_a_missing_rerun_folder_is_said_before_work_and_leaves_nothing(world, tmp_path, capsys):
@@ -331,3 +336,20 @@ def test_a_killed_recording_run_is_recovered_and_resumed(world, tmp_path, capsys
     assert not list(tmp_path.glob(".killed*"))
     capsys.readouterr()
     _refused(capsys, [*argv, "--resume"], f"--resume: {out} is finished")
+
+
+def test_a_failed_predict_removes_the_outputs_it_began(world, tmp_path, capsys):
+    """An image is written, then a video turns out unreadable: the image's files go again,
+    so the rerun (with the video fixed) is not refused as existing."""
+    import numpy as np
+    from PIL import Image
+
+    image, video = tmp_path / "a.png", tmp_path / "clip.mp4"
+    Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(image)
+    video.write_bytes(b"not a video")
+    out = tmp_path / "o"
+    argv = ["predict", str(image), str(video), *_flags(world["ckpt"]), "--out", str(out)]
+    assert main(argv) == 2
+    assert "cannot read video" in capsys.readouterr().err
+    assert not out.exists() or list(out.iterdir()) == []
+    assert main(["predict", str(image), *_flags(world["ckpt"]), "--out", str(out)]) == 0

@@ -29,11 +29,14 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+from geomprompt.config import dump_header
+
 __all__ = [
     "WRITES",
     "check_apart",
     "check_outputs",
     "claim",
+    "continued",
     "in_folder",
     "input_paths",
     "removed_on_failure",
@@ -47,8 +50,12 @@ INPUT_FIELDS = (
 )  # fmt: skip
 #: Config fields that name what a command writes.
 OUTPUT_FIELDS = ("out", "rerun")
-#: Commands that continue their own earlier run in ``--out`` (recognised by its config.yaml).
-CONTINUES = ("demo",)
+#: Commands that continue their own earlier run in ``--out``, and the file (with the text it
+#: starts with) that shows an earlier run of it wrote there.
+CONTINUES = {
+    "demo": ("config.yaml", dump_header("demo")),
+    "reproduce": ("plan.sh", "#!/usr/bin/env bash\n# The GeomPrompt paper's experiments"),
+}
 #: Commands that write training runs (rule 2 does not apply to their ``--out``).
 _TRAINING = ("train", "train-segmenter")
 
@@ -173,23 +180,23 @@ def check_outputs(cfg: Any, command: str) -> None:
                     f"{what} {out} is inside the training run {run}, which only `geomprompt "
                     "train` writes (--force or not): choose an output outside it"
                 )
-    if command in CONTINUES:
-        _continued(Path(cfg.out), command, bool(getattr(cfg, "force", False)))
+    if command == "demo":  # reproduce checks it when it runs (not for --print)
+        continued(Path(cfg.out), command, bool(getattr(cfg, "force", False)))
     files = WRITES.get(command)
     if files is not None and not getattr(cfg, "resume", False):
         claim(files(Path(cfg.out)), bool(getattr(cfg, "force", False)))
 
 
-def _continued(out: Path, command: str, force: bool) -> None:
+def continued(out: Path, command: str, force: bool) -> None:
     """A command of :data:`CONTINUES` writes into an existing, non-empty ``out`` only when an
-    earlier run of it wrote there (its ``config.yaml`` says so) or with ``force``."""
-    from geomprompt.config import dump_header
-
+    earlier run of it wrote there (its marker file says so) or with ``force``; else a
+    ``FileExistsError`` naming what is there."""
     if force or not out.is_dir():
         return
     entries = sorted(p.name for p in out.iterdir())
-    own = out / "config.yaml"
-    if not entries or (own.is_file() and own.read_text().startswith(dump_header(command))):
+    name, start = CONTINUES[command]
+    own = out / name
+    if not entries or (own.is_file() and own.read_text(errors="replace").startswith(start)):
         return
     more = f" and {len(entries) - 1} more" if len(entries) > 1 else ""
     raise FileExistsError(

@@ -106,10 +106,10 @@ def run_export(
     ckpt = _prompt_of(cfg)
     suffix = ".xml" if cfg.format == "openvino" else ".onnx"
     target = Path(str(cfg.out)).with_suffix(suffix)
-    if target.exists() and not force:
-        raise FileExistsError(
-            f"--out {target} already exists: pass --force to replace it, or choose another --out"
-        )
+    from geomprompt.outputs import claim
+
+    beside = [".config.yaml"] + ([".bin"] if cfg.format == "openvino" else [])
+    claim([target, *(target.with_suffix(s) for s in beside)], force)
     if cfg.segmenter:
         from geomprompt.models.official import load_segmenter_model
         from geomprompt.models.segmenter import FrozenSegmenter

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from geomprompt.config import (
@@ -18,6 +19,7 @@ from geomprompt.config import (
     config_from_args,
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -37,6 +39,10 @@ class ReproduceConfig:
         required=False, help="SUN RGB-D root (RGB/, Depth/, labels/, train.txt, test.txt)"
     )
     out: str | None = out_field("folder of the runs, results, sweeps and report", required=False)
+    force: bool = force_field(
+        "run the plan in an --out that holds files no earlier reproduce wrote (its own "
+        "folder is continued without it)"
+    )
     dformer_checkpoint: str | None = option(
         None, "the official SUNRGBD_DFormer_Base.pth (`geomprompt models --official`)"
     )
@@ -169,8 +175,10 @@ def _run(args: argparse.Namespace) -> int:
     missing = [f for f, v in (("--data", cfg.data), ("--out", cfg.out)) if not v]
     if missing:
         raise ValueError(f"running the plan needs {' and '.join(missing)} (--print does not)")
+    from geomprompt.outputs import continued
     from geomprompt.reproduce.runner import run_plan
 
+    continued(Path(cfg.out), "reproduce", cfg.force)
     plan = plan_from_config(cfg)
     print(f"[reproduce] {plan.summary()} -> {plan.out}")
     status = run_plan(plan, jobs=cfg.jobs, log=lambda line: print(line, flush=True))

@@ -217,7 +217,7 @@ def run_sequence_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     from geomprompt.evaluation.routed.routes import load_routing, start_command
     from geomprompt.routing.router import load_router
     from geomprompt.routing.scoring import health_scores
-    from geomprompt.utils import write_json
+    from geomprompt.utils import atomic_write, write_json
 
     start = start_command(cfg, "stream-eval")
     root = str(cfg.sequences)
@@ -253,7 +253,8 @@ def run_sequence_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     }
     out = Path(cfg.out)
     write_json(out / "stream.json", result)
-    (out / "stream.md").write_text(sequences_markdown(result) + "\n")
+    text = sequences_markdown(result) + "\n"
+    atomic_write(out / "stream.md", lambda p: p.write_text(text))
     write_config(cfg, out / "config.yaml")
     return result
 

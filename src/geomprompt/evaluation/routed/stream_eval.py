@@ -167,7 +167,7 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     from geomprompt.data import RGBDDataset
     from geomprompt.routing.router import load_router
     from geomprompt.routing.scoring import oracle_routes
-    from geomprompt.utils import write_json
+    from geomprompt.utils import atomic_write, write_json
 
     start = start_command(cfg, "stream-eval")
     router = load_router(cfg.router)
@@ -183,7 +183,8 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     result["frames_detail"] = _frame_records(frames, used["_health"], used["_routes"], oracle)
     out = Path(cfg.out)
     write_json(out / "stream.json", result)
-    (out / "stream.md").write_text(stream_markdown(result) + "\n")
+    text = stream_markdown(result) + "\n"
+    atomic_write(out / "stream.md", lambda p: p.write_text(text))
     if cfg.figure:
         from geomprompt.reports.stream_figure import stream_figure
 
