@@ -126,7 +126,13 @@ def test_existing_files_are_replaced_only_with_force(world, tmp_path, capsys, ar
     assert mine.read_text() == "my own\n"
 
 
-def test_bench_refuses_an_earlier_report_and_its_table(world, tmp_path, capsys):
+def test_bench_refuses_an_earlier_report_and_its_table(world, tmp_path, capsys, monkeypatch):
+    import geomprompt.benchmark.bench as bench
+
+    def measured(*args, **kwargs):
+        raise AssertionError("the bench ran: its outputs were not checked first")
+
+    monkeypatch.setattr(bench, "run_bench", measured)
     out = tmp_path / "bench.json"
     out.with_suffix(".md").write_text("| my table |\n")
     _refused(capsys, ["bench", "--out", str(out)], f"{out.with_suffix('.md')} exists")
