@@ -24,6 +24,7 @@ from geomprompt.config import (
     config_from_args,
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     seed_field,
@@ -41,6 +42,10 @@ class DemoConfig(ClusterConfig):
 
     out: str | None = out_field(
         "output folder (data/, runs/, results/, sweeps/, figures/, report.md, results.json)"
+    )
+    force: bool = force_field(
+        "write into an --out that holds files no earlier demo wrote (a demo's own folder is "
+        "continued without it)"
     )
     quick: bool = option(False, "the five-minute plan (fewer images and epochs)")
     seed: int = seed_field("seed of the generated data and of every training")
@@ -76,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
     check_demo_inputs(cfg.out, cfg.data)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     write_config(cfg, Path(cfg.out) / "config.yaml")
-    own = {f.name for f in dataclasses.fields(ClusterConfig)}
+    own = {f.name for f in dataclasses.fields(ClusterConfig)} | {"force"}
     given = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in own}
     run_demo(**given, segmenters=tuple(cfg.segmenters), cluster=ClusterConfig.of(cfg))
     return 0

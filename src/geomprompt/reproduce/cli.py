@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from geomprompt.cluster.options import ClusterConfig
@@ -21,6 +22,7 @@ from geomprompt.config import (
     config_from_args,
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -40,6 +42,10 @@ class ReproduceConfig(ClusterConfig):
         required=False, help="SUN RGB-D root (RGB/, Depth/, labels/, train.txt, test.txt)"
     )
     out: str | None = out_field("folder of the runs, results, sweeps and report", required=False)
+    force: bool = force_field(
+        "run the plan in an --out that holds files no earlier reproduce wrote (its own "
+        "folder is continued without it)"
+    )
     dformer_checkpoint: str | None = option(
         None, "the official SUNRGBD_DFormer_Base.pth (`geomprompt models --official`)"
     )
@@ -184,8 +190,10 @@ def _run(args: argparse.Namespace) -> int:
     missing = [f for f, v in (("--data", cfg.data), ("--out", cfg.out)) if not v]
     if missing:
         raise ValueError(f"running the plan needs {' and '.join(missing)} (--print does not)")
+    from geomprompt.outputs import continued
     from geomprompt.reproduce.runner import run_plan
 
+    continued(Path(cfg.out), "reproduce", cfg.force)
     plan = plan_from_config(cfg)
     print(f"[reproduce] {plan.summary()} -> {plan.out}")
     status = run_plan(plan, jobs=cfg.jobs, log=lambda line: print(line, flush=True), cluster=cfg)

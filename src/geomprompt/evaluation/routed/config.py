@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from geomprompt.config import (
     data_field,
     device_field,
+    force_field,
     option,
     out_field,
     precision_field,
@@ -84,6 +85,7 @@ class FitRouterConfig(RoutingOptions):
         "the validation images (0: any lead)",
     )
     out: str | None = out_field("output folder (router.json, fit.json, config.yaml)")
+    force: bool = force_field()
 
     def check(self) -> None:
         from geomprompt import checks as c
@@ -119,6 +121,7 @@ class StreamEvalConfig(RoutingOptions):
     latency_size: str = option("480x640", "frame size (HxW) of the latency measurement")
     figure: bool = option(True, "draw stream.png (per-frame route and mIoU; not with --sequences)")
     out: str | None = out_field("output folder (stream.json, stream.md, stream.png, config.yaml)")
+    force: bool = force_field()
 
     def check(self) -> None:
         from geomprompt import checks as c
