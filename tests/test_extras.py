@@ -71,6 +71,7 @@ def test_require_names_the_extra(monkeypatch):
         "robot",
         "rerun",
         "app",
+        "realsense",
     }
 
 
