@@ -272,6 +272,9 @@ def test_predict_camera_colour_only(ckpt, tmp_path, monkeypatch, capsys):
         (i, False, "geomprompt") for i in range(3)
     ]
     assert summary["stamps"] == "receive"
+    argv = ["predict", "--camera", "0", *flags, "--max-frames", "2", "--out", str(tmp_path / "m")]
+    assert main(argv) == 0
+    assert len(json.loads((tmp_path / "m" / "camera0.json").read_text())["frames"]) == 2
     assert main(["predict", "--camera", "3", *flags, "--out", str(tmp_path / "p")]) == 2
     assert "OpenCV cannot open camera 3" in capsys.readouterr().err
 
