@@ -72,6 +72,7 @@ def test_require_names_the_extra(monkeypatch):
         "rerun",
         "app",
         "cluster",
+        "realsense",
     }
 
 
