@@ -342,8 +342,10 @@ class Pipeline:
                 float on the 8-bit scale, or grey stored as ``(H,W,C)``; decoded by
                 :func:`~geomprompt.data.dataset.decode_depth` and resized to the image with a
                 warning unless ``strict``. Metric depth (a sensor's metres) goes through
-                :meth:`encode_depth` first; files through :func:`geomprompt.read_depth`. With ``route="auto"`` anything may come (NaN,
-                all zero, another size, ...): it is judged, never refused.
+                :meth:`encode_depth` first (float depth that reads as metres, fractional values
+                none above 20, is refused); files through :func:`geomprompt.read_depth`. With
+                ``route="auto"`` any sensor failure may come (NaN, all zero, another size, ...):
+                it is judged, never refused.
             sequence: the frame continues a video (``route="auto"``: hysteresis; call
                 :meth:`reset_sequence` before a new video).
         """
