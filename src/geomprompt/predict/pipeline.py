@@ -372,9 +372,10 @@ class Pipeline:
                 float on the 8-bit scale, or grey stored as ``(H,W,C)``; decoded by
                 :func:`~geomprompt.data.dataset.decode_depth` and resized to the image with a
                 warning unless ``strict``. Metric depth (a sensor's metres) goes through
-                ``depth_m`` (or :meth:`encode_depth`); files through
-                :func:`geomprompt.read_depth`. With ``route="auto"`` anything may come (NaN,
-                all zero, another size, ...): it is judged, never refused.
+                ``depth_m`` (or :meth:`encode_depth`); float depth that reads as metres
+                (fractional values, none above 20) is refused; files through
+                :func:`geomprompt.read_depth`. With ``route="auto"`` any sensor failure may come
+                (NaN, all zero, another size, ...): it is judged, never refused.
             depth_m: instead of ``depth``, metric depth: ``(H,W)`` float metres, holes NaN, 0
                 or inf (e.g. :func:`geomprompt.read_depth_m`), encoded for the segmenter
                 (:meth:`encode_depth`).
