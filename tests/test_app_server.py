@@ -27,7 +27,9 @@ def url(tmp_path_factory):
 def _client(url):
     from gradio_client import Client
 
-    return Client(url, verbose=False)
+    # a client that waits as a browser does: joining the queue is one POST, which httpx gives 5 s
+    # by default, and on a loaded machine (2 cores, four clients' frames) the app answers later
+    return Client(url, verbose=False, httpx_kwargs={"timeout": 120})
 
 
 def _explore(client, corruption, severity, frame="0: 0002", colour=None):

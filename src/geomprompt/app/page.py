@@ -11,7 +11,10 @@ outputs), ``/stream_play`` and ``/stream_pause``.
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from geomprompt.app.explorer import MISSING, Explorer
 from geomprompt.app.models import ROUTE_PANELS
@@ -56,11 +59,48 @@ def _outputs(
         gr.Warning(view.summary["error"])
     shown = [view.images.get(k) for k in images]
     return [
-        *(gr.skip() if keep and image is None else image for image in shown),
+        *(gr.skip() if keep and image is None else _png_file(image) for image in shown),
         *(view.text.get(k, "") for k in texts),
         view.status,
         view.summary,
     ]
+
+
+_FOLDER: list[Path] = []  # this process's image folder, made on first use
+
+
+def _png_file(image: np.ndarray | None) -> str | None:
+    """``(H,W,3)`` uint8 RGB -> a PNG file named by its content in this process's folder,
+    written whole under another name and renamed into place.
+
+    Handing Gradio a file (it copies it into its cache the same way) rather than the array
+    keeps two sessions that show the same image (the same frame and setting, the sensor's own
+    depth) from serving it while the other rewrites it in place: a half-written file's request
+    ends early and the browser or client gets a broken image."""
+    if image is None:
+        return None
+    import atexit
+    import hashlib
+    import os
+    import shutil
+    import tempfile
+
+    import cv2
+
+    if not _FOLDER:
+        _FOLDER.append(Path(tempfile.mkdtemp(prefix="geomprompt-app-")))
+        atexit.register(shutil.rmtree, _FOLDER[0], ignore_errors=True)
+    bgr = image[..., ::-1] if image.ndim == 3 and image.shape[2] == 3 else image
+    ok, png = cv2.imencode(".png", np.ascontiguousarray(bgr))
+    if not ok:
+        raise ValueError(f"an image of shape {image.shape} could not be encoded as PNG")
+    path = _FOLDER[0] / f"{hashlib.sha256(png.tobytes()).hexdigest()[:32]}.png"
+    if not path.exists():
+        fd, staging = tempfile.mkstemp(dir=_FOLDER[0], suffix=".part")
+        with os.fdopen(fd, "wb") as f:
+            f.write(png.tobytes())
+        os.replace(staging, path)
+    return str(path)
 
 
 def build_page(explorer: Explorer, player: StreamPlayer, title: str = "geomprompt") -> Any:
