@@ -4,6 +4,7 @@ each bad input's message, the command's checks (tiny demo folder of tests/test_a
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -235,3 +236,17 @@ def test_unfinished_demo_and_missing_flags_are_one_line_exit_2(demo, tmp_path, c
     assert main(["app", "--demo", str(demo), "--router", "x"]) == 2
     assert "drop --router" in capsys.readouterr().err
     assert host_warning("127.0.0.1") is None and "reachable" in host_warning("0.0.0.0")
+
+
+def test_an_image_is_served_from_a_file_written_once_and_whole(tmp_path):
+    # two sessions showing the same image get the same file, never rewritten in place
+    from geomprompt.app.page import _png_file
+
+    rgb = np.random.default_rng(4).integers(0, 255, (40, 56, 3), np.uint8)
+    first = _png_file(rgb)
+    inode = Path(first).stat().st_ino
+    again = _png_file(rgb.copy())
+    assert again == first and Path(again).stat().st_ino == inode
+    np.testing.assert_array_equal(np.asarray(Image.open(first).convert("RGB")), rgb)
+    assert _png_file(rgb[::-1]) != first and _png_file(None) is None
+    assert not list(Path(first).parent.glob("*.part"))  # no staging file left behind
