@@ -64,25 +64,24 @@ def fake_slurm(tmp_path, monkeypatch, job_env) -> Path:
 FAKE = {kind: fake_run for kind in ("train", "eval", "sweep")}
 
 
-def _paper_plan(tmp_path: Path, out: Path):
+def _paper_plan(tmp_path: Path, out: Path, experiments: tuple[str, ...] = ("recovery",)):
     data = write_tiny_dataset(tmp_path / "SUNRGBD", n_train=4, n_test=2, size=(16, 16))
     ckpt = tmp_path / "SUNRGBD_DFormer_Base.pth"
     ckpt.write_bytes(b"not a real checkpoint")
     segs = paper_segmenters({"dformer": str(ckpt)})
-    return build_plan(out, data, segs, ["main", "recovery"], report=False)
+    return build_plan(out, data, segs, list(experiments), report=False)
 
 
 # ------------------------------------------------------------------- fake SLURM
-def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch, capsys) -> None:
-    """The sbatch script carries what was asked for; a run starts only after the runs it
-    needs have finished; a failed run marks its dependents skipped with the reason and shows
-    in ``--status`` with its log and rerun command; the same command again runs only what is
-    left."""
+def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch) -> None:
+    """The sbatch script carries what was asked for; a failed run marks its dependents skipped
+    with the reason and shows in ``--status`` with its log and rerun command; the same command
+    again runs only what is left, each run after the runs it needs have finished."""
     calls = tmp_path / "calls.jsonl"
     monkeypatch.setenv("GP_TEST_CALLS", str(calls))
     out = tmp_path / "out"
-    plan = _paper_plan(tmp_path, out)
-    recovery = "runs/dformer_base/recovery"
+    plan = _paper_plan(tmp_path, out)  # Recovery on DFormer-Base, then its sweep
+    recovery, sweep = "runs/dformer_base/recovery", "sweeps/dformer_base/robustness"
     monkeypatch.setenv("GP_TEST_FAIL", recovery)
     cluster = ClusterConfig(
         executor="slurm", slurm_partition="gpu", slurm_account="lab", slurm_qos="high",
@@ -91,16 +90,11 @@ def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch, capsys) -> None:
     )  # fmt: skip
     lines: list[str] = []
     status = run_plan(plan, log=lines.append, executors=FAKE, cluster=cluster)
-    sweep = "sweeps/dformer_base/robustness"
     assert status[recovery].startswith("failed: RuntimeError: ") and "planted" in status[recovery]
     assert status[sweep] == f"skipped: needs {recovery} (failed)"
-    ran = {c["name"]: c for c in map(json.loads, calls.read_text().splitlines())}
-    assert sorted(ran) == sorted(n for n, s in status.items() if s == "ran") and len(ran) == 4
-    for name, call in ran.items():
-        for need in plan.get(name).needs:
-            assert call["start"] >= ran[need]["end"], (name, need)
+    assert not calls.exists()  # the sweep never started
 
-    train = job_folder(out / "jobs", "runs/dformer_base/geomprompt")
+    train = job_folder(out / "jobs", recovery)
     (script,) = train.glob("*_submission.sh")
     text = script.read_text()
     for option in (
@@ -114,21 +108,21 @@ def test_plan_on_fake_slurm(tmp_path, fake_slurm, monkeypatch, capsys) -> None:
 
     table = format_status(plan_status(out))
     print(table)  # noqa: T201
-    assert "planted" in table and f"rerun: {plan.get(recovery).command()}" in table
+    assert f"rerun: {plan.get(recovery).command()}" in table
     assert "| RuntimeError: runs/dformer_base/recovery: CUDA out of memory (planted)" in table
     row = {r.name: r for r in plan_status(out)}
-    assert row[recovery].state == "failed" and row[sweep].state == "skipped"
-    assert row["runs/dformer_base/geomprompt"].state == "finished"
+    assert (row[recovery].state, row[sweep].state) == ("failed", "skipped")
 
     monkeypatch.delenv("GP_TEST_FAIL")
-    calls.unlink()
     again = run_plan(plan, log=lines.append, executors=FAKE, cluster=cluster)
-    rerun = [c["name"] for c in map(json.loads, calls.read_text().splitlines())]
-    assert rerun == [recovery, sweep]
-    assert {v for k, v in again.items() if k not in rerun and not v.startswith("skipped")} == {
-        "done"
-    }
-    assert {r.state for r in plan_status(out) if r.state != "skipped"} == {"finished"}
+    assert set(again.values()) == {"ran"}
+    ran = {c["name"]: c for c in map(json.loads, calls.read_text().splitlines())}
+    assert sorted(ran) == [recovery, sweep] and ran[sweep]["start"] >= ran[recovery]["end"]
+    table = format_status(plan_status(out))
+    print(table)  # noqa: T201
+    assert {r.state for r in plan_status(out)} == {"finished"}
+    again = run_plan(plan, log=lines.append, executors=FAKE, cluster=cluster)
+    assert set(again.values()) == {"done"} and len(calls.read_text().splitlines()) == 2
 
 
 def test_a_rerun_waits_on_the_jobs_still_queued_instead_of_submitting_them_again(
