@@ -13,7 +13,7 @@ from geomprompt.cli import main
 from geomprompt.recordings import RecordingOptions, RecordingReader
 from test_recordings_fixtures import PERIOD, T0, image_fields, rgbd_streams, write_recording
 
-COLOUR, DEPTH = "/cam/color/image_raw", "/cam/depth/image_raw"
+COLOUR, DEPTH = "/cam/color/image_raw", "/cam/aligned_depth_to_color/image_raw"
 
 
 def _refused(path, fragment: str, **options) -> str:
@@ -33,19 +33,19 @@ def test_float_depth_of_only_negative_values_is_refused(tmp_path):
     streams = rgbd_streams(2)
     negated = np.full((48, 64), -1.5, np.float32)
     negated[0, :4] = np.nan  # holes stay holes
-    streams[DEPTH] = [(t, image_fields(negated, "32FC1")) for t, _ in streams[DEPTH]]
+    streams[DEPTH] = [(t, image_fields(negated, "32FC1")) for t, *_ in streams[DEPTH]]
     rec = write_recording(tmp_path / "neg.bag", streams)
     _refused(rec, f"depth topic {DEPTH}: depth holds only negative values (-1.5..-1.5)")
 
 
 def test_one_stamp_on_every_colour_frame_is_refused_and_repeats_are_said(tmp_path):
     streams = rgbd_streams(4)
-    same = {**streams, COLOUR: [(T0, f) for _, f in streams[COLOUR]]}
+    same = {**streams, COLOUR: [(T0, f) for _, f, *_ in streams[COLOUR]]}
     rec = write_recording(tmp_path / "same.bag", same)
     _refused(rec, f"the first 4 colour frames of {COLOUR} all have the stamp {T0} ns")
     # one repeated stamp: legitimate but suspicious, said once (when built and while read)
     repeat = dict(streams)
-    repeat[COLOUR] = [(T0 + min(i, 2) * PERIOD, f) for i, (_, f) in enumerate(streams[COLOUR])]
+    repeat[COLOUR] = [(T0 + min(i, 2) * PERIOD, f) for i, (_, f, *_) in enumerate(streams[COLOUR])]
     reader = RecordingReader(write_recording(tmp_path / "rep.bag", repeat))
     assert any("1 of the first 4 colour frames" in n for n in reader.notes), reader.notes
     frames = list(reader)
@@ -55,10 +55,10 @@ def test_one_stamp_on_every_colour_frame_is_refused_and_repeats_are_said(tmp_pat
 
 def test_depth_stamped_an_hour_off_is_refused_with_the_offset(tmp_path):
     streams = rgbd_streams(4)
-    streams[DEPTH] = [(t + 3600 * 10**9, f) for t, f in streams[DEPTH]]
+    streams[DEPTH] = [(t + 3600 * 10**9, f) for t, f, *_ in streams[DEPTH]]
     rec = write_recording(tmp_path / "hour.bag", streams)
     text = _refused(rec, f"none of the first 4 colour frames of {COLOUR} has a depth message")
-    assert "the closest depth stamp lies +3599.702 s from a colour stamp" in text
+    assert "the closest depth stamp lies +3599.703 s from a colour stamp" in text
     # depth that starts later than the colour (a sensor warming up) still pairs
     late = rgbd_streams(6, drop=(0, 1, 2))
     assert [f.depth_paired for f in RecordingReader(write_recording(tmp_path / "l.bag", late))] == [

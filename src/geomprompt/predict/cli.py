@@ -191,6 +191,9 @@ def _recording_outputs(
         )
     if cfg.rerun is not None and n != 1:
         raise ValueError(f"--rerun {cfg.rerun} writes one recording's results: give one recording")
+    if cfg.realsense_bag is not None and any(k in ("realsense", "camera") for k, _, _ in jobs):
+        raise ValueError(f"--realsense-bag {cfg.realsense_bag} is written for a recording INPUT, "
+                         "not a live camera: drop it, or record the camera first")  # fmt: skip
     if cfg.realsense_bag is not None and n != 1:
         raise ValueError(f"--realsense-bag {cfg.realsense_bag} writes one recording's results: "
                          "give one recording")  # fmt: skip

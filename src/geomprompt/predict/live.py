@@ -252,6 +252,7 @@ class LiveSource(RecordingSource):
 
         super(RecordingSource, self).__init__(Path(name), None, target)
         self.target, self.summary_file, self.rerun = target, summary, rerun
+        self.realsense: Path | None = None  # --realsense-bag: recordings only
         self.reader = reader
         self.bar = {"desc": name, "unit": "frame", "file": sys.stderr, "total": reader.total}
         self.damage = None

@@ -188,12 +188,15 @@ class RoutePolicy:
 
         Where the bin's expected mIoU is known, the route is the one whose expected mIoU is
         highest, unless it beats the sensor route by less than :meth:`margin` (ties included):
-        then the sensor. Without a known expected mIoU, the thresholds decide.
+        then the sensor. Without a known expected mIoU, the thresholds decide. Depth judged
+        missing never goes to the sensor route while another route is available.
         """
         s = _effective(kind, severity)
         table = self.expected.get(kind, {})
         expected = {r: (table.get(r) or [None] * (len(BINS) - 1))[_bin(s)] for r in ROUTES}
         opts = [r for r in ROUTES if r in available] or list(ROUTES)
+        if kind == "missing" and len(opts) > 1:  # no depth to send: never the sensor route
+            opts = [r for r in opts if r != "sensor"]
         known = {r: expected[r] for r in opts if expected[r] is not None}
         lo, hi = BINS[_bin(s)], BINS[_bin(s) + 1]
         where = f"validation mIoU of {kind} frames at severity {lo:.2f}-{hi:.2f}"
