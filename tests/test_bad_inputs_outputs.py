@@ -138,10 +138,18 @@ def test_bench_refuses_an_earlier_report_and_its_table(world, tmp_path, capsys, 
     _refused(capsys, ["bench", "--out", str(out)], f"{out.with_suffix('.md')} exists")
 
 
-def test_demo_and_reproduce_continue_only_their_own_folder(tmp_path, capsys):
+def test_demo_and_reproduce_continue_only_their_own_folder(tmp_path, capsys, monkeypatch):
+    import geomprompt.demo as demo
+    import geomprompt.reproduce.runner as runner
     from geomprompt.config import dump_header
     from geomprompt.demo.cli import DemoConfig
     from geomprompt.outputs import check_outputs
+
+    def ran(*args, **kwargs):
+        raise AssertionError("the work started: the folder was not checked first")
+
+    monkeypatch.setattr(demo, "run_demo", ran)
+    monkeypatch.setattr(runner, "run_plan", ran)
 
     out = tmp_path / "demo"
     out.mkdir()
@@ -194,7 +202,17 @@ def test_a_failed_rerun_writer_removes_the_recording_it_began(world, tmp_path, m
     ],
     ids=["sequences", "frames", "images"],
 )
-def test_synth_sizes_that_cannot_fit_the_disk_are_refused(tmp_path, capsys, argv, fragment):
+def test_synth_sizes_that_cannot_fit_the_disk_are_refused(
+    tmp_path, capsys, monkeypatch, argv, fragment
+):
+    import geomprompt.data.synth as synth
+    import geomprompt.data.synth.sequences as sequences
+
+    def generated(*args, **kwargs):
+        raise AssertionError("the images were generated: their size was not checked first")
+
+    monkeypatch.setattr(synth, "generate_dataset", generated)
+    monkeypatch.setattr(sequences, "generate_sequences", generated)
     out = tmp_path / "s"
     _refused(capsys, ["synth", *argv.split(), "--out", str(out)], fragment)
     assert not out.exists()
@@ -202,7 +220,12 @@ def test_synth_sizes_that_cannot_fit_the_disk_are_refused(tmp_path, capsys, argv
 
 def test_synth_sequence_records_that_cannot_fit_memory_are_refused(tmp_path, capsys, monkeypatch):
     import geomprompt.data.cli as synth_cli
+    import geomprompt.data.synth.sequences as sequences
 
+    def generated(*args, **kwargs):
+        raise AssertionError("the sequences were generated: their size was not checked first")
+
+    monkeypatch.setattr(sequences, "generate_sequences", generated)
     monkeypatch.setattr(synth_cli, "_available_memory", lambda: 10 * 2**20)  # 10 MiB
     out = tmp_path / "s"
     argv = ["synth", "--sequences", "100", "--frames", "100", "--out", str(out)]

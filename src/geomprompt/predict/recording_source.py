@@ -77,8 +77,8 @@ class RecordingSource(FrameSource):
             colours = palette(len(pipe.class_names))
             try:
                 rerun = RerunWriter(self.rerun, pipe.class_names, colours, self.reader.camera)
-            except BaseException:  # no frame written: leave nothing that blocks the rerun
-                writer.discard()
+            except BaseException:  # the output begun is removed by run_predict
+                writer.close()
                 raise
         try:
             for frame, result, record in run_recording(pipe, frames):

@@ -115,13 +115,6 @@ class RecordingWriter:
         self._put(key, log_ns, data)
         self.frames += key == "route"
 
-    def discard(self) -> None:
-        """Close and delete what was written (the file, a bag folder made for it)."""
-        import shutil
-
-        self._stream.close()
-        shutil.rmtree(self.folder) if self.folder is not None else self.file.unlink()
-
     def close(self) -> None:
         """Finish the MCAP file (its summary and index) and a bag folder's ``metadata.yaml``."""
         if self._stream.closed:
