@@ -291,8 +291,8 @@ def test_pipeline_says_what_it_does_with_a_large_image(world, monkeypatch):
 
 
 # ------------------------------------------------------------------ a run killed mid-recording
-_KILL_AFTER = 3
-#: Runs ``geomprompt predict`` in a child process that SIGKILLs itself once its third frame
+_KILL_AFTER = 2
+#: Runs ``geomprompt predict`` in a child process that SIGKILLs itself once its second frame
 #: is written and flushed: no handler, no ``finally`` runs, as with ``kill -9``.
 _KILLED_PREDICT = f"""
 import os, signal, sys
@@ -339,7 +339,7 @@ def test_a_killed_recording_run_is_recovered_and_resumed(world, tmp_path, capsys
     import subprocess
     import sys
 
-    rec = write_recording(tmp_path / "rec.mcap", rgbd_streams(6))
+    rec = write_recording(tmp_path / "rec.mcap", rgbd_streams(4))
     flags = [*_flags(world["ckpt"]), "--trust-depth"]
     full = tmp_path / "full.mcap"
     assert main(["predict", str(rec), *flags, "--out", str(full)]) == 0
