@@ -84,11 +84,10 @@ class RecordingSource(FrameSource):
                 realsense = SegmentationBag(self.realsense, self.reader.camera,
                                             self.reader.topics.depth is not None,
                                             f"geomprompt {self.path.name}")  # fmt: skip
-        except BaseException:  # no frame written: leave nothing that blocks the rerun
-            writer.discard()
+        except BaseException:  # the outputs begun are removed by run_predict
+            writer.close()
             if rerun is not None:
                 rerun.close()
-                self.rerun.unlink(missing_ok=True)
             raise
         try:
             for frame, result, record in run_recording(pipe, frames):
