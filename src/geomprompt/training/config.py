@@ -118,6 +118,12 @@ class PromptTrainConfig(TrainConfig):
     keep_weight: float = _f(
         0.0, "recovery: weight of mean|correction|/255 on the clean images (0: the paper's loss)"
     )
+    distill_weight: float = _f(
+        0.0,
+        "weight of T^2 * KL(segmenter with real depth || segmenter with the prompt) at "
+        "temperature T over the labelled pixels (0: the paper's loss, no teacher pass)",
+    )
+    distill_temperature: float = _f(1.0, "temperature T of the distillation term (> 0)")
     ablation: str = _f("", "shortcut for one paper ablation", choices=("",) + ABLATIONS)
 
     def check(self) -> None:
@@ -127,7 +133,8 @@ class PromptTrainConfig(TrainConfig):
         c.positive(self, "lr_encoder", "lr_decoder", "scale_start", "scale_end")
         c.in_range(self, 0, 1, "lr_encoder", "lr_decoder", open_low=True)
         _check_ablation(self)
-        c.at_least(self, 0, "tv_weight", "l1_weight", "keep_weight")
+        c.at_least(self, 0, "tv_weight", "l1_weight", "keep_weight", "distill_weight")
+        c.positive(self, "distill_temperature")
         if self.keep_weight > 0 and self.method != "recovery":
             raise ValueError(
                 f"--keep-weight {self.keep_weight} weighs Recovery's correction of clean depth; "

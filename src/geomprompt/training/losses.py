@@ -21,7 +21,14 @@ from torch import Tensor
 
 from geomprompt.constants import IGNORE_INDEX
 
-__all__ = ["delta_l1_loss", "ohem_cross_entropy", "prompt_loss", "tv_loss"]
+__all__ = [
+    "delta_l1_loss",
+    "distill_loss",
+    "keep_loss",
+    "ohem_cross_entropy",
+    "prompt_loss",
+    "tv_loss",
+]
 
 
 def _check_logits_labels(logits: Tensor, labels: Tensor, ignore_index: int) -> None:
@@ -158,3 +165,47 @@ def keep_loss(raw: Tensor, depth_u8: Tensor, clean: Tensor) -> Tensor:
         )
     moved = (raw - depth_u8).abs().mean(dim=(1, 2, 3)) / 255.0
     return (moved * clean.to(moved.dtype)).mean()
+
+
+def distill_loss(
+    student: Tensor,
+    teacher: Tensor,
+    labels: Tensor,
+    temperature: float = 1.0,
+    ignore_index: int = IGNORE_INDEX,
+) -> Tensor:
+    """Distillation from the segmenter with real depth: ``T^2 * KL(teacher_T || student_T)``.
+
+    ``p_T = softmax(logits / T)`` over the classes at every pixel;
+    ``KL(q || p) = sum_k q_k (log q_k - log p_k)`` is computed per pixel and averaged over the
+    valid pixels, those whose label is not ``ignore_index`` (the pixels the segmentation loss
+    may count; the teacher's prediction plays no part in choosing them). ``T^2`` keeps the
+    gradient's size independent of ``T`` (Hinton et al.). With no valid pixel it is a zero that
+    still belongs to the graph. The teacher carries no gradient (it is detached here too).
+
+    Args:
+        student: ``(B,K,H,W)`` the segmenter's class scores with the prompt.
+        teacher: ``(B,K,H,W)`` its class scores with the image's real depth.
+        labels: ``(B,H,W)`` labels; only the pixels labelled ``ignore_index`` are left out.
+        temperature: ``T > 0`` (1: the plain distributions).
+        ignore_index: label value that is never counted (255).
+
+    Returns:
+        A scalar tensor.
+    """
+    _check_logits_labels(student, labels, ignore_index)
+    if teacher.shape != student.shape:
+        raise ValueError(
+            f"teacher logits {tuple(teacher.shape)} and student logits "
+            f"{tuple(student.shape)} must have one shape"
+        )
+    if not temperature > 0:
+        raise ValueError(f"distillation temperature must be > 0, got {temperature}")
+    valid = labels != ignore_index
+    if not bool(valid.any()):
+        return student.sum() * 0.0
+    t = float(temperature)
+    log_p = (student.float() / t).log_softmax(1)
+    log_q = (teacher.detach().float() / t).log_softmax(1)
+    kl = (log_q.exp() * (log_q - log_p)).sum(1)  # (B,H,W)
+    return t * t * kl[valid].mean()

@@ -21,7 +21,7 @@ from geomprompt import runtime as D
 from geomprompt.constants import IGNORE_INDEX
 from geomprompt.data.transforms import pad_to_multiple
 from geomprompt.training.config import PromptTrainConfig, SegmenterTrainConfig, TrainConfig
-from geomprompt.training.losses import keep_loss, ohem_cross_entropy, prompt_loss
+from geomprompt.training.losses import distill_loss, keep_loss, ohem_cross_entropy, prompt_loss
 from geomprompt.training.schedule import residual_scale
 from geomprompt.utils import parse_hw
 
@@ -429,6 +429,8 @@ class PromptTask(Task):
             "segmenter": cfg.segmenter,
             "segmenter_checkpoint": str(cfg.segmenter_checkpoint),
             "class_names": list(self.class_names),
+            "distill_weight": cfg.distill_weight,
+            "distill_temperature": cfg.distill_temperature,
         }
 
     def _prompt(self, net, rgb: Tensor, depth_u8: Tensor | None):
@@ -456,6 +458,12 @@ class PromptTask(Task):
             keep = keep_loss(raw.float(), depth, batch["depth_clean"].to(device))
             total = total + cfg.keep_weight * keep
             parts = {**parts, "keep": keep}
+        if cfg.distill_weight > 0:
+            with torch.no_grad():  # the teacher: the same frozen segmenter with the real depth
+                teacher = self.segmenter(rgb, depth=batch["depth"].to(device))
+            distill = distill_loss(logits.float(), teacher.float(), label, cfg.distill_temperature)
+            total = total + cfg.distill_weight * distill
+            parts = {**parts, "distill": distill}
         return total, {"loss": total.detach(), **{k: v.detach() for k, v in parts.items()}}
 
     def predict(self, model, rgb, depth, index):
