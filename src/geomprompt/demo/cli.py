@@ -56,9 +56,18 @@ class DemoConfig:
         "frozen segmenters to train and prompt, comma-separated registered names (add "
         "dformerv2_tiny for the third family; each one adds about half the demo's time)",
     )
+    warm_start_epochs: int = option(
+        0,
+        "pretrain one ViT for this many epochs on the generated training scenes' depth "
+        "(pretrain-encoder), which every prompt module then starts from in place of ImageNet "
+        "weights; 0: randomly initialised ViTs",
+    )
 
     def check(self) -> None:
+        from geomprompt import checks
+
         check_segmenters(self.segmenters)
+        checks.at_least(self, 0, "warm_start_epochs")
 
 
 def _add(p: argparse.ArgumentParser) -> None:

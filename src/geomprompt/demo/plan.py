@@ -32,6 +32,7 @@ __all__ = [
     "SWEEP_SEVERITIES",
     "DemoPlan",
     "DemoRuns",
+    "WARM_START_FILE",
     "build_demo_plan",
     "check_segmenters",
     "command",
@@ -55,6 +56,8 @@ ALTERNATIVES_SEVERITY = 0.5
 #: Where the demo writes the sequences of the last-good-depth hold (``synth --sequences``).
 SEQUENCES_FOLDER = "sequences"
 ENCODER = "vit_tiny_patch16_224"
+#: Where the demo writes its warm-start encoder (``DemoPlan.warm_start_epochs > 0``).
+WARM_START_FILE = "runs/warm_start/encoder.safetensors"
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,11 @@ class DemoPlan:
     #: Sequences for the last-good-depth hold (``synth --sequences``; a quarter are test).
     sequences: int = 8
     sequence_frames: int = 30
+    #: Epochs of the warm start (``pretrain-encoder``): one ViT pretrained on the generated
+    #: training scenes' depth, which every prompt module of the demo then starts from, in place
+    #: of the ImageNet weights the paper starts from. 0 (the default): randomly initialised
+    #: ViTs, as the demo's numbers were made; whether it helps is not yet measured.
+    warm_start_epochs: int = 0
 
 
 # Generating scenes is cheap, so the plans favour many images and few epochs (less
@@ -191,6 +199,28 @@ def segmenter_config(
     )
 
 
+def warm_start_config(
+    plan: DemoPlan, data: str, out: str | Path, seed: int = 0, device: str = "auto"
+):
+    """The ``pretrain-encoder`` run that every prompt module of the demo starts from."""
+    from geomprompt.training.warm_start import WarmStartConfig
+
+    h, w = plan.size
+    return WarmStartConfig(
+        data=str(data),
+        out=str(Path(out) / WARM_START_FILE),
+        encoder=ENCODER,
+        image_size=max(plan.size),
+        epochs=plan.warm_start_epochs,
+        batch_size=plan.batch_size,
+        crop=f"{h}x{w}",
+        scales=list(_SCALES),
+        seed=seed,
+        device=device,
+        workers=_LOADER_WORKERS,
+    )
+
+
 def overrides(
     plan: DemoPlan, seed: int = 0, device: str = "auto", segmenters: tuple[str, ...] = ()
 ) -> dict[str, Any]:
@@ -273,6 +303,8 @@ class DemoRuns:
     runs: list[Any]
     plan: Any = None
     notes: list[str] = field(default_factory=list)
+    #: The ``pretrain-encoder`` config every prompt training starts from, or ``None``.
+    warm_start: Any = None
 
     def of(self, segmenter: str, kind: str | None = None) -> list[Any]:
         """The plan's runs on ``segmenter`` (of ``kind``), in plan order."""
@@ -350,6 +382,9 @@ def build_demo_plan(
     frozen = [Segmenter(_family_key(n), n, seg_cfgs[n].out) for n in segmenters]
     layered = overrides(plan, seed, device, segmenters)
     layered["alternatives"]["sequences"] = str(out / SEQUENCES_FOLDER) if sequences else None
+    warm = warm_start_config(plan, str(data), out, seed, device) if plan.warm_start_epochs else None
+    if warm is not None:
+        layered["train"]["encoder_weights"] = warm.out
     for name in segmenters:  # the router the demo's routing step fits
         own = layered["segmenters"].setdefault(name, {})
         own["alternatives"] = {"router": str(out / "runs" / name / "router")}
@@ -367,7 +402,7 @@ def build_demo_plan(
         report=False,
     )
     runs = [r for r in full.runs if r.runnable]
-    demo = DemoRuns(seg_cfgs, runs, full, list(full.notes))
+    demo = DemoRuns(seg_cfgs, runs, full, list(full.notes), warm)
     for name in segmenters:
         if set(demo.evaluated(name)) != set(DEPTH_SOURCES):
             raise ValueError(

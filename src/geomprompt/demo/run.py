@@ -57,6 +57,7 @@ def run_demo(
     sequential: bool = False,
     segmenters: tuple[str, ...] = SEGMENTERS,
     plan: DemoPlan | None = None,
+    warm_start_epochs: int | None = None,
 ) -> dict[str, Any]:
     """Run the demo into ``out``; returns what ``results.json`` holds.
 
@@ -71,10 +72,14 @@ def run_demo(
         sequential: run the jobs one after the other in this process.
         segmenters: registered segmenter names (default: :data:`SEGMENTERS`).
         plan: sizes and schedules (default: :data:`QUICK` or :data:`FULL`).
+        warm_start_epochs: overrides ``plan.warm_start_epochs`` (``None``: the plan's): the
+            epochs of the one warm-start encoder every prompt module starts from (0: none).
     """
     from geomprompt import runtime
 
     plan = plan or (QUICK if quick else FULL)
+    if warm_start_epochs is not None:
+        plan = dataclasses.replace(plan, warm_start_epochs=warm_start_epochs)
     check_demo_inputs(out, data)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,6 +152,9 @@ def _collect(
     whole sweep is read back from the cells its jobs left)."""
     from geomprompt.demo.routing import alternatives_summary, stream_summary
 
+    if WARM_START_JOB in done:  # the one encoder every prompt module started from
+        made.timings.update(done[WARM_START_JOB].result["timings"])
+        made.commands.append(command("pretrain-encoder", demo.warm_start))
     for name in segmenters:
         for key, outcome in done.items():
             if key.startswith(f"{name}/"):
@@ -318,6 +326,9 @@ def _key(segmenter: str, run: Any) -> str:
 def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
     """Every run as a job that needs its segmenter's training and the runs it reads."""
     jobs: list[tuple[int, Job]] = []
+    warm = (WARM_START_JOB,) if demo.warm_start is not None else ()
+    if warm:
+        jobs.append((0, Job(WARM_START_JOB, warm_start_job, (demo.warm_start,))))
     for name in segmenters:
         seg = f"{name}/train-segmenter"
         jobs.append((0, Job(seg, run_job, ("train-segmenter", demo.segmenters[name]))))
@@ -326,6 +337,8 @@ def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
             needs = (seg, *(by_name[n] for n in run.needs))
             if run.kind == "alternatives":  # its auto rows use the routing step's router
                 needs = (*needs, f"{name}/routing")
+            if run.kind == "train":  # every prompt module starts from the one warm start
+                needs = (*needs, *warm)
             rank = _PRIORITY[run.config.method if run.kind == "train" else run.kind]
             if run.kind == "sweep":
                 for corruption in run.config.corruptions or SWEEP_CORRUPTIONS:
@@ -335,6 +348,24 @@ def _jobs(demo: DemoRuns, segmenters: tuple[str, ...]) -> list[Job]:
             else:
                 jobs.append((rank, Job(_key(name, run), run_job, (run.kind, run.config), needs)))
     return [job for _, job in sorted(jobs, key=lambda item: item[0])]
+
+
+#: The job key of the demo's warm-start encoder (``DemoPlan.warm_start_epochs``).
+WARM_START_JOB = "encoder/pretrain-encoder"
+
+
+def warm_start_job(cfg: Any) -> dict[str, Any]:
+    """``pretrain-encoder`` with ``cfg`` in this process on one thread (replacing what an
+    interrupted earlier run left). Returns ``{"timings": {...}, "result": None}``."""
+    import torch
+
+    from geomprompt.training.warm_start import pretrain_encoder
+
+    torch.set_num_threads(1)
+    start = time.time()
+    print(f"[demo] pretrain-encoder ({cfg.epochs} epochs on the training scenes' depth)")
+    pretrain_encoder(cfg, force=True)
+    return {"timings": {"pretrain-encoder": round(time.time() - start, 1)}, "result": None}
 
 
 def _describe(kind: str, cfg: Any) -> tuple[str, str]:

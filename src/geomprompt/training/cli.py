@@ -221,6 +221,20 @@ def _run_segmenter(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_warm_start(p: argparse.ArgumentParser) -> None:
+    from geomprompt.training.warm_start import WarmStartConfig
+
+    add_config_arguments(p, WarmStartConfig)
+    p.add_argument("--force", action="store_true", help="replace an existing --out file")
+
+
+def _run_warm_start(args: argparse.Namespace) -> int:
+    from geomprompt.training.warm_start import WarmStartConfig, pretrain_encoder
+
+    pretrain_encoder(config_from_args(args, WarmStartConfig), force=args.force)
+    return 0
+
+
 COMMANDS = {
     "train": (
         "train GeomPrompt or GeomPrompt-Recovery against a frozen segmenter",
@@ -231,5 +245,10 @@ COMMANDS = {
         "train a DFormer, DFormerv2 or GeminiFusion segmenter on RGB-D data",
         _add_segmenter,
         _run_segmenter,
+    ),
+    "pretrain-encoder": (
+        "pretrain a prompt module's ViT on a dataset's depth (a warm start for --encoder-weights)",
+        _add_warm_start,
+        _run_warm_start,
     ),
 }
