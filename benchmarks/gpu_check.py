@@ -172,6 +172,7 @@ def check_latency(device: torch.device, tiny: bool, hw: tuple[int, int], runs: i
         build_segmenter,
         input_sizes,
     )
+    from geomprompt.extras import missing_of
 
     sizes = input_sizes(*hw, da2_side=70 if tiny else 518, gf_short_side=hw[0])
     rows = []
@@ -195,6 +196,14 @@ def check_latency(device: torch.device, tiny: bool, hw: tuple[int, int], runs: i
         torch.manual_seed(0)
         gen = torch.Generator().manual_seed(0)
         row: dict[str, Any] = {"model": key, "input_hw": [h, w]}
+        missing = (
+            missing_of(["transformers"], "Depth Anything V2") if key.startswith("da2") else None
+        )
+        if missing is not None:  # an extra not installed: said once, not a failed row
+            print(f"gpu_check: skipping {key}: {missing}", file=sys.stderr)
+            rows.append({**row, "skipped": missing})
+            continue
+        m = None
         try:
             if key.startswith("geomprompt"):
                 m, _ = build_prompt(spec, None, device)
@@ -356,6 +365,7 @@ def markdown(report: dict[str, Any]) -> str:
             f"| {r['model']} | {r['input_hw'][0]}x{r['input_hw'][1]} | {f(r.get('eager_ms'))} | "
             f"{f(r.get('cuda_graph_ms'))} | {f(r.get('compile_cuda_graphs_ms'))} |"
             + (f" {r['error']}" if "error" in r else "")
+            + (f" skipped: {r['skipped']}" if "skipped" in r else "")
         )
     t = report["training"]
     lines += ["", f"Training: {t.get('steps')} steps, batch {t.get('batch')}, crop {t.get('crop')}, "
@@ -368,11 +378,13 @@ def markdown(report: dict[str, Any]) -> str:
 
 def passed(report: dict[str, Any]) -> bool:
     """Every parity row within its bounds, every latency row measured (a CUDA graph that could
-    not be captured fails it too), the training ran the steps asked for, the smoke runs ok."""
+    not be captured fails it too; a row whose extra is not installed is skipped, not failed),
+    the training ran the steps asked for, the smoke runs ok."""
     t = report["training"]
     return (
         all(r["fp32_ok"] and r["fp16_ok"] for r in report["parity"])
         and all("error" not in r and "cuda_graph_error" not in r for r in report["latency"])
+        and any("eager_ms" in r for r in report["latency"])
         and "error" not in t
         and t.get("steps") == t.get("steps_requested")
         and all(v.get("ok") for v in report["torchrun"].values())

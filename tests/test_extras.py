@@ -17,10 +17,12 @@ from geomprompt.extras import EXTRAS, MissingExtraError, install_hint, missing_e
 from helpers import write_tiny_checkpoints, write_tiny_dataset
 
 #: Every package that only an extra installs (tests hide them; they stay installed).
-HIDDEN = ("openvino", "nncf", "onnx", "onnxruntime", "transformers", "tensorboard", "matplotlib")
+HIDDEN = ("openvino", "nncf", "onnx", "onnxruntime", "transformers", "tensorboard", "matplotlib",
+          "rerun", "rosbags", "mcap", "gradio", "gradio_client")  # fmt: skip
 
 #: Runs ``geomprompt`` commands in one interpreter where HIDDEN cannot be imported (a ``None``
-#: in ``sys.modules`` is what Python reports as "not installed"), one result per command.
+#: in ``sys.modules`` is what Python reports as "not installed"), one result per command; then
+#: the Python of ``sys.argv[2]``, whose ``extra`` dict joins the output.
 _RUNNER = textwrap.dedent(
     """
     import contextlib, io, json, sys
@@ -35,15 +37,45 @@ _RUNNER = textwrap.dedent(
             except SystemExit as exc:
                 rc = exc.code
         results.append({{"rc": rc, "err": err.getvalue(), "out": out.getvalue()}})
+    extra = {{}}
+    exec(sys.argv[2])
     leaked = sorted(n for n in {hidden!r} if sys.modules.get(n) is not None)
-    print(json.dumps({{"results": results, "leaked": leaked}}))
+    print(json.dumps({{"results": results, "leaked": leaked, "extra": extra}}))
     """
 )
 
+#: A tiny bench run (Depth Anything V2 among its rows) and the GPU check's tiny latency rows,
+#: each with what it said on stderr (run by :data:`_RUNNER` with the packages hidden).
+_BENCH_AND_GPU_CHECK = textwrap.dedent(
+    """
+    import importlib.util
+    from geomprompt.benchmark.bench import run_bench
+    from geomprompt.benchmark.config import BenchConfig
 
-def _run_hidden(argvs: list[list[str]], cwd: Path) -> tuple[list[dict], list[str]]:
+    tiny = {{"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 80.0}}
+    cfg = BenchConfig(models=["geomprompt", "da2_vits"], size="64x64", runs=1, warmup=0,
+                      compile=False, frame_threads=["none"], device="cpu")
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        report = run_bench(cfg, {{"geomprompt": {{"kwargs": tiny}}}},
+                           lambda line: print(line, file=sys.stderr))
+    extra["bench"] = {{"report": report, "err": err.getvalue()}}
+    spec = importlib.util.spec_from_file_location("gpu_check", {script!r})
+    gpu_check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gpu_check)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rows = gpu_check.check_latency(gpu_check.torch.device("cpu"), True, (64, 64), 1)
+    extra["gpu_check"] = {{"rows": rows, "err": err.getvalue()}}
+    """
+).format(script=str(Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"))
+
+
+def _run_hidden(
+    argvs: list[list[str]], cwd: Path, then: str = ""
+) -> tuple[list[dict], list[str], dict]:
     proc = subprocess.run(
-        [sys.executable, "-c", _RUNNER.format(hidden=HIDDEN), json.dumps(argvs)],
+        [sys.executable, "-c", _RUNNER.format(hidden=HIDDEN), json.dumps(argvs), then],
         capture_output=True,
         text=True,
         cwd=cwd,
@@ -51,7 +83,7 @@ def _run_hidden(argvs: list[list[str]], cwd: Path) -> tuple[list[dict], list[str
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
-    return report["results"], report["leaked"]
+    return report["results"], report["leaked"], report["extra"]
 
 
 def test_require_names_the_extra(monkeypatch):
@@ -89,6 +121,8 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
     seg = ["--segmenter", "dformer_tiny"]
     evaluate = ["eval", "--data", str(data), *seg, "--segmenter-checkpoint", str(ckpt / "seg")]
     evaluate += ["--protocol", "single", "--no-progress", "--workers", "0"]
+    predict = ["predict", str(image), *seg, "--segmenter-checkpoint", str(ckpt / "seg"),
+               "--prompt-checkpoint", str(ckpt / "prompt")]  # fmt: skip
     runs = {
         "help": ["--help"],
         "train-segmenter": ["train-segmenter", "--data", str(data), *seg, "--crop", "32x32",
@@ -102,16 +136,23 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
         "eval zeros": [*evaluate, "--depth-source", "zeros", "--out", str(tmp_path / "z.json")],
         "eval geomprompt": [*evaluate, "--depth-source", "geomprompt", "--prompt-checkpoint",
                             str(ckpt / "prompt"), "--out", str(tmp_path / "gp.json")],
-        "predict": ["predict", str(image), *seg, "--segmenter-checkpoint", str(ckpt / "seg"),
-                    "--prompt-checkpoint", str(ckpt / "prompt"), "--out", str(tmp_path / "pred")],
+        "predict": [*predict, "--out", str(tmp_path / "pred")],
         "export": ["export", "--prompt-checkpoint", str(ckpt / "prompt"), "--example-size",
                    "64x64", "--out", str(tmp_path / "graph.onnx")],
         "bench": ["bench", "--models", "geomprompt", "--fast-paths", "openvino_int8", "--runs",
                   "1", "--warmup", "0", "--size", "64x64", "--out", str(tmp_path / "b.json")],
         "eval da2": [*evaluate, "--depth-source", "da2", "--out", str(tmp_path / "da2.json")],
         "report": ["report", str(tmp_path / "gt.json"), "--out", str(tmp_path / "report")],
+        "predict ort": [*predict, "--backend", "onnxruntime", "--out", str(tmp_path / "p_ort")],
+        "predict ov": [*predict, "--backend", "openvino", "--out", str(tmp_path / "p_ov")],
+        "predict rerun": [*predict[:1], str(tmp_path / "run.bag"), *predict[2:], "--rerun",
+                          str(tmp_path / "r.rrd"), "--out", str(tmp_path / "r.mcap")],
+        "sweep": ["sweep", "--data", str(data), *seg, "--segmenter-checkpoint", str(ckpt / "seg"),
+                  "--recovery-checkpoint", str(ckpt / "rec"), "--corruptions", "hole",
+                  "--severities", "0.5", "--max-images", "1", "--protocol", "single",
+                  "--no-progress", "--out", str(tmp_path / "sweep"), *common],
     }  # fmt: skip
-    results, leaked = _run_hidden(list(runs.values()), tmp_path)
+    results, leaked, extra = _run_hidden(list(runs.values()), tmp_path, _BENCH_AND_GPU_CHECK)
     got = dict(zip(runs, results))
     assert leaked == [], f"hidden packages were imported anyway: {leaked}"
     for name in ("help", "train-segmenter", "train", "eval gt", "eval zeros", "eval geomprompt"):
@@ -121,10 +162,36 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
     assert (tmp_path / "gp_run" / "best").is_dir() and (tmp_path / "gt.json").is_file()
     train_notes = got["train"]["err"] + got["train"]["out"]
     assert "tensorboard" in train_notes and "[train]" in train_notes
-    for name, extra in (("export", "deploy"), ("bench", "deploy"), ("eval da2", "baselines"),
-                        ("report", "reports")):  # fmt: skip
+    for name, needs in (("export", "deploy"), ("bench", "deploy"), ("eval da2", "baselines"),
+                        ("report", "reports"), ("predict ort", "deploy"), ("predict ov", "deploy"),
+                        ("predict rerun", "rerun")):  # fmt: skip
         rc, err = got[name]["rc"], got[name]["err"]
         lines = [line for line in err.splitlines() if line.strip()]
         assert rc == 2, (name, err[-2000:])
-        assert len(lines) == 1 and f"[{extra}]" in lines[0], (name, err[-2000:])
-        assert f'pip install -e ".[{extra}]"' in lines[0], lines[0]
+        assert len(lines) == 1 and f"[{needs}]" in lines[0], (name, err[-2000:])
+        assert f'pip install -e ".[{needs}]"' in lines[0], lines[0]
+    # sabotage: predict's _check_extras not called: --backend failed in the ONNX export after
+    # the models loaded (a traceback), --rerun after them; no output may be left either
+    for left in ("p_ort", "p_ov", "r.mcap", "r.rrd"):
+        assert not (tmp_path / left).exists(), left
+    # sabotage: sweep drawing regardless (draw = cfg.figure): rc 2 after the work. The tables
+    # come without the figure, and one line, the first, says so and names the extra
+    err = got["sweep"]["err"]
+    assert got["sweep"]["rc"] == 0, err[-2000:]
+    assert "figures skipped" in err.splitlines()[0] and '".[reports]"' in err.splitlines()[0]
+    assert (tmp_path / "sweep" / "sweep.csv").is_file()
+    assert not (tmp_path / "sweep" / "robustness.png").exists()
+    # sabotage: bench's row skip removed: run_bench raised at da2_vits. The row whose extra is
+    # missing is skipped with one line naming it, the rest measured
+    bench = extra["bench"]
+    skipped = [line for line in bench["err"].splitlines() if "da2_vits" in line]
+    assert len(skipped) == 1 and '".[baselines]"' in skipped[0], bench["err"]
+    assert bench["report"]["models"]["geomprompt"]["latency_ms"]["median"] > 0
+    assert "da2_vits" in bench["report"]["skipped"] and "da2_vits" not in bench["report"]["models"]
+    # sabotage: gpu_check's skip removed: da2 rows were errors (before: UnboundLocalError).
+    # Depth Anything's rows are skipped (the extra named once each), the rest timed
+    rows = {r["model"]: r for r in extra["gpu_check"]["rows"]}
+    for key in ("da2_vits", "da2_vitb"):
+        assert '".[baselines]"' in rows[key]["skipped"] and "error" not in rows[key], rows[key]
+    for key in ("geomprompt", "geomprompt_recovery", "dformer_base", "geminifusion_mit_b3"):
+        assert rows[key]["eager_ms"] > 0 and "error" not in rows[key], rows[key]

@@ -9,9 +9,12 @@ extra      packages                         what needs them
 ========== ================================ ===========================================
 deploy     onnx, onnxruntime, openvino,     ``export``, ``predict --backend``, bench's
            nncf                             fast paths
-baselines  transformers                     ``eval --depth-source da2`` (Depth Anything V2)
+baselines  transformers                     ``eval --depth-source da2`` (Depth Anything V2),
+                                            bench's DA2 rows (skipped without it)
 train      tensorboard                      training logs for TensorBoard
-reports    matplotlib                       ``report``, the figures of ``sweep`` and ``demo``
+reports    matplotlib                       ``report``, the figures of ``sweep``,
+                                            ``stream-eval`` and ``demo`` (without it they
+                                            write their tables and say so)
 robot      rosbags, mcap                    ROS 1 / ROS 2 bags and MCAP files in ``predict``
 rerun      rerun-sdk                        ``predict --rerun FILE.rrd``
 app        gradio                           ``geomprompt app``, the local web app
@@ -22,9 +25,20 @@ all        all of the above
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterable
 from types import ModuleType
 
-__all__ = ["EXTRAS", "MissingExtraError", "install_hint", "missing_extra", "require"]
+__all__ = [
+    "BACKEND_PACKAGES",
+    "EXTRAS",
+    "MissingExtraError",
+    "figures_available",
+    "install_hint",
+    "missing_extra",
+    "missing_of",
+    "require",
+    "require_all",
+]
 
 #: Optional package (top-level import name) -> the extra that installs it.
 EXTRAS: dict[str, str] = {
@@ -40,6 +54,13 @@ EXTRAS: dict[str, str] = {
     "rerun": "rerun",
     "gradio": "app",
     "gradio_client": "app",
+}
+
+#: The packages each graph backend runs on (``predict --backend``, bench's graph paths): the
+#: modules are exported to ONNX first.
+BACKEND_PACKAGES: dict[str, tuple[str, ...]] = {
+    "onnxruntime": ("onnx", "onnxruntime"),
+    "openvino": ("onnx", "openvino"),
 }
 
 #: Packages a single option needs beyond its extra (``export --dynamo``).
@@ -89,3 +110,32 @@ def require(package: str, what: str) -> ModuleType:
         raise MissingExtraError(
             f"{top} is not installed ({what} needs it): {install_hint(top)}", name=top
         ) from None
+
+
+def require_all(packages: Iterable[str], what: str) -> None:
+    """:func:`require` each of ``packages`` (the first missing one raises)."""
+    for package in packages:
+        require(package, what)
+
+
+def missing_of(packages: Iterable[str], what: str) -> str | None:
+    """The one-line message for the first of ``packages`` that is not installed, else ``None``
+    (for work that is skipped, not refused, without its extra)."""
+    try:
+        require_all(packages, what)
+    except MissingExtraError as err:
+        return str(err)
+    return None
+
+
+def figures_available(command: str) -> bool:
+    """Whether matplotlib can draw ``command``'s figures. Without it, one line on stderr says
+    the figures are skipped (the tables are still written) and which extra adds them; call it
+    before the work, so the line comes first."""
+    import sys
+
+    message = missing_of(["matplotlib"], "drawing figures")
+    if message is not None:
+        print(f"{command}: figures skipped (the tables are written): {message}", file=sys.stderr,
+              flush=True)  # fmt: skip
+    return message is None

@@ -36,6 +36,7 @@ from geomprompt.benchmark.rows import (
     build_segmenter,
     input_sizes,
 )
+from geomprompt.extras import BACKEND_PACKAGES, missing_of
 
 __all__ = ["BenchRun", "run_bench"]
 
@@ -116,11 +117,23 @@ def run_bench(
 
 #: The optional packages each graph fast path runs on (the ``[deploy]`` extra).
 _FAST_PATH_PACKAGES = {
-    "onnxruntime": ("onnx", "onnxruntime"),
-    "openvino_fp32": ("onnx", "openvino"),
-    "openvino_bf16": ("onnx", "openvino"),
-    "openvino_int8": ("onnx", "openvino", "nncf"),
+    "onnxruntime": BACKEND_PACKAGES["onnxruntime"],
+    "openvino_fp32": BACKEND_PACKAGES["openvino"],
+    "openvino_bf16": BACKEND_PACKAGES["openvino"],
+    "openvino_int8": (*BACKEND_PACKAGES["openvino"], "nncf"),
 }
+
+
+#: The optional packages of the rows that need one (Depth Anything V2: ``[baselines]``;
+#: Metric3Dv2's ONNX release: ``[deploy]``); without them the row is skipped, the rest measured.
+_ROW_PACKAGES = {
+    "da2_vits": ("transformers",),
+    "da2_vitb": ("transformers",),
+    "da2_vitb_plain_attn": ("transformers",),
+    "metric3d_vits": ("onnxruntime",),
+}
+#: The whole-frame table runs the segmenters and Depth Anything V2 in OpenVINO (fp32, INT8).
+_FRAME_PACKAGES = (*BACKEND_PACKAGES["openvino"], "nncf")
 
 
 def require_fast_path_packages(paths: list[str]) -> None:
@@ -165,6 +178,11 @@ def build_rows(run: BenchRun, say: Say) -> None:
     for key in wanted:
         if key == "geomprompt_fastest":
             continue
+        missing = missing_of(_ROW_PACKAGES.get(key, ()), f"the bench row {key}")
+        if missing is not None:
+            say(f"skipping {key}: {missing}")
+            run.skipped[key] = missing
+            continue
         h, w = run.sizes[key]
         say(f"building {key} at {h}x{w}")
         entry = build_entry(
@@ -208,7 +226,9 @@ def try_fast_paths(run: BenchRun, say: Say) -> None:
     from geomprompt.benchmark.compare import evaluate_fast_paths
 
     cfg = run.cfg
-    names = list(cfg.fast_paths) or list_fast_paths(run.device.type, compile=cfg.compile)
+    names = list(cfg.fast_paths) or _installed_paths(
+        list_fast_paths(run.device.type, compile=cfg.compile), say
+    )
     segs = _agreement_segmenters(run)
     run.agreement_segmenter = ", ".join(segs)
     gp = run.entries["geomprompt"]
@@ -221,6 +241,18 @@ def try_fast_paths(run: BenchRun, say: Say) -> None:
         run.judge = apply_judge(
             cfg.judge, run.fast_report, built, cfg.calibration_frames, cfg.seed, say
         )
+
+
+def _installed_paths(names: list[str], say: Say) -> list[str]:
+    """The default fast paths whose packages are installed; one line per path skipped."""
+    kept = []
+    for name in names:
+        missing = missing_of(_FAST_PATH_PACKAGES.get(name, ()), f"the fast path {name}")
+        if missing is None:
+            kept.append(name)
+        else:
+            say(f"skipping the fast path {name}: {missing}")
+    return kept
 
 
 def _agreement_segmenters(run: BenchRun) -> dict[str, nn.Module]:
@@ -279,6 +311,10 @@ def whole_frame(run: BenchRun, fastest: dict[str, Any], say: Say) -> dict[str, A
     segs = {k: run.entries[k].module for k in SEGMENTER_ROWS if k in run.entries}
     counts = sorted(set(run.cfg.frame_thread_counts()))
     if not segs or run.device.type != "cpu" or not counts:
+        return None
+    missing = missing_of(_FRAME_PACKAGES, "the whole-frame table")
+    if missing is not None:
+        say(f"skipping the whole-frame table: {missing}")
         return None
     prompt_paths = {"eager_fp32": run.fast_fns["eager_fp32"]}
     prompt_paths[fastest["path"]] = run.fast_fns[fastest["path"]]

@@ -51,6 +51,7 @@ def write_demo_report(
     device: str = "cpu",
     streams: Sequence[dict[str, Any]] | None = None,
     alternatives: Sequence[dict[str, Any]] | None = None,
+    figures: bool = True,
 ) -> Path:
     """Write ``out/report.md`` and the figures (with ``tables.md`` / ``tables.tex``) under
     ``out/figures``.
@@ -64,12 +65,13 @@ def write_demo_report(
             ``figures/stream.png`` (per-frame route and mIoU) join the report.
         alternatives: ``geomprompt alternatives`` results (one per segmenter): their tables
             and summaries join the report.
+        figures: draw the figures (``False``: without matplotlib, the report says so).
     """
     from geomprompt.reports import write_report
     from geomprompt.utils import atomic_write
 
     out = Path(out)
-    figures = write_report(list(all_results), out / "figures")
+    drawn = write_report(list(all_results), out / "figures", figures=figures)
     parts = [
         "# geomprompt demo report",
         "",
@@ -89,11 +91,13 @@ def write_demo_report(
             name: seg.get("stream", {}).get("commands", [])
             for name, seg in results["segmenters"].items()
         }
-        parts += _stream_section(out, streams, commands)
+        parts += _stream_section(out, streams, commands, figures)
     if alternatives:
         parts += _alternatives_section(alternatives)
     parts += ["## Figures", ""]
-    for name, path in figures.items():
+    if not figures:
+        parts.append("Not drawn: matplotlib is not installed (the [reports] extra draws them).")
+    for name, path in drawn.items():
         if str(path).endswith(".png"):
             parts.append(f"![{name}]({Path(path).relative_to(out)})")
     parts += [
@@ -118,14 +122,15 @@ def write_demo_report(
 
 
 def _stream_section(
-    out: Path, streams: Sequence[dict[str, Any]], results_commands: dict[str, list[str]]
+    out: Path,
+    streams: Sequence[dict[str, Any]],
+    results_commands: dict[str, list[str]],
+    figures: bool = True,
 ) -> list[str]:
     """The routing section: each segmenter's mixed-failure stream table and the commands behind
-    it, and the figure."""
+    it, and (``figures``) the figure."""
     from geomprompt.evaluation.routed.stream_eval import stream_markdown
-    from geomprompt.reports.stream_figure import stream_figure
 
-    figure = stream_figure(list(streams), out / "figures" / "stream.png")
     parts = [
         "## Depth-failure-aware routing: the mixed-failure stream",
         "",
@@ -140,7 +145,11 @@ def _stream_section(
         commands = results_commands.get(result["segmenter"], [])
         if commands:
             parts += ["```bash", *commands, "```", ""]
-    parts += [f"![stream]({figure.relative_to(out)})", ""]
+    if figures:
+        from geomprompt.reports.stream_figure import stream_figure
+
+        figure = stream_figure(list(streams), out / "figures" / "stream.png")
+        parts += [f"![stream]({figure.relative_to(out)})", ""]
     return parts
 
 

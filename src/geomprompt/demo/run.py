@@ -73,9 +73,11 @@ def run_demo(
         plan: sizes and schedules (default: :data:`QUICK` or :data:`FULL`).
     """
     from geomprompt import runtime
+    from geomprompt.extras import figures_available
 
     plan = plan or (QUICK if quick else FULL)
     check_demo_inputs(out, data)
+    figures = figures_available("geomprompt demo")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     where = runtime.resolve_device(device)  # fails early when CUDA is asked for and absent
@@ -98,18 +100,20 @@ def run_demo(
         if plan.alternatives:  # the last-good-depth hold runs on generated sequences
             args = (out, plan, seed)
             made.commands.append(_timed(made.timings, "synth-sequences", sequence_scenes, *args))
-    jobs = with_routing_jobs(_jobs(demo, segmenters), demo, segmenters, out, val_data, device)
+    jobs = _jobs(demo, segmenters)
+    jobs = with_routing_jobs(jobs, demo, segmenters, out, val_data, device, figures)
     processes = 0 if sequential else (os.cpu_count() or 1)
     done = run_jobs(jobs, Execution(processes, records=out / "jobs"))  # reuses finished jobs
     results: dict[str, Any] = {"segmenters": made.segmenters, "plan": dataclasses.asdict(plan)}
     results.update(seed=seed, data=str(data))
-    _collect(made, demo, segmenters, done, first)
+    _collect(made, demo, segmenters, done, first, figures)
     results.update(seconds=round(time.time() - t0, 1), timings=made.timings)
     results["commands"] = made.commands
     from geomprompt.demo.report import summary_lines, write_demo_report
     from geomprompt.utils import write_json
 
-    write_demo_report(out, results, made.all_results, str(where), made.streams, made.alternatives)
+    write_demo_report(out, results, made.all_results, str(where), made.streams, made.alternatives,
+                      figures)  # fmt: skip
     write_json(out / "results.json", results)
     print("\n".join(summary_lines(results, made.all_results)))
     print(f"[demo] wrote {out / 'report.md'} and {out / 'results.json'} in {results['seconds']} s")
@@ -142,18 +146,18 @@ def _collect(
     segmenters: tuple[str, ...],
     done: dict[str, Outcome],
     first: list[str],
+    figures: bool = True,
 ) -> None:
     """Add each segmenter's timings, summary, results, commands and stream to ``made`` (its
-    whole sweep is read back from the cells its jobs left)."""
+    whole sweep is read back from the cells its jobs left; ``figures``: with its figure)."""
     from geomprompt.demo.routing import alternatives_summary, stream_summary
 
     for name in segmenters:
         for key, outcome in done.items():
             if key.startswith(f"{name}/"):
                 made.timings.update(outcome.result["timings"])
-        cells = _timed(
-            made.timings, f"{name}/sweep-report", _sweep, demo.of(name, "sweep")[0].config
-        )
+        sweep = dataclasses.replace(demo.of(name, "sweep")[0].config, figure=figures)
+        cells = _timed(made.timings, f"{name}/sweep-report", _sweep, sweep)
         evaluated = [done[_key(name, r)].result["result"] for r in demo.of(name, "eval")]
         made.segmenters[name] = _summary(name, evaluated, cells)
         made.all_results += evaluated + cells
@@ -182,13 +186,15 @@ def with_routing_jobs(
     out: str | os.PathLike,
     val_data: str | None,
     device: str = "auto",
+    figures: bool = True,
 ) -> list[Job]:
     """``jobs`` with each segmenter's routing step (:func:`routing_job`): a job once its
-    GeomPrompt and Recovery exist, placed before the sweeps (the longest jobs left by then)."""
+    GeomPrompt and Recovery exist, placed before the sweeps (the longest jobs left by then);
+    ``figures``: stream-eval draws its figure."""
     jobs = list(jobs)
     first_sweep = next((i for i, j in enumerate(jobs) if "/sweep" in j.key), len(jobs))
     for name in reversed(segmenters):
-        fit, stream = _routing_configs(name, demo, out, val_data, device)
+        fit, stream = _routing_configs(name, demo, out, val_data, device, figures)
         needs = (f"{name}/geomprompt", f"{name}/recovery")
         jobs.insert(first_sweep, Job(f"{name}/routing", routing_job, (fit, stream), needs))
     return jobs
@@ -200,6 +206,7 @@ def _routing_configs(
     out: str | os.PathLike,
     val_data: str | None,
     device: str = "auto",
+    figures: bool = True,
 ) -> tuple[Any, Any]:
     """The ``fit-router`` and ``stream-eval`` configs of segmenter ``name`` of the demo plan
     ``demo`` (router fitted on ``val_data``, else on scenes carved from train)."""
@@ -225,7 +232,9 @@ def _routing_configs(
         passes=1 if val_data else 4,  # 96 fresh scenes, or the few carved from train 4 times
         out=str(out / "runs" / name / "router"),
     )
-    stream = StreamEvalConfig(**common, router=fit.out, out=str(out / "stream" / name))
+    stream = StreamEvalConfig(
+        **common, router=fit.out, out=str(out / "stream" / name), figure=figures
+    )
     return fit, stream
 
 

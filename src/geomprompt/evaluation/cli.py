@@ -113,12 +113,15 @@ def _add_sweep(p: argparse.ArgumentParser) -> None:
 
 def run_sweep_config(cfg: SweepConfig) -> list[dict[str, Any]]:
     """Run (or resume) the sweep ``cfg`` describes; writes ``cfg.out``'s ``cells/``,
-    ``sweep.json``, ``sweep.csv``, ``config.yaml`` and (``figure``) ``robustness.png``."""
+    ``sweep.json``, ``sweep.csv``, ``config.yaml`` and (``figure``, with matplotlib)
+    ``robustness.png``: without matplotlib one line says the figure is skipped, first."""
     from geomprompt import checks, runtime
     from geomprompt.evaluation.sweep import run_sweep
+    from geomprompt.extras import figures_available
 
     checks.output_folder("--out", cfg.out)
     _check_inputs(cfg, "sweep", True)
+    draw = cfg.figure and figures_available("geomprompt sweep")
     with runtime.process_group(cfg.device) as info:
         options = evaluate_kwargs(cfg)
         for key in ("data", "segmenter", "segmenter_checkpoint"):
@@ -141,7 +144,7 @@ def run_sweep_config(cfg: SweepConfig) -> list[dict[str, Any]]:
             out = Path(cfg.out)
             write_config(cfg, out / "config.yaml")
             summary = [{k: v for k, v in r.items() if k != "confusion_matrix"} for r in rows]
-            if cfg.figure and any(r["corruption"] for r in summary):
+            if draw and any(r["corruption"] for r in summary):
                 from geomprompt.reports.figures import robustness_figure
 
                 robustness_figure(summary, out / "robustness.png")

@@ -113,6 +113,15 @@ class PredictConfig:
 
         return bool(self.inputs) and all(is_recording(Path(p)) for p in self.inputs)
 
+    def _check_extras(self) -> None:
+        """The optional packages the flags need, before any work (the one-line error names the
+        extra)."""
+        from geomprompt.extras import BACKEND_PACKAGES, require, require_all
+
+        require_all(BACKEND_PACKAGES.get(self.backend, ()), f"--backend {self.backend}")
+        if self.rerun is not None:
+            require("rerun", "--rerun")
+
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
@@ -129,6 +138,7 @@ class PredictConfig:
             raise ValueError(f"--rerun {self.rerun}: give a file name ending in .rrd")
         if self.prompt_graph is not None and self.backend == "torch":
             raise ValueError("--prompt-graph needs --backend onnxruntime or openvino")
+        self._check_extras()
         if self.route is not None:
             from geomprompt.routing.inference import check_route
 

@@ -17,6 +17,7 @@ def write_report(
     high_severity: float = 0.9,
     segmenter: str | None = None,
     max_rows: int = 4,
+    figures: bool = True,
 ) -> dict[str, Path]:
     """Write every table (``tables.md``, ``tables.tex``) and every figure the results allow
     (``robustness.png``, ``ablations.png``, ``qualitative.png``) into ``out``.
@@ -28,6 +29,7 @@ def write_report(
         high_severity: severities at or above this count as "high" in the recovery table.
         segmenter: the segmenter drawn in the figures (default: the first, DFormer first).
         max_rows: images in the qualitative grid.
+        figures: draw the figures (``False``: the tables only, e.g. without matplotlib).
 
     Returns:
         Name -> path of what was written.
@@ -52,6 +54,8 @@ def write_report(
     tex = "\n".join(t.to_latex() for t in built)
     written["tables.md"] = atomic_write(out / "tables.md", lambda p: p.write_text(md))
     written["tables.tex"] = atomic_write(out / "tables.tex", lambda p: p.write_text(tex))
+    if not figures:
+        return written
     if any(r.get("corruption") for r in results):
         written["robustness.png"] = figures.robustness_figure(
             results, out / "robustness.png", segmenter, metric

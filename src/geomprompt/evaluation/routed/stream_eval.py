@@ -165,11 +165,13 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
         return run_sequence_eval(cfg)
     from geomprompt.config import write_config
     from geomprompt.data import RGBDDataset
+    from geomprompt.extras import figures_available
     from geomprompt.routing.router import load_router
     from geomprompt.routing.scoring import oracle_routes
     from geomprompt.utils import write_json
 
     start = start_command(cfg, "stream-eval")
+    draw = cfg.figure and figures_available("geomprompt stream-eval")
     router = load_router(cfg.router)
     mods = load_routing(cfg)
     dataset = RGBDDataset(cfg.data, cfg.split)
@@ -184,7 +186,7 @@ def run_stream_eval(cfg: StreamEvalConfig) -> dict[str, Any]:
     out = Path(cfg.out)
     write_json(out / "stream.json", result)
     (out / "stream.md").write_text(stream_markdown(result) + "\n")
-    if cfg.figure:
+    if draw:
         from geomprompt.reports.stream_figure import stream_figure
 
         stream_figure(result, out / "stream.png")
