@@ -530,3 +530,16 @@ def test_alternatives_plans_the_fine_tunings_and_the_table(sun, tmp_path, capsys
 
 def official_keys(sun) -> dict[str, str]:
     return {"dformer": str(sun["dformer"]), "geminifusion": str(sun["gf"])}
+
+
+def test_encoder_weights_reach_every_prompt_training(sun, tmp_path, capsys) -> None:
+    # sabotage: the "encoder_weights" entry of the train overrides left out: no line had it
+    weights = tmp_path / "vit_small_patch16_224.pth"
+    argv = _argv(sun, tmp_path, "--print", "--encoder-weights", str(weights))
+    script = _script(capsys, argv).splitlines()
+    lines = [line for line in script if "geomprompt train " in line]
+    assert lines and all(f"--encoder-weights {weights}" in line for line in lines)
+    trained = [_parse(line)[1] for line in lines]
+    assert {c.method for c in trained} == {"geomprompt", "recovery"}
+    segmenters = [line for line in script if "train-segmenter" in line]
+    assert all("--encoder-weights" not in line for line in segmenters)

@@ -6,6 +6,7 @@ estimators name a corruption and its severity, and the validation images of ``--
 
 from __future__ import annotations
 
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -113,6 +114,27 @@ def test_every_route_runs_on_the_frames_corrupted_depth(frames):
     ]  # fmt: skip
     assert frames.cms.tolist() == expected
     assert [bool(d.any()) for d in frames.depths] == [c == "clean" for c in CONDITIONS]
+
+
+class _FramesWithReader(_Frames):
+    """:class:`_Frames` whose names say which process read them."""
+
+    def __getitem__(self, i: int) -> dict:
+        return {**super().__getitem__(i), "name": f"f{i}@{os.getpid()}"}
+
+
+def test_frames_read_on_worker_processes_are_the_same_frames(frames):
+    # sabotage: the DataLoader built with num_workers=0 whatever `workers` says: the frames
+    # were read in this process
+    conditions = [Condition(c, 1.0 if c == "missing" else 0.0) for c in CONDITIONS]
+    read = run_routes(
+        _FramesWithReader(), _Segmenter(), _GeomPrompt(), _Recovery(), make_protocol("single"),
+        conditions=conditions, progress=False, workers=2,
+    )  # fmt: skip
+    names, readers = zip(*(n.split("@") for n in read.names))
+    assert list(names) == frames.names and str(os.getpid()) not in readers
+    assert read.cms.tolist() == frames.cms.tolist()
+    assert [d.tolist() for d in read.depths] == [d.tolist() for d in frames.depths]
 
 
 def _router(policy: dict[str, str]) -> Router:

@@ -253,6 +253,7 @@ def overrides(
             "corruptions": list(SWEEP_CORRUPTIONS),
             "severity": ALTERNATIVES_SEVERITY,
             "progress": False,
+            "workers": _LOADER_WORKERS,
         },
         "segmenters": per_segmenter,
     }

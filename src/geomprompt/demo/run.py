@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from geomprompt.demo.plan import (
+    _LOADER_WORKERS,
     FULL,
     QUICK,
     SEGMENTERS,
@@ -224,6 +225,7 @@ def _routing_configs(
         "protocol": evaluation.protocol,
         "device": device,
         "progress": False,
+        "workers": _LOADER_WORKERS,
     }
     fit = FitRouterConfig(
         **common,

@@ -58,6 +58,11 @@ class ReproduceConfig:
         None, "da2-metric-indoor: local folder of Depth-Anything-V2-Metric-Indoor-Base-hf"
     )
     metric3d_onnx: str | None = option(None, "metric3d: the Metric3Dv2 ViT-S ONNX file")
+    encoder_weights: str | None = option(
+        None,
+        "a timm state-dict file of the pretrained ViT-S/16 every GeomPrompt and Recovery "
+        "training starts its encoder from (none: a random initialisation)",
+    )
     nproc_per_node: int = option(1, "processes per training run (>1: torchrun)")
     jobs: int = option(
         1,
@@ -95,7 +100,11 @@ def plan_from_config(cfg: ReproduceConfig, out: str | None = None):
     common = {"device": cfg.device, "precision": cfg.precision, "seed": cfg.seed}
     common["workers"] = cfg.workers
     overrides: dict[str, Any] = {
-        "train": {**common, "val_split": cfg.val_split},
+        "train": {
+            **common,
+            "val_split": cfg.val_split,
+            **({"encoder_weights": cfg.encoder_weights} if cfg.encoder_weights else {}),
+        },
         "eval": dict(common),
         "sweep": dict(common),
     }

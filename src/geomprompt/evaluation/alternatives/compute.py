@@ -145,7 +145,7 @@ def data_columns(
         stream = run_routes(
             dataset, mods.segmenter, mods.prompt, mods.recovery, mods.protocol,
             conditions=[columns[k] for _, k in frames], images=[i for i, _ in frames],
-            progress=False, **run,
+            progress=False, workers=cfg.workers, **run,
         )  # fmt: skip
         rows, _ = _frame_rows(stream, router)
         sensor = partial(sensor_cms, dataset, protocol=mods.protocol, **run)

@@ -16,6 +16,7 @@ from geomprompt.config import (
     seed_field,
     segmenter_checkpoint_field,
     segmenter_field,
+    workers_field,
 )
 from geomprompt.constants import EVAL_PROTOCOLS
 
@@ -73,6 +74,7 @@ class AlternativesConfig:
     seed: int = seed_field("evaluation seed: corruption draws, NMF bases (0: default)")
     device: str = device_field()
     precision: str = precision_field()
+    workers: int = workers_field()
     progress: bool = option(True, "progress bars")
     out: str | None = out_field("output folder (alternatives.json, alternatives.md, config.yaml)")
 
@@ -82,7 +84,7 @@ class AlternativesConfig:
 
         c.in_range(self, 0, 1, "severity")
         c.at_least(self, 1, "max_images")
-        c.at_least(self, 0, "seed")
+        c.at_least(self, 0, "seed", "workers")
         unknown = [k for k in self.corruptions if k not in CORRUPTIONS]
         if unknown:
             raise ValueError(

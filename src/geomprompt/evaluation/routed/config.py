@@ -16,6 +16,7 @@ from geomprompt.config import (
     seed_field,
     segmenter_checkpoint_field,
     segmenter_field,
+    workers_field,
 )
 from geomprompt.constants import EVAL_PROTOCOLS
 
@@ -49,13 +50,14 @@ class RoutingOptions:
     device: str = device_field()
     precision: str = precision_field()
     seed: int = seed_field("stream seed: conditions, corruption draws, NMF bases (0: default)")
+    workers: int = workers_field()
     progress: bool = option(True, "progress bars")
 
     def check(self) -> None:
         from geomprompt import checks as c
 
         c.at_least(self, 1, "max_images", "passes", "burst")
-        c.at_least(self, 0, "seed")
+        c.at_least(self, 0, "seed", "workers")
 
 
 @dataclass

@@ -85,12 +85,13 @@ def stream_of(
     images: Sequence[int],
     conditions: Sequence[Condition] | None = None,
 ) -> StreamFrames:
-    """:func:`run_routes` with the modules of :func:`load_routing` and ``cfg``'s seed, burst and
-    progress bar."""
+    """:func:`run_routes` with the modules of :func:`load_routing` and ``cfg``'s seed, burst,
+    progress bar and data-loader workers."""
     return run_routes(
         dataset, mods.segmenter, mods.prompt, mods.recovery, mods.protocol,
         conditions=conditions, images=images, seed=cfg.seed, burst=cfg.burst,
         device=mods.device, precision=mods.precision, progress=cfg.progress,
+        workers=cfg.workers,
     )  # fmt: skip
 
 
@@ -116,6 +117,31 @@ def frame_confusion(
     return confusion_matrix(scores.argmax(1)[0].cpu(), label, num_classes).numpy()
 
 
+class _ConditionedFrames(torch.utils.data.Dataset):
+    """Frame ``f`` of a stream: ``(image index, its (H,W) uint8 depth under the frame's
+    condition, the image's name, the protocol's transform of both)``."""
+
+    def __init__(
+        self, dataset: Any, frames: list[tuple[int, Condition]], seed: int, transform: Any
+    ) -> None:
+        self.dataset, self.frames, self.seed, self.transform = dataset, frames, seed, transform
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, f: int) -> tuple[int, np.ndarray, str, dict[str, Any]]:
+        index, cond = self.frames[f]
+        raw = self.dataset[index]
+        depth = apply_condition(np.asarray(raw["depth_u8"]), cond, index, self.seed)
+        item = self.transform({**raw, "depth_u8": depth})
+        return index, depth, str(raw.get("name", index)), item
+
+
+def _as_read(frame: Any) -> Any:
+    """The DataLoader's collate: the frame as its dataset returned it."""
+    return frame
+
+
 def run_routes(
     dataset: Any,
     segmenter: nn.Module,
@@ -130,6 +156,7 @@ def run_routes(
     device: torch.device | str = "cpu",
     precision: str = "fp32",
     progress: bool = True,
+    workers: int = 0,
 ) -> StreamFrames:
     """Run the three routes on every frame of a stream over ``dataset``.
 
@@ -144,7 +171,9 @@ def run_routes(
         burst: mean run length of the conditions (when ``conditions`` is not given).
         device, precision: where and how the models run (``precision`` resolved).
         progress: a progress bar.
+        workers: DataLoader processes that read and condition the frames (0: this process).
     """
+    from torch.utils.data import DataLoader
     from tqdm import tqdm
 
     dev = runtime.resolve_device(device)
@@ -162,14 +191,12 @@ def run_routes(
     seconds = dict.fromkeys(ROUTES, 0.0)
     cached: dict[int, np.ndarray] = {}  # GeomPrompt ignores the depth: once per image
     fork = [dev] if dev.type == "cuda" else []
-    frames = list(zip(images, conditions))
-    bar = tqdm(frames, desc="stream", disable=not progress, leave=False)
-    for f, (index, cond) in enumerate(bar):
-        raw = dataset[index]
-        depth = apply_condition(np.asarray(raw["depth_u8"]), cond, index, seed)
+    frames = _ConditionedFrames(dataset, list(zip(images, conditions)), seed, transform)
+    loader = DataLoader(frames, batch_size=None, num_workers=workers, collate_fn=_as_read)
+    bar = tqdm(loader, desc="stream", disable=not progress, leave=False)
+    for f, (index, depth, name, item) in enumerate(bar):
         depths.append(depth)
-        names.append(str(raw.get("name", index)))
-        item = transform({**raw, "depth_u8": depth})
+        names.append(name)
         rgb = item["rgb"][None].to(dev)
         d = item["depth"][None].to(dev)
         for r, route in enumerate(ROUTES):
