@@ -361,3 +361,44 @@ def test_input_scale_recovery_still_starts_as_identity():
     with torch.no_grad():
         _, _, raw = model.forward_u8(_rgb(1, 32, 48), depth_u8)
     torch.testing.assert_close(raw, depth_u8.float().expand(-1, 3, -1, -1), rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    ("name", "method", "wrap"),
+    [
+        ("geomprompt_vits16", "geomprompt", "model"),
+        ("geomprompt_recovery_vits16", "recovery", None),
+    ],
+)
+def test_the_authors_pth_prompt_checkpoints_load(tmp_path, name, method, wrap):
+    # sabotage: load_prompt without its .pth branch said "is not a geomprompt checkpoint";
+    # the method read as geomprompt always (no depth_encoder test) failed the Recovery case
+    from geomprompt.models import create_model
+    from geomprompt.models.io import CheckpointError, PromptMethodError, load_prompt
+
+    torch.manual_seed(0)
+    tiny = {"encoder": "vit_tiny_patch16_224", "image_size": 64, "residual_scale": 33.0}
+    model = create_model(name, **tiny).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.05)
+    state = {f"module.{k}": v for k, v in model.state_dict().items()}  # as DataParallel saved it
+    path = tmp_path / "authors.pth"
+    torch.save({wrap: state, "epoch": 299} if wrap else state, path)
+    loaded = load_prompt(path)
+    assert loaded.method == method and loaded.segmenter is None
+    assert loaded.info["prompt_checkpoint"] == str(path)
+    module = loaded.module
+    assert module.model_kwargs["encoder"] == "vit_tiny_patch16_224"
+    assert module.model_kwargs["image_size"] == 64
+    assert float(module.residual_scale) == 33.0
+    rgb = torch.randn(1, 3, 32, 48)
+    args = (rgb,) if method == "geomprompt" else (rgb, torch.randn(1, 3, 32, 48))
+    with torch.no_grad():
+        assert torch.equal(module(*args)[0], model(*args)[0])
+    other = "recovery" if method == "geomprompt" else "geomprompt"
+    with pytest.raises(PromptMethodError, match="pass it as"):
+        load_prompt(path, other)
+    torch.save({"model": {"backbone.weight": torch.zeros(2)}}, tmp_path / "seg.pth")
+    with pytest.raises(CheckpointError, match="holds no GeomPrompt module"):
+        load_prompt(tmp_path / "seg.pth")

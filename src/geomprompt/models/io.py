@@ -333,7 +333,8 @@ def load_prompt(
 
     Args:
         checkpoint: a checkpoint folder, its ``model.safetensors``, a ``geomprompt train`` run
-            folder, or an already built prompt module.
+            folder, the authors' ``.pth`` file (:mod:`geomprompt.models.authors`), or an
+            already built prompt module.
         method: ``"geomprompt"`` or ``"recovery"`` to insist on one (``None``: either).
         segmenter: the frozen segmenter's registered name; a checkpoint trained for another
             one is refused (``None``: no check).
@@ -365,6 +366,16 @@ def load_prompt(
             f"{flag} {checkpoint} does not exist (a checkpoint folder, its {WEIGHTS_NAME} or a "
             "`geomprompt train` run folder)"
         )
+    from geomprompt.models.authors import is_authors_file, load_authors_prompt
+
+    if is_authors_file(checkpoint):  # the authors' .pth: what it holds is read from its keys
+        module, found, kwargs = load_authors_prompt(checkpoint)
+        if method is not None and found != method:
+            raise _method_error(str(checkpoint), found, method)
+        variant, options = prompt_variant(None, kwargs)
+        info = {"prompt_checkpoint": str(checkpoint), "prompt_variant": variant,
+                "prompt_options": options}  # fmt: skip
+        return PromptCheckpoint(module, found, None, info, {})
     directory = resolve_checkpoint_dir(checkpoint)
     config = _config_in(directory)
     found = checkpoint_method(config)
