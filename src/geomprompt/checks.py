@@ -269,6 +269,23 @@ def checkpoints_in_use(cfg: Any, command: str) -> None:
             checkpoint_kind(cfg, name, command)
 
 
+def segmenter_of(cfg: Any) -> None:
+    """Set ``cfg.segmenter`` when it is not given: the model ``cfg.segmenter_checkpoint``
+    records, else the segmenter its prompt checkpoints were trained for
+    (:func:`geomprompt.models.io.segmenter_name`); a given name that contradicts the
+    checkpoint is refused. A missing checkpoint is left to the loader."""
+    from geomprompt.models.io import segmenter_name
+
+    checkpoint = getattr(cfg, "segmenter_checkpoint", None)
+    if checkpoint is not None and not Path(checkpoint).exists():
+        raise FileNotFoundError(
+            f"--segmenter-checkpoint {checkpoint} does not exist (an official DFormer/"
+            "GeminiFusion file, one of our checkpoints, or a run folder)"
+        )
+    prompts = [getattr(cfg, n, None) for n in ("prompt_checkpoint", "recovery_checkpoint")]
+    cfg.segmenter = segmenter_name(cfg.segmenter, checkpoint, *prompts)
+
+
 def checkpoint_kind(cfg: Any, name: str, command: str) -> None:
     """A checkpoint of ours given to the field ``name`` of ``cfg`` is the kind that field takes
     (a segmenter's weights, a GeomPrompt or a GeomPrompt-Recovery module); else a

@@ -123,6 +123,14 @@ def workers_field(**kw: Any) -> Any:
     return option(2, "data-loader worker processes", **kw)
 
 
+#: ``--segmenter`` of the commands that read it from the checkpoints when it is not given.
+RECORDED = (
+    "frozen segmenter, a registered name, e.g. dformer_base (`geomprompt models`); none: the "
+    "model --segmenter-checkpoint records (ours), else the one the prompt checkpoint was "
+    "trained for; an official .pth needs it"
+)
+
+
 def segmenter_field(required: bool = False, help: str = "", **kw: Any) -> Any:
     """``--segmenter``: a registered frozen segmenter (``geomprompt models``)."""
     text = help or "frozen segmenter: a registered name, e.g. dformer_base (`geomprompt models`)"

@@ -37,6 +37,7 @@ def _check_inputs(cfg: EvalOptions, command: str, reads_depth: bool) -> None:
 
     check_config(cfg)
     checks.checkpoints_in_use(cfg, command)
+    checks.segmenter_of(cfg)
     if reads_depth and isinstance(cfg.data, str) and Path(cfg.data).is_dir():
         from geomprompt.data import RGBDDataset
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from geomprompt.config import (
+    RECORDED,
     data_field,
     device_field,
     option,
@@ -36,7 +37,7 @@ class EvalOptions:
     """What every evaluation takes: the data, the frozen segmenter and the protocol."""
 
     data: str | None = data_field()
-    segmenter: str | None = segmenter_field(required=True)
+    segmenter: str | None = segmenter_field(help=RECORDED)
     segmenter_checkpoint: str | None = segmenter_checkpoint_field(required=True)
     protocol: str | None = option(
         None,

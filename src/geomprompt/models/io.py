@@ -114,18 +114,39 @@ def _config_in(directory: Path) -> dict[str, Any]:
     return config
 
 
-def segmenter_name(name: str | None, checkpoint: str | os.PathLike | None) -> str:
-    """``name``, or the model one of our segmenter checkpoints records when ``name`` is
-    ``None`` (official files record none: then the name is required)."""
+def segmenter_name(
+    name: str | None,
+    checkpoint: str | os.PathLike | None,
+    *prompts: str | os.PathLike | nn.Module | None,
+) -> str:
+    """The frozen segmenter's registered name (``--segmenter``): ``name``; else the model one
+    of our segmenter checkpoints records; else the segmenter one of our ``prompts`` checkpoints
+    was trained for (official files record none: then the name is required). A ``name`` that
+    contradicts what ``checkpoint`` records is refused."""
+    recorded = None
+    if checkpoint is not None and is_geomprompt_checkpoint(checkpoint):
+        config = read_config(checkpoint)
+        recorded = str(config["model"]) if checkpoint_method(config) is None else None
     if name is not None:
+        if recorded is not None and recorded != name:
+            raise CheckpointError(
+                f"--segmenter {name}, but {checkpoint} holds a {recorded} checkpoint: drop "
+                "--segmenter (it is read from the checkpoint) or pass a checkpoint of "
+                f"{name}"
+            )
         return name
-    if checkpoint is None or not is_geomprompt_checkpoint(checkpoint):
-        raise CheckpointError(
-            f"name the segmenter (e.g. segmenter='dformer_base', --segmenter dformer_base) for "
-            f"{checkpoint or 'random weights'}: only this package's own checkpoints record "
-            "which model they hold"
-        )
-    return str(read_config(checkpoint)["model"])
+    if recorded is not None:
+        return recorded
+    for prompt in prompts:
+        if isinstance(prompt, (str, os.PathLike)) and is_geomprompt_checkpoint(prompt):
+            trained_for = read_config(prompt).get("segmenter")
+            if trained_for:
+                return str(trained_for)
+    raise CheckpointError(
+        f"name the segmenter (e.g. segmenter='dformer_base', --segmenter dformer_base) for "
+        f"{checkpoint or 'random weights'}: only this package's own checkpoints record "
+        "which model they hold"
+    )
 
 
 def depth_encoding(checkpoint: str | os.PathLike | None) -> str | None:

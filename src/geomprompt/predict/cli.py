@@ -87,6 +87,7 @@ def _check_inputs(cfg: PredictConfig) -> list[Any]:
         checks.output_folder("--out", cfg.out)
     jobs = list(input_jobs(list(cfg.inputs), cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
+    checks.segmenter_of(cfg)
     recording = _recording_outputs(cfg, jobs)
     _check_depth_files(cfg, jobs)
     reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale)

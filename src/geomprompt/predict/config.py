@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geomprompt.config import (
+    RECORDED,
     device_field,
     option,
     out_field,
@@ -32,7 +33,7 @@ class PredictConfig:
         positional=True,
         metavar="INPUT",
     )
-    segmenter: str | None = segmenter_field(required=True)
+    segmenter: str | None = segmenter_field(help=RECORDED)
     segmenter_checkpoint: str | None = segmenter_checkpoint_field(required=True)
     prompt_checkpoint: str | None = prompt_checkpoint_field(
         help="GeomPrompt checkpoint: segments the inputs given without depth"

@@ -55,6 +55,9 @@ def _check_run(cfg: TrainConfig, command: str, resume: bool, force: bool) -> boo
 
     check_config(cfg)
     own_output(cfg)  # what the command line checked, for library calls too
+    if isinstance(cfg, PromptTrainConfig):
+        checks.checkpoints_in_use(cfg, command)
+        checks.segmenter_of(cfg)
     _check_segmenter(cfg.segmenter)
     checks.output_folder("--out", cfg.out)
     if _restartable(cfg.out, resume, force):
@@ -192,13 +195,11 @@ def _check_encoder_weights(path: str, encoder: str, image_size: int) -> None:
 
 def train_prompt(cfg: PromptTrainConfig, resume: bool = False, force: bool = False) -> dict:
     """Train GeomPrompt / GeomPrompt-Recovery; returns the run summary."""
-    from geomprompt.checks import checkpoints_in_use
     from geomprompt.training.loop import fit
     from geomprompt.training.tasks import PromptTask
 
-    force = _check_run(cfg, "train", resume, force)
+    force = _check_run(cfg, "train", resume, force)  # with the checkpoints and --segmenter
     _check_encoder(cfg)
-    checkpoints_in_use(cfg, "train")
     return fit(PromptTask(), apply_ablation(cfg), resume=resume, force=force)
 
 

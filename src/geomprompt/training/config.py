@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from geomprompt.config import (
+    RECORDED,
     data_field,
     device_field,
     option,
@@ -91,6 +92,7 @@ class TrainConfig:
 class PromptTrainConfig(TrainConfig):
     """``geomprompt train``: GeomPrompt or GeomPrompt-Recovery against a frozen segmenter."""
 
+    segmenter: str | None = segmenter_field(help=RECORDED)
     segmenter_checkpoint: str | None = segmenter_checkpoint_field(required=True)
     method: str = _f(
         "geomprompt",
