@@ -163,8 +163,9 @@ def test_eval_config_is_evaluate_s_signature():
     params = inspect.signature(evaluate).parameters
     cli_only = {"out", "config", "force"}
     # deliberate: the library reads images in-process unless asked (a notebook or the demo's
-    # one-thread jobs should not spawn loader processes); the command's default is 2
-    own_default = {"workers"}
+    # one-thread jobs should not spawn loader processes); the command's default is 2. The
+    # command reads --segmenter from the checkpoint when it is not given; evaluate() takes it
+    own_default = {"workers", "segmenter"}
     for f in dataclasses.fields(EvalConfig):
         if f.name in cli_only:
             continue
