@@ -186,6 +186,7 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
     bench = extra["bench"]
     skipped = [line for line in bench["err"].splitlines() if "da2_vits" in line]
     assert len(skipped) == 1 and '".[baselines]"' in skipped[0], bench["err"]
+    assert bench["err"].index("skipping da2_vits") < bench["err"].index("building geomprompt")
     assert bench["report"]["models"]["geomprompt"]["latency_ms"]["median"] > 0
     assert "da2_vits" in bench["report"]["skipped"] and "da2_vits" not in bench["report"]["models"]
     # sabotage: gpu_check's skip removed: da2 rows were errors (before: UnboundLocalError).
@@ -195,3 +196,15 @@ def test_core_commands_run_and_the_others_name_their_extra(tmp_path):
         assert '".[baselines]"' in rows[key]["skipped"] and "error" not in rows[key], rows[key]
     for key in ("geomprompt", "geomprompt_recovery", "dformer_base", "geminifusion_mit_b3"):
         assert rows[key]["eager_ms"] > 0 and "error" not in rows[key], rows[key]
+
+
+def test_bench_leaves_out_the_default_fast_paths_whose_packages_are_missing(monkeypatch):
+    # sabotage: _installed_paths keeping every name: the onnxruntime / OpenVINO paths stayed
+    from geomprompt.benchmark.bench import _installed_paths
+
+    for name in ("onnx", "onnxruntime", "openvino", "nncf"):
+        monkeypatch.setitem(sys.modules, name, None)
+    said: list[str] = []
+    names = ["eager_fp32", "channels_last", "onnxruntime", "openvino_int8"]
+    assert _installed_paths(names, said.append) == ["eager_fp32", "channels_last"]
+    assert len(said) == 2 and all('".[deploy]"' in line for line in said), said

@@ -58,6 +58,8 @@ class BenchRun:
         entries: the built rows.
         skipped: rows that could not be built, with the reason.
         models: the report's per-row records.
+        fast_paths: the prompt paths to try (``--fast-paths``, else those of the device whose
+            packages are installed).
         fast_fns / fast_report: the prompt's fast paths (None: failed to build) and their infos.
     """
 
@@ -70,6 +72,7 @@ class BenchRun:
     entries: dict[str, Entry] = field(default_factory=dict)
     skipped: dict[str, str] = field(default_factory=dict)
     models: dict[str, dict[str, Any]] = field(default_factory=dict)
+    fast_paths: list[str] = field(default_factory=list)
     fast_fns: dict[str, PromptFn | None] = field(default_factory=dict)
     fast_report: dict[str, dict[str, Any]] = field(default_factory=dict)
     agreement_segmenter: str | None = None
@@ -175,13 +178,18 @@ def build_rows(run: BenchRun, say: Say) -> None:
     wanted = list(dict.fromkeys(run.cfg.models))
     if run.wants_fast_paths and "geomprompt" not in wanted:
         wanted.insert(0, "geomprompt")
-    for key in wanted:
-        if key == "geomprompt_fastest":
-            continue
+    for key in wanted:  # the rows whose extra is missing, said before anything is built
         missing = missing_of(_ROW_PACKAGES.get(key, ()), f"the bench row {key}")
         if missing is not None:
             say(f"skipping {key}: {missing}")
             run.skipped[key] = missing
+    if run.wants_fast_paths:
+        cfg = run.cfg
+        run.fast_paths = list(cfg.fast_paths) or _installed_paths(
+            list_fast_paths(run.device.type, compile=cfg.compile), say
+        )
+    for key in wanted:
+        if key == "geomprompt_fastest" or key in run.skipped:
             continue
         h, w = run.sizes[key]
         say(f"building {key} at {h}x{w}")
@@ -226,9 +234,7 @@ def try_fast_paths(run: BenchRun, say: Say) -> None:
     from geomprompt.benchmark.compare import evaluate_fast_paths
 
     cfg = run.cfg
-    names = list(cfg.fast_paths) or _installed_paths(
-        list_fast_paths(run.device.type, compile=cfg.compile), say
-    )
+    names = run.fast_paths
     segs = _agreement_segmenters(run)
     run.agreement_segmenter = ", ".join(segs)
     gp = run.entries["geomprompt"]
