@@ -169,7 +169,7 @@ def stream_options(cfg: AlternativesConfig) -> SimpleNamespace:
     ``stream-eval`` config, from ``cfg`` (the sequences carry their own conditions: no burst)."""
     return SimpleNamespace(
         split=cfg.split, max_images=cfg.max_images, seed=cfg.seed, burst=1.0,
-        progress=cfg.progress,
+        progress=cfg.progress, workers=cfg.workers,
     )  # fmt: skip
 
 
