@@ -90,6 +90,7 @@ def _check_inputs(cfg: PredictConfig) -> tuple[list[Any], list[Path]]:
     inputs = list(cfg.inputs) + ([f"camera:{cfg.camera}"] if cfg.camera is not None else [])
     jobs = list(input_jobs(inputs, cfg.depth))  # check every input before loading models
     checks.checkpoints_in_use(cfg, "predict")
+    checks.segmenter_of(cfg)
     recording = _recording_outputs(cfg, jobs)
     if cfg.depth_format is not None and not any(depth for _, _, depth in jobs):
         raise ValueError(

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from geomprompt.config import (
+    RECORDED,
     device_field,
     option,
     out_field,
@@ -31,7 +32,7 @@ class PredictConfig:
         positional=True,
         metavar="INPUT",
     )
-    segmenter: str | None = segmenter_field(required=True)
+    segmenter: str | None = segmenter_field(help=RECORDED)
     segmenter_checkpoint: str | None = segmenter_checkpoint_field(required=True)
     prompt_checkpoint: str | None = prompt_checkpoint_field(
         help="GeomPrompt checkpoint: segments the inputs given without depth"
@@ -151,6 +152,15 @@ class PredictConfig:
             p == "realsense" or is_recording(Path(p)) for p in self.inputs
         )
 
+    def _check_extras(self) -> None:
+        """The optional packages the flags need, before any work (the one-line error names the
+        extra)."""
+        from geomprompt.extras import BACKEND_PACKAGES, require, require_all
+
+        require_all(BACKEND_PACKAGES.get(self.backend, ()), f"--backend {self.backend}")
+        if self.rerun is not None:
+            require("rerun", "--rerun")
+
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
         from geomprompt import checks as c
@@ -177,6 +187,7 @@ class PredictConfig:
             )
         if self.prompt_graph is not None and self.backend == "torch":
             raise ValueError("--prompt-graph needs --backend onnxruntime or openvino")
+        self._check_extras()
         if self.route is not None:
             from geomprompt.routing.inference import check_route
 

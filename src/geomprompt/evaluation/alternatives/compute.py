@@ -145,7 +145,7 @@ def data_columns(
         stream = run_routes(
             dataset, mods.segmenter, mods.prompt, mods.recovery, mods.protocol,
             conditions=[columns[k] for _, k in frames], images=[i for i, _ in frames],
-            progress=False, **run,
+            progress=False, workers=cfg.workers, **run,
         )  # fmt: skip
         rows, _ = _frame_rows(stream, router)
         sensor = partial(sensor_cms, dataset, protocol=mods.protocol, **run)
@@ -169,7 +169,7 @@ def stream_options(cfg: AlternativesConfig) -> SimpleNamespace:
     ``stream-eval`` config, from ``cfg`` (the sequences carry their own conditions: no burst)."""
     return SimpleNamespace(
         split=cfg.split, max_images=cfg.max_images, seed=cfg.seed, burst=1.0,
-        progress=cfg.progress,
+        progress=cfg.progress, workers=cfg.workers,
     )  # fmt: skip
 
 
