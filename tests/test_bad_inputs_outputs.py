@@ -25,7 +25,7 @@ def _bag_folder(folder: Path) -> Path:
     folder.parent.mkdir(parents=True)
     with Writer(folder, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         conn = writer.add_connection("/c/image_raw", "sensor_msgs/msg/Image", typestore=ts)
-        for stamp, fields in rgbd_streams(3)["/cam/color/image_raw"]:
+        for stamp, fields, *_ in rgbd_streams(3)["/cam/color/image_raw"]:
             sec, nsec = divmod(stamp, 1_000_000_000)
             hdr = t["std_msgs/msg/Header"](
                 stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec), frame_id="cam"

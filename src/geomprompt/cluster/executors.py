@@ -232,6 +232,8 @@ class Submitit:
             return None
         tasks = range(int(record.get("tasks", 1)))
         found = executor.job_class(folder=folder, job_id=record["job_id"], tasks=tasks)
+        if found.paths.result_pickle.exists():  # it ended (SLURM may still say COMPLETING)
+            return None
         return found if found.state.upper().split()[0] in _LIVE else None
 
     def wait(self, handles: Sequence[Handle]) -> None:
