@@ -131,6 +131,7 @@ def verdict_markdown(outcome: Any, caption: str = "") -> str:
         f"Verdict: **{h.get('verdict', '?')}** (looks {h.get('kind', '?')}, severity "
         f"{float(h.get('severity', 0)):.2f}; estimator {h.get('estimator', '?')}) - "
         f"{h.get('reason', '')}",
+        *(["", f"Why: {health['why']}"] if health.get("why") else []),
         "",
         "| route | expected mIoU (router) | mIoU on this frame |",
         "|---|---|---|",

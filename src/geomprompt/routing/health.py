@@ -200,7 +200,8 @@ def _f(features: np.ndarray, name: str) -> float:
 
 
 #: Rule thresholds of :class:`StatsHealth`: :meth:`StatsHealth.calibrate` on 100 clean 96x128
-#: maps of ``geomprompt synth --seed 1`` (``fit-router`` calibrates them on the caller's own).
+#: maps of ``geomprompt synth --seed 1`` rendered without the sensor's holes (``fit-router``
+#: calibrates them on the caller's own maps, holes and all).
 DEFAULT_THRESHOLDS: dict[str, float] = {
     "noise_log": 0.14,
     "level_gap_log": 1.0,
