@@ -76,6 +76,7 @@ def test_the_route_never_contradicts_the_expected_miou_it_prints(
             assert f"{r} {v:.2f}" in choice.reason
     else:
         assert "no validation frame like this one" in choice.reason
+    assert "an unfitted policy" in RoutePolicy({}).choose(kind, severity, available).reason
 
 
 def test_a_lead_below_the_margin_stays_on_the_sensor_and_says_so():

@@ -215,9 +215,10 @@ class RoutePolicy:
             return RouteChoice(best, expected, f"{best}: highest; {shown}")
         t_rec, t_gp = self.thresholds.get(kind, (0.3, 1.01))
         choice = ROUTES[int(_by_thresholds(s, t_rec, t_gp))]
+        what = "no validation frame like this one" if self.expected else "an unfitted policy"
         why = (
-            f"no validation frame like this one ({kind} at severity {s:.2f}): the thresholds "
-            f"{t_rec:g} / {t_gp:g} give {choice}"
+            f"{what} ({kind} at severity {s:.2f}): the thresholds {t_rec:g} / {t_gp:g} give "
+            f"{choice}"
         )
         if choice not in opts:
             order = [r for r in ("recovery", "geomprompt", "sensor") if r in opts]
