@@ -364,8 +364,8 @@ def test_input_scale_is_resolved_against_the_frame_size():
     assert model.scale_for((480, 640)) == 1 and model.scale_for((128, 160)) == 1
     assert geomprompt_vits16(input_scale=4, scale_size=128, **TINY).scale_for((192, 256)) == 2
     # without scale_size (checkpoints from before it): image_size // input_scale, the demo's rule
-    old = geomprompt_vits16(encoder="vit_tiny_patch16_224", image_size=256, input_scale=2)
-    assert old.scale_for((96, 128)) == 2 and old.scale_for((480, 640)) == 1
+    old = geomprompt_vits16(input_scale=2, **TINY)  # image_size 64: trained at 32 on a side
+    assert old.scale_for((24, 32)) == 2 and old.scale_for((480, 640)) == 1
     seen = []
 
     def tokens(x: torch.Tensor) -> torch.Tensor:  # what the ViT is fed, without its cost

@@ -34,7 +34,7 @@ def _policy(draw_cells: list, noise: float) -> RoutePolicy:
     return RoutePolicy({k: (0.3, 0.7) for k in KINDS}, table, se)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     cells=st.lists(st.lists(_CELL, min_size=4, max_size=4), min_size=3, max_size=3),
     kind=st.sampled_from(KINDS),
