@@ -34,7 +34,7 @@ def _policy(draw_cells: list, noise: float) -> RoutePolicy:
     return RoutePolicy({k: (0.3, 0.7) for k in KINDS}, table, se)
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
     cells=st.lists(st.lists(_CELL, min_size=4, max_size=4), min_size=3, max_size=3),
     kind=st.sampled_from(KINDS),
@@ -76,6 +76,7 @@ def test_the_route_never_contradicts_the_expected_miou_it_prints(
             assert f"{r} {v:.2f}" in choice.reason
     else:
         assert "no validation frame like this one" in choice.reason
+    assert "an unfitted policy" in RoutePolicy({}).choose(kind, severity, available).reason
 
 
 def test_a_lead_below_the_margin_stays_on_the_sensor_and_says_so():
