@@ -361,7 +361,9 @@ def test_stream_eval_sequences_bad_input(seqs, models, tmp_path, capsys):
     base = ["stream-eval", "--segmenter", "dformer_tiny", "--segmenter-checkpoint",
             str(models / "seg"), "--prompt-checkpoint", str(models / "prompt"),
             "--recovery-checkpoint", str(models / "rec"), "--out", str(tmp_path / "o")]  # fmt: skip
-    for extra, words in ((["--sequences", str(tmp_path)], "no sequences.json"),
+    empty = tmp_path / "empty"  # beside --out: an output never lies inside an input
+    empty.mkdir()
+    for extra, words in ((["--sequences", str(empty)], "no sequences.json"),
                          (["--sequences", str(seqs), "--data", str(seqs)], "give one"),
                          ([], "--data is required")):  # fmt: skip
         assert main([*base, *extra]) == 2

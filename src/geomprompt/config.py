@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import re
 import types
 import typing
@@ -25,6 +24,9 @@ from pathlib import Path
 from typing import Any, Union, get_args, get_origin
 
 import yaml
+
+from geomprompt.names import dump_header, flag
+from geomprompt.outputs import writable
 
 __all__ = [
     "add_config_arguments",
@@ -168,11 +170,6 @@ def recovery_checkpoint_field(required: bool = False, help: str = "", **kw: Any)
 
 
 # ------------------------------------------------------------------------------ flags
-def flag(name: str) -> str:
-    """A field name as its flag: ``batch_size`` -> ``--batch-size``."""
-    return "--" + name.replace("_", "-")
-
-
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
@@ -407,8 +404,6 @@ def _typed_value(path: Path, key: str, value: Any, kind: type, item: type | None
     return value
 
 
-#: The first line of every ``config.yaml`` written here: which command's settings it holds.
-_HEADER = "# geomprompt {command}: the resolved settings (a --config file for it)\n"
 _HEADER_RE = re.compile(r"# geomprompt ([\w.-]+): the resolved settings")
 
 
@@ -417,11 +412,6 @@ def command_of(cls: type) -> str:
     docstring (which starts with ````geomprompt CMD````); the class name for other classes."""
     found = re.match(r"\s*``geomprompt ([\w-]+)", cls.__dict__.get("__doc__") or "")
     return found.group(1) if found else cls.__name__
-
-
-def dump_header(command: str) -> str:
-    """The first line of the ``config.yaml`` of ``command`` (:func:`dump_yaml`)."""
-    return _HEADER.format(command=command)
 
 
 def dump_yaml(cfg: Any) -> str:
@@ -470,8 +460,6 @@ _FOLDER_KINDS = (
     ("a training run folder (best/, last/)", ("best", "last", ".last.old"), ("train", "train-segmenter")),
     ("a dataset folder (RGB/, Depth/, train.txt)", ("RGB", "train.txt", "test.txt"), ("synth",)),
 )  # fmt: skip
-#: Room left in a file name for what is written beside an output (``.config.yaml``, ...).
-_NAME_ROOM = 20
 
 
 def own_output(cfg: Any) -> None:
@@ -505,57 +493,6 @@ def own_output(cfg: Any) -> None:
     from geomprompt.outputs import check_outputs
 
     check_outputs(cfg, command)
-
-
-def writable(flag_name: str, path: str | os.PathLike) -> None:
-    """``path`` (a file or folder to write, existing or not) can be created: each name in it
-    fits the file system and the nearest existing folder above it (or ``path``) is writable;
-    else a ``ValueError`` naming ``flag_name``."""
-    p = Path(path)
-    existing = next((c for c in (p, *p.parents) if _exists(c)), Path("."))
-    folder = existing if existing.is_dir() else existing.parent
-    try:
-        name_max = os.pathconf(folder, "PC_NAME_MAX")
-    except (OSError, ValueError):
-        name_max = 255
-    for part in p.parts:
-        room = _NAME_ROOM if part == p.name else 0
-        if len(part.encode()) + room > name_max:
-            raise ValueError(
-                f"{flag_name}: the name {part[:40]}... is {len(part.encode())} bytes, longer "
-                f"than the {name_max - room} this file system allows here: choose a shorter name"
-            )
-    if existing.is_file():
-        ok = os.access(existing, os.W_OK)
-    else:
-        ok = _can_create_in(existing)
-    if not ok:
-        raise ValueError(
-            f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
-            "no permission): choose a folder you can write to"
-        )
-
-
-def _exists(path: Path) -> bool:
-    """``path.exists()``, ``False`` for a name the file system refuses (too long)."""
-    try:
-        return path.exists()
-    except OSError:
-        return False
-
-
-def _can_create_in(folder: Path) -> bool:
-    """Whether a file can be created in ``folder`` (tried, as permissions alone do not say
-    it for read-only file systems or root)."""
-    import tempfile
-
-    try:
-        fd, name = tempfile.mkstemp(prefix=".geomprompt-write-test-", dir=folder)
-    except OSError:
-        return False
-    os.close(fd)
-    os.unlink(name)
-    return True
 
 
 def _same(a: Any, b: Any) -> bool:

@@ -29,7 +29,7 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from geomprompt.config import dump_header
+from geomprompt.names import dump_header, flag
 
 __all__ = [
     "WRITES",
@@ -103,7 +103,6 @@ def _values(value: Any) -> list[str]:
 def input_paths(cfg: Any) -> list[tuple[str, Path]]:
     """``(flag, path)`` of every existing file or folder ``cfg`` reads (:data:`INPUT_FIELDS`
     and the ``*_checkpoint`` fields); a name that is no path (a model name) is left out."""
-    from geomprompt.config import flag
 
     found = []
     for f in dataclasses.fields(cfg):
@@ -161,7 +160,6 @@ def run_folder_above(path: str | os.PathLike) -> Path | None:
 def check_outputs(cfg: Any, command: str) -> None:
     """Rules 1-3 for ``cfg``'s outputs (:data:`OUTPUT_FIELDS`) as the command ``command`` is
     about to write them; a ``ValueError`` or ``FileExistsError`` naming the output."""
-    from geomprompt.config import flag
 
     outs = [
         (flag(name), value)
@@ -221,8 +219,6 @@ def claim(paths: Iterable[Path], force: bool, flag_name: str = "--out") -> None:
 def in_folder(flag_name: str, path: Path) -> None:
     """The file ``path`` can be created now: its folder exists and is writable, and it is not
     itself a folder; else a ``ValueError`` naming ``flag_name``."""
-    from geomprompt.config import writable
-
     folder = path.parent
     if path.is_dir():
         raise ValueError(f"{flag_name} {path} is a folder; expected a file name to write")
@@ -254,3 +250,58 @@ def removed_on_failure(
             elif os.path.lexists(p):
                 p.unlink()
         raise
+
+
+#: Room left in a file name for what is written beside an output (``.config.yaml``, ...).
+_NAME_ROOM = 20
+
+
+def writable(flag_name: str, path: str | os.PathLike) -> None:
+    """``path`` (a file or folder to write, existing or not) can be created: each name in it
+    fits the file system and the nearest existing folder above it (or ``path``) is writable;
+    else a ``ValueError`` naming ``flag_name``."""
+    p = Path(path)
+    existing = next((c for c in (p, *p.parents) if _exists(c)), Path("."))
+    folder = existing if existing.is_dir() else existing.parent
+    try:
+        name_max = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    for part in p.parts:
+        room = _NAME_ROOM if part == p.name else 0
+        if len(part.encode()) + room > name_max:
+            raise ValueError(
+                f"{flag_name}: the name {part[:40]}... is {len(part.encode())} bytes, longer "
+                f"than the {name_max - room} this file system allows here: choose a shorter name"
+            )
+    if existing.is_file():
+        ok = os.access(existing, os.W_OK)
+    else:
+        ok = _can_create_in(existing)
+    if not ok:
+        raise ValueError(
+            f"{flag_name} {p}: {existing} is not writable (read-only folder or file system, or "
+            "no permission): choose a folder you can write to"
+        )
+
+
+def _exists(path: Path) -> bool:
+    """``path.exists()``, ``False`` for a name the file system refuses (too long)."""
+    try:
+        return path.exists()
+    except OSError:
+        return False
+
+
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried, as permissions alone do not say
+    it for read-only file systems or root)."""
+    import tempfile
+
+    try:
+        fd, name = tempfile.mkstemp(prefix=".geomprompt-write-test-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(name)
+    return True

@@ -89,21 +89,21 @@ def _check_inputs(cfg: PredictConfig) -> tuple[list[Any], list[Path]]:
         checks.output_folder("--out", cfg.out)
     inputs = list(cfg.inputs) + ([f"camera:{cfg.camera}"] if cfg.camera is not None else [])
     jobs = list(input_jobs(inputs, cfg.depth))  # check every input before loading models
-    checks.checkpoints_in_use(cfg, "predict")
-    checks.segmenter_of(cfg)
-    recording = _recording_outputs(cfg, jobs)
     if cfg.depth_format is not None and not any(depth for _, _, depth in jobs):
         raise ValueError(
             f"--depth-format {cfg.depth_format} names how --depth files store depth: add --depth "
             "(recordings state their own units; --depth-scale overrides them)"
         )
+    _check_depth_files(cfg, jobs)
+    checks.checkpoints_in_use(cfg, "predict")
+    checks.segmenter_of(cfg)
+    recording = _recording_outputs(cfg, jobs)
     from geomprompt.predict.outputs import claim_predict
 
     rerun = Path(cfg.rerun) if cfg.rerun else None
     realsense = Path(cfg.realsense_bag) if cfg.realsense_bag else None
     outputs = claim_predict(Path(cfg.out), jobs, _mcap_out(cfg), rerun, cfg.force, cfg.resume,
                             realsense)  # fmt: skip
-    _check_depth_files(cfg, jobs)
     reading = (cfg.depth_encoding or _checkpoint_encoding(cfg), cfg.depth_scale, cfg.depth_format)
     sources = frame_sources(jobs, Path(cfg.out), cfg.every, cfg.max_frames, recording, reading)
     for source in sources:
