@@ -83,13 +83,13 @@ def test_rotated_box_and_occlusion():
 
 
 def test_render_item_is_deterministic_and_varies():
-    a, b = render_item(0, "train", 3, SIZE), render_item(0, "train", 3, SIZE)
+    a, b = render_item(0, "train", 3, SIZE, True), render_item(0, "train", 3, SIZE, True)
     np.testing.assert_array_equal(a.rgb, b.rgb)
     np.testing.assert_array_equal(a.depth, b.depth)
     np.testing.assert_array_equal(a.holes, b.holes)  # the sensor's holes are fixed by the seed
     np.testing.assert_array_equal(a.label, b.label)
-    others = [render_item(0, "train", 4, SIZE), render_item(0, "test", 3, SIZE)]
-    others.append(render_item(1, "train", 3, SIZE))
+    others = [render_item(0, "train", 4, SIZE, True), render_item(0, "test", 3, SIZE, True)]
+    others.append(render_item(1, "train", 3, SIZE, True))
     for o in others:
         assert not np.array_equal(a.rgb, o.rgb)
         assert not np.array_equal(a.holes, o.holes)
@@ -134,7 +134,8 @@ def test_classes_share_materials_and_differ_by_geometry():
 
 
 def test_generate_dataset_layout_and_loader(tmp_path):
-    out = generate_dataset(tmp_path / "ds", n_train=5, n_test=2, size=SIZE, seed=7)
+    out = generate_dataset(tmp_path / "ds", n_train=5, n_test=2, size=SIZE, seed=7,
+                           sensor_holes=True)  # fmt: skip
     assert out == tmp_path / "ds"
     train = (out / "train.txt").read_text().splitlines()
     test = (out / "test.txt").read_text().splitlines()
@@ -146,7 +147,7 @@ def test_generate_dataset_layout_and_loader(tmp_path):
     label = np.array(Image.open(out / "labels" / f"{name}.png"))
     assert rgb.format == "JPEG" and rgb.size == (SIZE[1], SIZE[0])
     assert depth.dtype == np.uint8 and depth.min() == 0 and depth.max() == 255
-    frame = render_item(7, "train", 2, SIZE)
+    frame = render_item(7, "train", 2, SIZE, holes=True)
     np.testing.assert_array_equal(label, frame.label)
     np.testing.assert_array_equal(depth, depth_to_uint8(frame.sensor_depth))
     assert frame.holes.any() and (depth[frame.holes] == 0).all()  # the sensor's holes are 0
@@ -165,7 +166,8 @@ def test_clean_frames_carry_sensor_like_holes():
     from geomprompt.data.synth import sensor
     from geomprompt.data.synth.sensor import NEAR_LIMIT, sensor_holes
 
-    frames = [render_item(0, "train", i, SIZE) for i in range(12)]
+    frames = [render_item(0, "train", i, SIZE, holes=True) for i in range(12)]
+    assert render_item(0, "train", 0, SIZE).holes is None  # off by default: perfect depth
     shares = np.array([f.holes.mean() for f in frames])
     assert 0.04 < shares.mean() < 0.3 and (shares > 0).all()  # real clean depth: 7-19%
     for f in frames:  # holes come in blobs and runs, not as isolated pixels (dropout's mark)

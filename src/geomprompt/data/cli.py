@@ -48,6 +48,11 @@ class SynthConfig:
         "back: rs.pipeline, RealSense Viewer)",
         choices=("ros", "realsense"),
     )
+    sensor_holes: bool = option(
+        False,
+        "images: clean depth with the holes a depth sensor leaves (range limits, the far side "
+        "of depth edges, glass, dark and shiny surfaces); off: perfect depth",
+    )
 
     def check(self) -> None:
         """Ranges of the settings (see :func:`geomprompt.config.check_config`)."""
@@ -183,9 +188,8 @@ def synth(cfg: SynthConfig) -> Path:
         write_config(cfg, out / "config.yaml")
         return out
     prepare_dataset_dir(cfg.out, cfg.force)
-    out = generate_dataset(
-        cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed, workers=cfg.jobs
-    )
+    out = generate_dataset(cfg.out, cfg.train, cfg.test, size=parse_hw(cfg.size), seed=cfg.seed,
+                           workers=cfg.jobs, sensor_holes=cfg.sensor_holes)  # fmt: skip
     write_config(cfg, out / "config.yaml")
     return out
 

@@ -52,21 +52,23 @@ def image_rng(seed: int, split: str, index: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_IDS[split], int(index)]))
 
 
-def render_item(seed: int, split: str, index: int, size: tuple[int, int] = (96, 128)) -> Frame:
+def render_item(
+    seed: int, split: str, index: int, size: tuple[int, int] = (96, 128), holes: bool = False
+) -> Frame:
     """Render image ``index`` of ``split`` exactly as :func:`generate_dataset` writes it
-    (before JPEG compression and depth quantisation)."""
+    (before JPEG compression and depth quantisation; ``holes``: with a sensor's holes)."""
     h, w = size
-    return render_random(image_rng(seed, split, index), h, w)
+    return render_random(image_rng(seed, split, index), h, w, holes)
 
 
 def item_name(split: str, index: int) -> str:
     return f"{split}_{index:06d}"
 
 
-def _write_item(job: tuple[str, int, str, int, tuple[int, int]]) -> str:
-    out, seed, split, index, size = job
+def _write_item(job: tuple[str, int, str, int, tuple[int, int], bool]) -> str:
+    out, seed, split, index, size, holes = job
     root = Path(out)
-    frame = render_item(seed, split, index, size)
+    frame = render_item(seed, split, index, size, holes)
     name = item_name(split, index)
     _imwrite(root / "RGB" / f"{name}.jpg", frame.rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
     png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
@@ -138,6 +140,7 @@ def generate_dataset(
     size: tuple[int, int] = (96, 128),
     seed: int = 0,
     workers: int = 1,
+    sensor_holes: bool = False,
 ) -> Path:
     """Render ``n_train`` + ``n_test`` procedural rooms into ``out_dir`` (SUN RGB-D layout).
 
@@ -151,6 +154,9 @@ def generate_dataset(
         size: ``(height, width)`` in pixels.
         seed: base seed; the same seed gives byte-identical images.
         workers: processes to render with (1 = in this process).
+        sensor_holes: the depth with the holes a depth sensor leaves in clean depth (range
+            limits, the far side of depth edges, glass, dark and shiny surfaces:
+            :func:`~geomprompt.data.synth.sensor.sensor_holes`); off: perfect depth.
 
     Returns:
         ``out_dir`` as a :class:`~pathlib.Path`.
@@ -167,8 +173,9 @@ def generate_dataset(
     root = Path(out_dir)
     for sub in ("RGB", "Depth", "labels"):
         (root / sub).mkdir(parents=True, exist_ok=True)
-    jobs = [(str(root), seed, "train", i, size) for i in range(n_train)]
-    jobs += [(str(root), seed, "test", i, size) for i in range(n_test)]
+    holes = bool(sensor_holes)
+    jobs = [(str(root), seed, "train", i, size, holes) for i in range(n_train)]
+    jobs += [(str(root), seed, "test", i, size, holes) for i in range(n_test)]
     if workers == 1:
         names = [_write_item(j) for j in jobs]
     else:
