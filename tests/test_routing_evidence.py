@@ -52,6 +52,9 @@ def test_the_route_never_contradicts_the_expected_miou_it_prints(
     choice = policy.choose(kind, severity, available)
     expected = choice.expected
     assert choice.route in available
+    if kind == "missing":  # no depth to send: the sensor route is not an option
+        assert choice.route != "sensor"
+        available = tuple(r for r in available if r != "sensor")
     known = {r: expected[r] for r in available if expected[r] is not None}
     if len(known) == len(available):
         best = max(known.values())
