@@ -20,6 +20,15 @@ def fake_run(run, state) -> None:
     time.sleep(0.3)
     if run.name == os.environ.get("GP_TEST_FAIL"):
         raise RuntimeError(f"{run.name}: CUDA out of memory (planted)")
+    write_finished(run)
+    line = {"name": run.name, "state": state, "start": start, "end": time.time()}
+    with open(os.environ["GP_TEST_CALLS"], "a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+def write_finished(run) -> None:
+    """What marks ``run`` finished for the plan: a training's ``best/`` and summary, an
+    evaluation's JSON, a sweep's ``sweep.json``."""
     if run.kind == "train":
         (run.path / "best").mkdir(parents=True, exist_ok=True)
         (run.path / "summary.json").write_text("{}")
@@ -29,6 +38,3 @@ def fake_run(run, state) -> None:
     else:
         run.path.mkdir(parents=True, exist_ok=True)
         (run.path / "sweep.json").write_text("[]")
-    line = {"name": run.name, "state": state, "start": start, "end": time.time()}
-    with open(os.environ["GP_TEST_CALLS"], "a") as f:
-        f.write(json.dumps(line) + "\n")

@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from fake_runs import write_finished
 from geomprompt.cli import build_parser, main
 from geomprompt.config import config_from_args
 from geomprompt.evaluation.config import EvalConfig, SweepConfig
@@ -341,15 +342,7 @@ def _worker_call(run, state) -> None:
     run finished and appends when and where it ran to ``$GP_TEST_CALLS``."""
     start = time.time()
     time.sleep(0.2)
-    if run.kind == "train":
-        (run.path / "best").mkdir(parents=True, exist_ok=True)
-        (run.path / "summary.json").write_text("{}")
-    elif run.kind == "eval":
-        run.path.parent.mkdir(parents=True, exist_ok=True)
-        run.path.write_text("{}")
-    else:
-        run.path.mkdir(parents=True, exist_ok=True)
-        (run.path / "sweep.json").write_text("[]")
+    write_finished(run)
     line = {"name": run.name, "state": state, "pid": os.getpid(), "start": start}
     with open(os.environ["GP_TEST_CALLS"], "a") as f:
         f.write(json.dumps({**line, "end": time.time()}) + "\n")

@@ -80,18 +80,12 @@ def load_authors_prompt(path: str | os.PathLike) -> tuple[nn.Module, str, dict[s
         CheckpointError: unreadable, not a prompt module, or keys that do not fit.
     """
     from geomprompt.constants import PROMPT_METHODS
-    from geomprompt.models.io import CheckpointError, StateDictDiff
+    from geomprompt.models.io import load_exactly
     from geomprompt.models.official import read_official_state_dict
     from geomprompt.models.registry import create_model
 
     state = read_official_state_dict(path)
     method, kwargs = prompt_kwargs_of(state, str(path))
     model = create_model(PROMPT_METHODS[method], **kwargs)
-    diff = StateDictDiff.of(model, state)
-    if diff:
-        raise CheckpointError(
-            f"{path} does not fit {PROMPT_METHODS[method]}{kwargs}: missing {diff.missing[:8]}, "
-            f"unexpected {diff.unexpected[:8]}, mis-shaped {diff.shapes[:8]}"
-        )
-    model.load_state_dict(state, strict=True)
+    load_exactly(model, state, str(path), f"{PROMPT_METHODS[method]}{kwargs}")
     return model.eval(), method, kwargs

@@ -193,10 +193,16 @@ def _build(
             f"cannot read {file} ({err}): the file is damaged or truncated "
             f"({file.stat().st_size} bytes); copy or write the checkpoint again"
         ) from None
+    return load_exactly(model, state, f"{directory}", f"{name}{kwargs}")
+
+
+def load_exactly(model: nn.Module, state: dict[str, torch.Tensor], source: str, what: str) -> Any:
+    """``model`` with ``state`` loaded strictly, or a :class:`CheckpointError` saying that
+    ``source`` does not fit ``what`` and naming the keys that differ."""
     diff = StateDictDiff.of(model, state)
     if diff:
         raise CheckpointError(
-            f"{directory} does not fit {name}{kwargs}: missing {diff.missing[:8]}, unexpected "
+            f"{source} does not fit {what}: missing {diff.missing[:8]}, unexpected "
             f"{diff.unexpected[:8]}, mis-shaped {diff.shapes[:8]}"
         )
     model.load_state_dict(state, strict=True)
