@@ -187,15 +187,20 @@ def _played(frames: list[dict], total: int) -> None:
         assert f["stamps"] == "sensor"
 
 
+def _realsense_argv(device: Path, ckpt: Path, out: Path) -> list[str]:
+    """``predict realsense`` on the playback ``device`` with the tiny checkpoints."""
+    return ["predict", "realsense", "--realsense-device", str(device), "--segmenter",
+            "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"), "--prompt-checkpoint",
+            str(ckpt / "prompt"), "--trust-depth", "--device", "cpu", "--out", str(out)]  # fmt: skip
+
+
 def test_predict_realsense_through_librealsense_playback(ckpt, recordings, tmp_path):
     """The same ``rs.pipeline`` code path as a camera: librealsense plays a recording it wrote."""
     from geomprompt.recordings.bag import open_recording
 
     path = _get(recordings, "db3")
     out = tmp_path / "out"
-    argv = ["predict", "realsense", "--realsense-device", str(path), "--segmenter",
-            "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"), "--prompt-checkpoint",
-            str(ckpt / "prompt"), "--trust-depth", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    argv = _realsense_argv(path, ckpt, out)
     assert main(argv) == 0
     summary = json.loads((out / "realsense.json").read_text())
     _played(summary["frames"], FRAMES)
@@ -230,9 +235,7 @@ def test_predict_realsense_stops_cleanly_on_ctrl_c(ckpt, recordings, tmp_path, m
 
     monkeypatch.setattr(RealSenseReader, "_frames", interrupted)
     out = tmp_path / "out"
-    argv = ["predict", "realsense", "--realsense-device", str(path), "--segmenter",
-            "dformer_tiny", "--segmenter-checkpoint", str(ckpt / "seg"), "--prompt-checkpoint",
-            str(ckpt / "prompt"), "--trust-depth", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    argv = _realsense_argv(path, ckpt, out)
     assert main(argv) == 0
     summary = json.loads((out / "realsense.json").read_text())
     frames = summary["frames"]
