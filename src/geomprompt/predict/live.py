@@ -13,6 +13,7 @@ through the same ``rs.pipeline`` as a camera.
 
 from __future__ import annotations
 
+import abc
 import signal
 import threading
 import time
@@ -63,7 +64,7 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-class _LiveReader:
+class _LiveReader(abc.ABC):
     """What :class:`RecordingSource` reads of a reader: frames, notes, camera, topics, ..."""
 
     stamps = "receive"
@@ -82,13 +83,14 @@ class _LiveReader:
         if text not in self.notes:
             self.notes.append(text)
 
+    @abc.abstractmethod
     def _frames(self) -> Iterator[tuple[int, np.ndarray, np.ndarray | None, int, float | None]]:
         """``(index, rgb, depth metres or None, stamp ns, depth stamp - colour stamp in ms or
         None)``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _close(self) -> None:
-        raise NotImplementedError
+        """Stop the camera (or the playback)."""
 
     def __iter__(self) -> Iterator[RecordedFrame]:
         done = seen = 0
