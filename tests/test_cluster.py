@@ -141,6 +141,12 @@ def test_a_rerun_waits_on_the_jobs_still_queued_instead_of_submitting_them_again
     job = Job("sum", operator.add, (2, 3))
     first = plan_executor(cluster, tmp_path / "jobs").submit(job, job.fn, job.args)
     assert not first.done() and len(list(fake_slurm.glob("*.json"))) == 1
+    from geomprompt.cluster.executors import job_folder
+    from geomprompt.cluster.status import _submitted_state
+
+    folder = job_folder(tmp_path / "jobs", "sum")
+    record = json.loads((folder / "submitted.json").read_text())
+    assert _submitted_state(folder, record) == ("queued", "")  # --status of a PENDING job
     lines: list[str] = []
     rerun = Execution(
         log=lines.append,
